@@ -1,0 +1,1 @@
+"""matisse_jax: evidence-space active 3D reconstruction planning in JAX."""

@@ -1,0 +1,76 @@
+"""Argument checks at the public API boundary.
+
+Shape and dtype checks always run (shapes are static, also under ``jit``).
+Value checks (finiteness, signs) only run on concrete inputs and are skipped
+while tracing, so that every public function can be wrapped in ``jax.jit`` or
+``jax.vmap``; inside a trace, degenerate inputs give defined results instead.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def is_concrete(*values) -> bool:
+  """True when no leaf of ``values`` is a tracer (its value can be read)."""
+  leaves = jax.tree_util.tree_leaves(values)
+  return not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
+
+
+def check_rank(name: str, x, rank: int) -> None:
+  if jnp.ndim(x) != rank:
+    raise ValueError(f"{name} must have rank {rank}, got shape {jnp.shape(x)}")
+
+
+def check_shape(name: str, x, shape: Sequence[int | None]) -> None:
+  """Checks ``x.shape`` against ``shape``; ``None`` entries match any size."""
+  actual = jnp.shape(x)
+  if len(actual) != len(shape) or any(
+      want is not None and want != got for want, got in zip(shape, actual)):
+    spec = tuple("*" if s is None else s for s in shape)
+    raise ValueError(f"{name} must have shape {spec}, got {actual}")
+
+
+def check_floating(name: str, x) -> None:
+  if not jnp.issubdtype(jnp.result_type(x), jnp.floating):
+    raise ValueError(f"{name} must be a floating-point array, got dtype {jnp.result_type(x)}")
+
+
+def check_integer(name: str, x) -> None:
+  if not jnp.issubdtype(jnp.result_type(x), jnp.integer):
+    raise ValueError(f"{name} must be an integer array, got dtype {jnp.result_type(x)}")
+
+
+def check_bool(name: str, x) -> None:
+  if jnp.result_type(x) != jnp.bool_:
+    raise ValueError(f"{name} must be a boolean array, got dtype {jnp.result_type(x)}")
+
+
+def check_finite(name: str, x) -> None:
+  if is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
+    raise ValueError(f"{name} must be finite (no NaN or inf)")
+
+
+def check_positive(name: str, x) -> None:
+  if is_concrete(x) and not np.all(np.asarray(x) > 0):
+    raise ValueError(f"{name} must be > 0, got {np.asarray(x)}")
+
+
+def check_nonnegative(name: str, x) -> None:
+  if is_concrete(x):
+    values = np.asarray(x)
+    if np.any(np.isnan(values)) or np.any(values < 0):
+      raise ValueError(f"{name} must be >= 0 (and not NaN)")
+
+
+def check_static_int(name: str, value, *, minimum: int) -> int:
+  """Checks a static (Python) integer option such as a depth or a count."""
+  if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+    raise ValueError(f"{name} must be a Python int, got {type(value).__name__}")
+  if value < minimum:
+    raise ValueError(f"{name} must be >= {minimum}, got {value}")
+  return int(value)

@@ -1,0 +1,115 @@
+"""Planner configuration: sweepable floats as array leaves, sizes static."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from matisse_jax import _checks
+
+_METRICS = ("euclidean", "angular")
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+  """Hyperparameters of the planner.
+
+  The float fields are array leaves, so a batch of configurations (leading
+  axes on every float field) can be ``vmap``-ed over in one compiled call. The
+  size fields are static: changing one compiles a new program.
+
+  Attributes:
+    alpha: [...] prior strength of the Gaussian token model (> 0).
+    lam: [...] exploration strength lambda in [0, 1]; ``w = 1 - lam * exp(...)``.
+    ell: [...] exploration length scale (metres, or radians for ``angular``).
+    gamma: [...] discount of the receding-horizon search, in (0, 1].
+    tau_occ: [...] occupancy-stability threshold for termination.
+    memory_depth: static D, evidence slots kept per token.
+    num_selected: static K, views returned by the memory vote.
+    horizon: static L, depth of the receding-horizon search.
+    budget: static number of views per episode (the first one included).
+    grid_size: static edge of the decoded occupancy grid (64 in SAM3D).
+    token_grid: static edge of the token grid (16 in SAM3D, Q = 16^3).
+    metric: static pose distance, ``"euclidean"`` or ``"angular"``.
+  """
+
+  alpha: jax.Array  # []
+  lam: jax.Array  # []
+  ell: jax.Array  # []
+  gamma: jax.Array  # []
+  tau_occ: jax.Array  # []
+  memory_depth: int = dataclasses.field(default=5, metadata=dict(static=True))
+  num_selected: int = dataclasses.field(default=8, metadata=dict(static=True))
+  horizon: int = dataclasses.field(default=4, metadata=dict(static=True))
+  budget: int = dataclasses.field(default=5, metadata=dict(static=True))
+  grid_size: int = dataclasses.field(default=64, metadata=dict(static=True))
+  token_grid: int = dataclasses.field(default=16, metadata=dict(static=True))
+  metric: str = dataclasses.field(default="euclidean", metadata=dict(static=True))
+
+  @property
+  def num_tokens(self) -> int:
+    """Q, the number of tokens per object."""
+    return self.token_grid ** 3
+
+  @property
+  def batch_shape(self) -> tuple[int, ...]:
+    return jnp.shape(self.alpha)
+
+
+def planner_config(
+    *,
+    alpha=1.0,
+    lam=0.5,
+    ell=0.5,
+    gamma=0.9,
+    tau_occ=0.1,
+    memory_depth: int = 5,
+    num_selected: int = 8,
+    horizon: int = 4,
+    budget: int = 5,
+    grid_size: int = 64,
+    token_grid: int = 16,
+    metric: str = "euclidean",
+) -> PlannerConfig:
+  """Builds a checked :class:`PlannerConfig` (paper defaults, Table 6).
+
+  ``lam`` is not given in the paper; 0.5 is a provisional default until the
+  simulator sweep chooses one. Float arguments may be arrays of one common
+  shape (a batch of configurations for ``vmap``).
+
+  Returns:
+    A :class:`PlannerConfig` whose float leaves are float32 arrays.
+  """
+  floats = dict(alpha=alpha, lam=lam, ell=ell, gamma=gamma, tau_occ=tau_occ)
+  floats = {k: jnp.asarray(v, jnp.float32) for k, v in floats.items()}
+  shapes = {jnp.shape(v) for v in floats.values()}
+  if len(shapes) != 1:
+    raise ValueError(f"alpha, lam, ell, gamma, tau_occ must share one shape, got "
+                     f"{ {k: jnp.shape(v) for k, v in floats.items()} }")
+  for name, value in floats.items():
+    _checks.check_finite(name, value)
+  _checks.check_positive("alpha", floats["alpha"])
+  _checks.check_positive("ell", floats["ell"])
+  _checks.check_nonnegative("tau_occ", floats["tau_occ"])
+  if _checks.is_concrete(floats["lam"], floats["gamma"]):
+    if not bool(jnp.all((floats["lam"] >= 0) & (floats["lam"] <= 1))):
+      raise ValueError(f"lam must lie in [0, 1], got {floats['lam']}")
+    if not bool(jnp.all((floats["gamma"] > 0) & (floats["gamma"] <= 1))):
+      raise ValueError(f"gamma must lie in (0, 1], got {floats['gamma']}")
+  _checks.check_static_int("memory_depth", memory_depth, minimum=1)
+  _checks.check_static_int("num_selected", num_selected, minimum=1)
+  _checks.check_static_int("horizon", horizon, minimum=1)
+  _checks.check_static_int("budget", budget, minimum=1)
+  _checks.check_static_int("grid_size", grid_size, minimum=1)
+  _checks.check_static_int("token_grid", token_grid, minimum=1)
+  if grid_size % token_grid:
+    raise ValueError(f"grid_size ({grid_size}) must be a multiple of token_grid ({token_grid})")
+  if metric not in _METRICS:
+    raise ValueError(f"metric must be one of {_METRICS}, got {metric!r}")
+  return PlannerConfig(**floats, memory_depth=memory_depth, num_selected=num_selected,
+                       horizon=horizon, budget=budget, grid_size=grid_size,
+                       token_grid=token_grid, metric=metric)
