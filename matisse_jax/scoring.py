@@ -1,0 +1,241 @@
+"""Candidate scoring: object-balanced scene gain, exploration factor, greedy choice.
+
+The one-step score of a candidate ``c`` is ``s(c) = IG_scene(c) * w(c; S)``
+(DESIGN.md section 2): :func:`scene_information_gain` gives the first factor
+from the token visibility of ``c``, :func:`exploration_factor` the second
+from the poses acquired so far, and :func:`greedy_select` the best valid
+candidate.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from matisse_jax import _checks
+
+_METRICS = ("euclidean", "angular")
+
+
+def _leading_shapes(**arrays) -> tuple[int, ...]:
+  """The broadcast of the leading (batch) shapes, or a ValueError naming them."""
+  try:
+    return np.broadcast_shapes(*(shape for shape in arrays.values()))
+  except ValueError:
+    raise ValueError("leading (batch) axes of " + ", ".join(arrays)
+                     + f" do not broadcast: {dict(arrays)}") from None
+
+
+def scene_information_gain(uncertainty, visible, occupied, active) -> jax.Array:
+  """Object-balanced approximate information gain of a view.
+
+  Per object ``i``, ``IG_i = sum_{q occupied and visible} U_i[q] / |Q_i|``
+  with ``|Q_i|`` the number of occupied tokens of object ``i``; the scene
+  score is the mean of ``IG_i`` over the active objects that have at least
+  one occupied token. An object without occupied tokens adds nothing and is
+  not counted; with no counted object the score is 0 (never NaN). With
+  ``U`` in (0, 1] the score lies in [0, 1].
+
+  Leading batch axes broadcast against each other: give ``visible`` a
+  leading candidate axis ([N, O, Q]) to score N candidates at once (-> [N]).
+
+  Args:
+    uncertainty: [..., O, Q] float evidential uncertainty ``U_i[q]``.
+    visible: [..., O, Q] bool, which tokens the view sees.
+    occupied: [..., O, Q] bool, which tokens are occupied.
+    active: [..., O] bool, which objects are still active (not frozen).
+
+  Returns:
+    [...] the scene score (scalar without batch axes), in the dtype of
+    ``uncertainty``.
+  """
+  uncertainty = jnp.asarray(uncertainty)
+  visible = jnp.asarray(visible)
+  occupied = jnp.asarray(occupied)
+  active = jnp.asarray(active)
+  _checks.check_floating("uncertainty", uncertainty)
+  _checks.check_bool("visible", visible)
+  _checks.check_bool("occupied", occupied)
+  _checks.check_bool("active", active)
+  for name, value in (("uncertainty", uncertainty), ("visible", visible),
+                      ("occupied", occupied)):
+    if jnp.ndim(value) < 2:
+      raise ValueError(f"{name} must have shape [..., O, Q], got {jnp.shape(value)}")
+  if jnp.ndim(active) < 1:
+    raise ValueError(f"active must have shape [..., O], got {jnp.shape(active)}")
+  tokens = uncertainty.shape[-2:]
+  for name, value in (("visible", visible), ("occupied", occupied)):
+    if value.shape[-2:] != tokens:
+      raise ValueError(f"{name} must end in {tokens} like uncertainty, got {value.shape}")
+  if active.shape[-1] != tokens[0]:
+    raise ValueError(f"active must end in ({tokens[0]},) (one flag per object), "
+                     f"got {active.shape}")
+  _leading_shapes(uncertainty=uncertainty.shape[:-2], visible=visible.shape[:-2],
+                  occupied=occupied.shape[:-2], active=active.shape[:-1])
+  _checks.check_finite("uncertainty", uncertainty)
+
+  seen = jnp.sum(jnp.where(visible & occupied, uncertainty, 0.0), axis=-1)  # [..., O]
+  size = jnp.sum(occupied, axis=-1)  # [..., O]
+  per_object = seen / jnp.maximum(size, 1).astype(seen.dtype)
+  counted = active & (size > 0)
+  total = jnp.sum(jnp.where(counted, per_object, 0.0), axis=-1)
+  return total / jnp.maximum(jnp.sum(counted, axis=-1), 1).astype(total.dtype)
+
+
+def _pose_distance_squared_and_angle(a, b, metric, center):
+  if metric == "euclidean":
+    diff = a - b
+    return jnp.sum(diff * diff, axis=-1)
+  u = a - center
+  v = b - center
+  cross = jnp.linalg.norm(jnp.cross(u, v), axis=-1)
+  dot = jnp.sum(u * v, axis=-1)
+  # arctan2 of |u x v| and u . v is accurate at all angles, unlike arccos of
+  # the normalized dot product near 0 and pi; it is 0 when u or v is zero.
+  angle = jnp.arctan2(cross, dot)
+  return angle * angle
+
+
+def _check_metric(metric, center):
+  if metric not in _METRICS:
+    raise ValueError(f"metric must be one of {_METRICS}, got {metric!r}")
+  if metric == "angular":
+    if center is None:
+      raise ValueError("center is required for metric='angular'")
+    center = jnp.asarray(center)
+    _checks.check_floating("center", center)
+    _checks.check_shape("center", center, (3,))
+    _checks.check_finite("center", center)
+  return center
+
+
+def _check_points(name, x):
+  x = jnp.asarray(x)
+  _checks.check_floating(name, x)
+  if jnp.ndim(x) < 1 or x.shape[-1] != 3:
+    raise ValueError(f"{name} must have shape [..., 3], got {jnp.shape(x)}")
+  _checks.check_finite(name, x)
+  return x
+
+
+def pose_distance(a, b, *, metric: str, center=None) -> jax.Array:
+  """Distance between camera positions.
+
+  Args:
+    a: [..., 3] positions.
+    b: [..., 3] positions (broadcast against ``a``).
+    metric: static ``"euclidean"`` (distance between the positions) or
+      ``"angular"`` (angle in radians, in [0, pi], between the directions
+      from ``center`` to the positions; 0 when a position equals ``center``).
+    center: [3] scene centre, required for ``"angular"`` (ignored otherwise).
+
+  Returns:
+    [...] distances (the broadcast batch shape of ``a`` and ``b``).
+  """
+  a = _check_points("a", a)
+  b = _check_points("b", b)
+  center = _check_metric(metric, center)
+  _leading_shapes(a=a.shape[:-1], b=b.shape[:-1])
+  if metric == "euclidean":
+    return jnp.linalg.norm(a - b, axis=-1)
+  return jnp.sqrt(_pose_distance_squared_and_angle(a, b, metric, center))
+
+
+def exploration_factor(candidates, acquired, acquired_mask, *, lam, ell,
+                       metric: str = "euclidean", center=None) -> jax.Array:
+  """Exploration factor ``w(c; S) = 1 - lam * exp(-rho(c, S)^2 / (2 ell^2))``.
+
+  ``rho(c, S)`` is the :func:`pose_distance` from candidate ``c`` to the
+  nearest acquired pose whose mask is True; with no such pose (all of
+  ``acquired_mask`` False, or ``S = 0``) ``w = 1``. The factor lies in
+  ``[1 - lam, 1]`` and does not decrease with ``rho``. ``lam`` and ``ell``
+  may be traced (vmap over configurations); inside a trace ``ell = 0``
+  gives the ``ell -> 0`` limit instead of NaN.
+
+  Args:
+    candidates: [N, 3] candidate camera positions.
+    acquired: [S, 3] acquired camera positions.
+    acquired_mask: [S] bool, which rows of ``acquired`` are real poses.
+    lam: scalar exploration strength in [0, 1].
+    ell: scalar length scale (> 0; metres, or radians for ``"angular"``).
+    metric: static ``"euclidean"`` or ``"angular"``.
+    center: [3] scene centre, required for ``"angular"``.
+
+  Returns:
+    [N] factors in the dtype of ``candidates``.
+  """
+  candidates = jnp.asarray(candidates)
+  acquired = jnp.asarray(acquired)
+  acquired_mask = jnp.asarray(acquired_mask)
+  _checks.check_floating("candidates", candidates)
+  _checks.check_shape("candidates", candidates, (None, 3))
+  _checks.check_floating("acquired", acquired)
+  _checks.check_shape("acquired", acquired, (None, 3))
+  _checks.check_bool("acquired_mask", acquired_mask)
+  _checks.check_shape("acquired_mask", acquired_mask, (acquired.shape[0],))
+  _checks.check_finite("candidates", candidates)
+  _checks.check_finite("acquired", acquired)
+  center = _check_metric(metric, center)
+  lam = jnp.asarray(lam)
+  ell = jnp.asarray(ell)
+  for name, value in (("lam", lam), ("ell", ell)):
+    if jnp.ndim(value) != 0:
+      raise ValueError(f"{name} must be a scalar (vmap over batches), got shape "
+                       f"{jnp.shape(value)}")
+    if value.dtype == jnp.bool_ or not (jnp.issubdtype(value.dtype, jnp.floating)
+                                        or jnp.issubdtype(value.dtype, jnp.integer)):
+      raise ValueError(f"{name} must be a real number, got dtype {value.dtype}")
+    _checks.check_finite(name, value)
+  if _checks.is_concrete(lam) and not 0.0 <= float(lam) <= 1.0:
+    raise ValueError(f"lam must lie in [0, 1], got {float(lam)}")
+  _checks.check_positive("ell", ell)
+
+  dtype = jnp.promote_types(candidates.dtype, acquired.dtype)
+  squared = _pose_distance_squared_and_angle(
+      candidates.astype(dtype)[:, None, :], acquired.astype(dtype)[None, :, :], metric,
+      None if center is None else jnp.asarray(center, dtype))  # [N, S]
+  squared = jnp.where(acquired_mask[None, :], squared, jnp.inf)
+  nearest = jnp.min(squared, axis=-1, initial=jnp.inf)  # [N]
+  ell = ell.astype(dtype)
+  # rho = 0 gives exponent 0 for every ell (also the ell -> 0 limit, not 0/0).
+  exponent = jnp.where(nearest > 0, nearest / (2.0 * ell * ell), 0.0)
+  return 1.0 - lam.astype(dtype) * jnp.exp(-exponent)
+
+
+def greedy_select(scores, valid) -> jax.Array:
+  """Index of the best valid candidate.
+
+  NaN scores count as -inf (they never beat a number, but a valid candidate
+  with a NaN or -inf score is still chosen when it is the only valid one).
+  Ties go to the smallest index.
+
+  Args:
+    scores: [..., N] float scores (N >= 1).
+    valid: [..., N] bool validity (broadcast against ``scores``).
+
+  Returns:
+    [...] int32 index of the argmax over valid candidates along the last
+    axis, or -1 where no candidate is valid (a scalar without batch axes).
+  """
+  scores = jnp.asarray(scores)
+  valid = jnp.asarray(valid)
+  _checks.check_floating("scores", scores)
+  _checks.check_bool("valid", valid)
+  for name, value in (("scores", scores), ("valid", valid)):
+    if jnp.ndim(value) < 1:
+      raise ValueError(f"{name} must have shape [..., N], got {jnp.shape(value)}")
+  if scores.shape[-1] != valid.shape[-1]:
+    raise ValueError(f"scores and valid must have the same number of candidates, got "
+                     f"{scores.shape} and {valid.shape}")
+  if scores.shape[-1] == 0:
+    raise ValueError("scores must hold at least one candidate, got an empty candidate set")
+  _leading_shapes(scores=scores.shape[:-1], valid=valid.shape[:-1])
+  scores, valid = jnp.broadcast_arrays(scores, valid)
+
+  key = jnp.where(valid & ~jnp.isnan(scores), scores, -jnp.inf)
+  best = jnp.max(key, axis=-1, keepdims=True)
+  # First valid index attaining the best key (-inf included, so an all -inf
+  # valid set still returns a valid index rather than an invalid one).
+  index = jnp.argmax(valid & (key == best), axis=-1).astype(jnp.int32)
+  return jnp.where(jnp.any(valid, axis=-1), index, jnp.int32(-1))

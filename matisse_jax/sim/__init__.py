@@ -1,0 +1,1 @@
+"""The embedded geometric stand-in for the generator: meshes and voxel grids."""

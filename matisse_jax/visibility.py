@@ -1,0 +1,316 @@
+"""Token visibility by a depth buffer over token footprints.
+
+A token is an axis-aligned cube (one cell of the token grid). Ground truth is
+the exact rendering of the occupied cubes with one ray per pixel centre: a
+token is visible when it is the first cube hit by at least one pixel.
+
+The fast approximation used here ("footprint z-buffer") works on a small
+``buffer_size x buffer_size`` depth buffer laid over the image-space box of
+the occupied tokens, clipped to the image:
+
+1. Each occupied token in front of the camera projects to a screen-space
+   footprint: the box spanned by its cube under the affine camera at its
+   centre depth, ``half * (|r_x|_1 fx, |r_y|_1 fy) / z`` around the projected
+   centre (``r_x``, ``r_y`` the camera axes in world coordinates), scaled by
+   ``footprint_scale``.
+2. The buffer cell size is chosen from the projected token size: the largest
+   footprint spans at most ``splats`` cells per axis (and the buffer covers the
+   whole box). So each footprint is rasterized *exactly* (every cell whose
+   centre lies inside it) with a fixed ``splats x splats`` scatter per token,
+   and tokens cannot leak through gaps between neighbours' footprints.
+3. Each cell keeps the smallest distance from the camera centre among the
+   tokens covering it (``scatter-min``).
+4. A token is visible when it wins (holds the minimum of) at least one of its
+   footprint cells. A token partly hidden by nearer tokens therefore stays
+   visible, unlike a test at its centre pixel only.
+
+Only occupied tokens are splatted, so the cost is ``splats^2`` scatters per
+occupied token; ``max_occupied`` compacts them to a static count first.
+
+Kernels are written for one camera and vmapped once over the cameras.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from matisse_jax import _checks
+from matisse_jax.camera import Camera
+
+DEFAULT_BUFFER_SIZE = 64
+DEFAULT_SPLATS = 3
+DEFAULT_FOOTPRINT_SCALE = 1.0
+
+
+def _footprint_cells(camera: Camera, points: jax.Array, valid: jax.Array,
+                          half_size: jax.Array, *, buffer_size: int, splats: int,
+                          footprint_scale: float) -> jax.Array:
+  """Rasterizes the token footprints into one camera's depth buffer.
+
+  Args:
+    camera: unbatched camera.
+    points: [M, 3] token centres.
+    valid: [M] bool, tokens that take part (occupied).
+    half_size: [M] half edge length of each token cube.
+    buffer_size: static R, depth-buffer cells per axis.
+    splats: static S, cells rasterized per axis of a footprint.
+    footprint_scale: static scale of the footprint box.
+
+  Returns:
+    ``(row, col, distance)``: [M, S] int32 buffer rows and [M, S] columns of
+    the footprint cells (``R`` and ``R^2`` where a sample is outside the
+    footprint or the buffer, or the token takes no part), and [M] distance of
+    each token from the camera centre.
+  """
+  # Written component by component: XLA:CPU runs tiny (size-3) dots and
+  # reductions through a slow generic path, elementwise code vectorizes well.
+  pose = camera.world_from_camera
+  offset = [points[:, i] - pose[i, 3] for i in range(3)]
+  x, y, depth = (offset[0] * pose[0, j] + offset[1] * pose[1, j] + offset[2] * pose[2, j]
+                 for j in range(3))
+  # A cube whose centre is nearer than its half-diagonal may straddle the
+  # image plane; it is neither visible nor an occluder (valid candidates keep
+  # a safe distance from the geometry, so this only removes degenerate cases).
+  in_front = valid & (depth > half_size * np.sqrt(3.0))
+  inverse_depth = jnp.where(in_front, 1.0 / jnp.where(in_front, depth, 1.0), 0.0)
+  k = camera.intrinsics
+  u = k[0, 0] * x * inverse_depth + k[0, 2]
+  v = k[1, 1] * y * inverse_depth + k[1, 2]
+  # Half extent of the cube's projection along the image axes (affine model):
+  # |r|_1 for the camera's x and y axes r, the columns 0 and 1 of the pose.
+  reach_x = abs(pose[0, 0]) + abs(pose[1, 0]) + abs(pose[2, 0])
+  reach_y = abs(pose[0, 1]) + abs(pose[1, 1]) + abs(pose[2, 1])
+  half_u = (footprint_scale * k[0, 0] * reach_x) * half_size * inverse_depth
+  half_v = (footprint_scale * k[1, 1] * reach_y) * half_size * inverse_depth
+
+  width, height = float(camera.width), float(camera.height)
+  big = jnp.float32(1e30)
+  # The buffer starts on a pixel corner, so that with one-pixel cells its
+  # cell centres are exactly the pixel centres of the exact rendering.
+  u_lo = jnp.floor(jnp.clip(jnp.min(jnp.where(in_front, u - half_u, big)), 0.0, width))
+  v_lo = jnp.floor(jnp.clip(jnp.min(jnp.where(in_front, v - half_v, big)), 0.0, height))
+  u_hi = jnp.clip(jnp.max(jnp.where(in_front, u + half_u, -big)), 0.0, width)
+  v_hi = jnp.clip(jnp.max(jnp.where(in_front, v + half_v, -big)), 0.0, height)
+  widest = jnp.max(jnp.where(in_front, 2.0 * jnp.maximum(half_u, half_v), 0.0))
+  cell = jnp.maximum(jnp.maximum(widest / splats,
+                                 jnp.maximum(u_hi - u_lo, v_hi - v_lo) / buffer_size),
+                     1.0)
+
+  def covered_cells(center, half, lo, extent, invalid):
+    """[M, S] cell indices on one axis, ``invalid`` outside the footprint."""
+    start = (center - half - lo) / cell
+    stop = (center + half - lo) / cell
+    first = jnp.ceil(start - 0.5)
+    index = first[:, None] + jnp.arange(splats, dtype=jnp.float32)
+    inside = index + 0.5 <= stop[:, None]
+    # With cells coarser than pixels, a footprint may contain pixel centres
+    # but no cell centre: use the cell under its projected centre. With
+    # one-pixel cells the samples are the pixel centres, as in the exact
+    # rendering, and a token that covers none of them is not seen.
+    fallback = jnp.floor((center - lo) / cell)
+    none_inside = ~inside[:, 0] & (cell > 1.0)
+    index = jnp.where(none_inside[:, None], fallback[:, None], index)
+    inside = jnp.where(none_inside[:, None], jnp.arange(splats) == 0, inside)
+    in_buffer = (index >= 0) & (index < buffer_size) & ((index + 0.5) * cell + lo < extent)
+    ok = inside & in_buffer & in_front[:, None]
+    return jnp.where(ok, index.astype(jnp.int32), invalid)
+
+  num_cells = buffer_size * buffer_size
+  # Invalid samples get indices that push the flat index to >= num_cells.
+  col = covered_cells(u, half_u, u_lo, width, num_cells)
+  row = covered_cells(v, half_v, v_lo, height, buffer_size)
+  distance = jnp.sqrt(x * x + y * y + depth * depth)
+  return row, col, distance
+
+
+def _winners(row, col, distance, buffer_size):
+  """Which tokens win at least one of their footprint cells, for N cameras.
+
+  One flat scatter-min over all cameras' buffers: XLA's CPU scatter is several
+  times faster on a flat index than on a vmapped (batched) one.
+
+  Args:
+    row: [N, M, S] int32 buffer row of each footprint sample, ``buffer_size``
+      where the sample is not covered.
+    col: [N, M, S] int32 buffer column, ``buffer_size^2`` where not covered.
+    distance: [N, M] distance of each token from the camera centre.
+    buffer_size: static R.
+
+  Returns:
+    [N, M] bool.
+  """
+  num_cameras, num_tokens, splats = row.shape
+  num_cells = buffer_size * buffer_size
+  stride = num_cells + 1  # the last cell of each camera absorbs uncovered samples
+  cell = jnp.minimum(row[:, :, :, None] * buffer_size + col[:, :, None, :], num_cells)
+  flat = (cell + (jnp.arange(num_cameras, dtype=jnp.int32) * stride)[:, None, None, None])
+  flat = flat.reshape(num_cameras, -1)
+  key = jnp.broadcast_to(distance[:, :, None], (num_cameras, num_tokens, splats * splats))
+  key = key.reshape(num_cameras, -1)
+  zbuffer = jnp.full((num_cameras * stride,), jnp.inf, jnp.float32)
+  zbuffer = zbuffer.at[flat.reshape(-1)].min(key.reshape(-1), mode="promise_in_bounds")
+  # No token wins the absorbing cell.
+  zbuffer = zbuffer.at[jnp.arange(1, num_cameras + 1) * stride - 1].set(-jnp.inf)
+  wins = zbuffer[flat] >= key
+  return jnp.any(wins.reshape(num_cameras, num_tokens, -1), axis=-1)
+
+
+def _check_visibility_inputs(points, occupied, token_size):
+  _checks.check_shape("points", points, (None, 3))
+  _checks.check_floating("points", points)
+  num_points = points.shape[0]
+  _checks.check_shape("occupied", occupied, (num_points,))
+  _checks.check_bool("occupied", occupied)
+  if jnp.ndim(token_size) not in (0, 1) or (jnp.ndim(token_size) == 1 and
+                                            jnp.shape(token_size)[0] != num_points):
+    raise ValueError(
+        f"token_size must be a scalar or have shape ({num_points},), got {jnp.shape(token_size)}")
+  _checks.check_finite("points", points)
+  _checks.check_finite("token_size", token_size)
+  _checks.check_positive("token_size", token_size)
+
+
+def _check_camera(camera: Camera, batch_rank: int):
+  if not isinstance(camera, Camera):
+    raise ValueError(f"camera must be a Camera, got {type(camera).__name__}")
+  _checks.check_rank("camera.world_from_camera", camera.world_from_camera, 2 + batch_rank)
+  _checks.check_rank("camera.intrinsics", camera.intrinsics, 2 + batch_rank)
+  _checks.check_finite("camera.world_from_camera", camera.world_from_camera)
+  _checks.check_finite("camera.intrinsics", camera.intrinsics)
+
+
+def _compact(occupied: jax.Array, max_occupied: int | None):
+  """Indices [M] of the occupied points (padded with P) and their mask [M]."""
+  num_points = occupied.shape[0]
+  size = num_points if max_occupied is None else min(max_occupied, num_points)
+  (index,) = jnp.nonzero(occupied, size=size, fill_value=num_points)
+  return index, index < num_points
+
+
+@functools.partial(
+    jax.jit, static_argnames=("max_occupied", "buffer_size", "splats", "footprint_scale"))
+def _visible_tokens_batched(cameras, points, occupied, token_size, *, max_occupied,
+                            buffer_size, splats, footprint_scale):
+  num_points = points.shape[0]
+  half_size = 0.5 * jnp.broadcast_to(jnp.asarray(token_size, jnp.float32), (num_points,))
+  index, mask = _compact(occupied, max_occupied)
+  gather = jnp.minimum(index, num_points - 1)
+  compact_points = points[gather].astype(jnp.float32)
+  compact_half = half_size[gather]
+  kernel = functools.partial(_footprint_cells, buffer_size=buffer_size, splats=splats,
+                             footprint_scale=footprint_scale)
+  row, col, distance = jax.vmap(kernel, in_axes=(0, None, None, None))(
+      cameras, compact_points, mask, compact_half)
+  compact_visible = _winners(row, col, distance, buffer_size)
+  visible = jnp.zeros(cameras.batch_shape + (num_points + 1,), bool)
+  return visible.at[:, index].set(compact_visible)[:, :num_points]
+
+
+def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
+                           max_occupied: int | None = None,
+                           buffer_size: int = DEFAULT_BUFFER_SIZE,
+                           splats: int = DEFAULT_SPLATS,
+                           footprint_scale: float = DEFAULT_FOOTPRINT_SCALE) -> jax.Array:
+  """Visibility of the tokens from N cameras at once.
+
+  The occupied tokens are compacted once and the one-camera kernel is vmapped
+  over the cameras. All points share one depth buffer per camera, so tokens of
+  several objects occlude each other.
+
+  Args:
+    cameras: a :class:`Camera` with batch shape [N].
+    points: [P, 3] token centres (one or several objects).
+    occupied: [P] bool; only occupied tokens are visible or occlude.
+    token_size: edge length of a token cube, a scalar or [P].
+    max_occupied: static bound on the number of occupied tokens; compacting to
+      it makes the cost proportional to it instead of P. Must be at least the
+      true count (checked on concrete inputs; under ``jit`` the excess tokens
+      are dropped). ``None`` keeps all P.
+    buffer_size: static depth-buffer cells per axis.
+    splats: static cells rasterized per footprint axis.
+    footprint_scale: static scale of the footprint box.
+
+  Returns:
+    [N, P] bool visibility.
+  """
+  _check_camera(cameras, 1)
+  points = jnp.asarray(points)
+  occupied = jnp.asarray(occupied)
+  _check_visibility_inputs(points, occupied, token_size)
+  _check_options(buffer_size, splats, footprint_scale, max_occupied, occupied)
+  return _visible_tokens_batched(cameras, points, occupied, token_size,
+                                 max_occupied=max_occupied, buffer_size=buffer_size,
+                                 splats=splats, footprint_scale=footprint_scale)
+
+
+def visible_tokens(camera: Camera, points, occupied, *, token_size,
+                   max_occupied: int | None = None,
+                   buffer_size: int = DEFAULT_BUFFER_SIZE,
+                   splats: int = DEFAULT_SPLATS,
+                   footprint_scale: float = DEFAULT_FOOTPRINT_SCALE) -> jax.Array:
+  """Visibility of the tokens from one camera (vmap it over a batched camera).
+
+  See the module docstring for the algorithm and :func:`visible_tokens_batched`
+  for the arguments; ``camera`` here is unbatched.
+
+  Returns:
+    [P] bool, True where the occupied token is the first one seen by at least
+    one cell of the depth buffer.
+  """
+  _check_camera(camera, 0)
+  points = jnp.asarray(points)
+  occupied = jnp.asarray(occupied)
+  _check_visibility_inputs(points, occupied, token_size)
+  _check_options(buffer_size, splats, footprint_scale, max_occupied, occupied)
+  batched = jax.tree_util.tree_map(lambda leaf: leaf[None], camera)
+  return _visible_tokens_batched(batched, points, occupied, token_size,
+                                 max_occupied=max_occupied, buffer_size=buffer_size,
+                                 splats=splats, footprint_scale=footprint_scale)[0]
+
+
+def _check_options(buffer_size, splats, footprint_scale, max_occupied, occupied):
+  _checks.check_static_int("buffer_size", buffer_size, minimum=1)
+  _checks.check_static_int("splats", splats, minimum=1)
+  if max_occupied is not None:
+    _checks.check_static_int("max_occupied", max_occupied, minimum=1)
+    if _checks.is_concrete(occupied):
+      count = int(np.count_nonzero(np.asarray(occupied)))
+      if count > max_occupied:
+        raise ValueError(
+            f"max_occupied={max_occupied} is smaller than the {count} occupied points")
+  if not float(footprint_scale) > 0:
+    raise ValueError(f"footprint_scale must be > 0, got {footprint_scale}")
+
+
+def exposed_tokens(occupancy: jax.Array) -> jax.Array:
+  """Occupied tokens with at least one empty face neighbour.
+
+  A token whose six face neighbours are all occupied can never be the first
+  cube hit by a ray from outside the object (the ray must cross a neighbour
+  first), so dropping such interior tokens from ``occupied`` leaves the exact
+  visibility unchanged and makes the depth buffer cheaper. Cells outside the
+  grid count as empty.
+
+  Args:
+    occupancy: [..., T, T, T] bool token grid(s).
+
+  Returns:
+    [..., T, T, T] bool, the occupied tokens on the object's surface.
+  """
+  occupancy = jnp.asarray(occupancy)
+  _checks.check_bool("occupancy", occupancy)
+  if occupancy.ndim < 3:
+    raise ValueError(f"occupancy must have shape [..., T, T, T], got {occupancy.shape}")
+  batch = occupancy.ndim - 3
+  padded = jnp.pad(occupancy, [(0, 0)] * batch + [(1, 1)] * 3)
+  interior = occupancy
+  for axis in range(batch, batch + 3):
+    for shift in (0, 2):
+      index = [slice(None)] * batch + [slice(1, -1)] * 3
+      index[axis] = slice(shift, shift + occupancy.shape[axis])
+      interior = interior & padded[tuple(index)]
+  return occupancy & ~interior
