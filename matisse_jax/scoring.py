@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
+from matisse_jax.visibility import visible_tokens_batched
 
 _METRICS = ("euclidean", "angular")
 
@@ -239,3 +240,49 @@ def greedy_select(scores, valid) -> jax.Array:
   # valid set still returns a valid index rather than an invalid one).
   index = jnp.argmax(valid & (key == best), axis=-1).astype(jnp.int32)
   return jnp.where(jnp.any(valid, axis=-1), index, jnp.int32(-1))
+
+
+def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_size,
+                occluders=None, max_occupied: int | None = None, **visibility_options
+                ) -> jax.Array:
+  """Object-balanced information gain of N candidate cameras (visibility + IG).
+
+  All objects share one depth buffer per camera, so they occlude each other.
+
+  Args:
+    cameras: a :class:`~matisse_jax.Camera` with batch shape [N].
+    token_centers: [O, Q, 3] token centres of each object (world coordinates).
+    occupied: [O, Q] bool token occupancy (defines ``|Q_i|``).
+    uncertainty: [O, Q] evidential uncertainty ``U``.
+    active: [O] bool, objects still being reconstructed.
+    token_size: token edge length, a scalar or [O].
+    occluders: optional [O, Q] bool subset of ``occupied`` that enters the
+      depth buffer, e.g. :func:`~matisse_jax.exposed_tokens` of the grid
+      (interior tokens are never seen first, so dropping them is exact and
+      cheaper). Defaults to ``occupied``.
+    max_occupied: static bound on the number of occluders (see
+      :func:`~matisse_jax.visible_tokens_batched`).
+    **visibility_options: ``buffer_size``, ``splats``, ``footprint_scale``.
+
+  Returns:
+    [N] float32 scene gain of each camera, in [0, 1] when U is in (0, 1].
+  """
+  token_centers = jnp.asarray(token_centers)
+  occupied = jnp.asarray(occupied)
+  _checks.check_shape("token_centers", token_centers, (None, None, 3))
+  num_objects, num_tokens = token_centers.shape[:2]
+  _checks.check_shape("occupied", occupied, (num_objects, num_tokens))
+  _checks.check_shape("uncertainty", uncertainty, (num_objects, num_tokens))
+  _checks.check_shape("active", active, (num_objects,))
+  occluders = occupied if occluders is None else jnp.asarray(occluders)
+  _checks.check_shape("occluders", occluders, (num_objects, num_tokens))
+  sizes = jnp.asarray(token_size, jnp.float32)
+  if sizes.ndim not in (0, 1) or (sizes.ndim == 1 and sizes.shape[0] != num_objects):
+    raise ValueError(f"token_size must be a scalar or have shape ({num_objects},), "
+                     f"got {sizes.shape}")
+  per_point = jnp.broadcast_to(jnp.reshape(sizes, (-1, 1)), (num_objects, num_tokens))
+  visible = visible_tokens_batched(
+      cameras, token_centers.reshape(-1, 3), (occluders & occupied).reshape(-1),
+      token_size=per_point.reshape(-1), max_occupied=max_occupied, **visibility_options)
+  visible = visible.reshape(-1, num_objects, num_tokens)
+  return scene_information_gain(uncertainty, visible, occupied, active)

@@ -1,0 +1,35 @@
+"""The curated public API: every exported name exists, and the list is sorted."""
+
+import inspect
+
+import matisse_jax
+
+CONTRACT = (
+    "memory_init", "memory_update", "memory_vote", "accumulated_evidence", "fuse_features",
+    "posterior", "evidential_uncertainty", "token_information_gain", "look_at",
+    "visible_tokens", "visible_tokens_batched", "scene_information_gain",
+    "exploration_factor", "greedy_select", "occupancy_change", "EvidenceMemory", "Camera",
+    "PlannerConfig", "cube_grid_positions", "spherical_cap_positions", "valid_positions")
+
+
+def test_all_is_sorted_and_unique():
+  assert list(matisse_jax.__all__) == sorted(set(matisse_jax.__all__))
+
+
+def test_every_exported_name_exists_and_is_documented():
+  for name in matisse_jax.__all__:
+    obj = getattr(matisse_jax, name)
+    assert inspect.getdoc(obj), f"{name} has no docstring"
+
+
+def test_the_issue_contract_is_exported():
+  missing = [name for name in CONTRACT if name not in matisse_jax.__all__]
+  assert not missing
+
+
+def test_no_torch_import_in_the_core():
+  import pathlib
+  root = pathlib.Path(matisse_jax.__file__).parent
+  offenders = [str(path) for path in root.rglob("*.py")
+               if "import torch" in path.read_text() or "from torch" in path.read_text()]
+  assert not offenders
