@@ -61,10 +61,10 @@ def _footprint_cells(camera: Camera, points: jax.Array, valid: jax.Array,
     footprint_scale: static scale of the footprint box.
 
   Returns:
-    ``(row, col, distance)``: [M, S] int32 buffer rows and [M, S] columns of
-    the footprint cells (``R`` and ``R^2`` where a sample is outside the
-    footprint or the buffer, or the token takes no part), and [M] distance of
-    each token from the camera centre.
+    ``(row, col, distance)``: ``row`` and ``col`` are ``(first, begin, end)``
+    triples of [M] int32 (the covered cells on that axis are ``first + j``
+    for ``begin <= j < end``; empty for tokens that take no part), and
+    ``distance`` [M] is each token's distance from the camera centre.
   """
   # Written component by component: XLA:CPU runs tiny (size-3) dots and
   # reductions through a slow generic path, elementwise code vectorizes well.
@@ -100,63 +100,71 @@ def _footprint_cells(camera: Camera, points: jax.Array, valid: jax.Array,
                                  jnp.maximum(u_hi - u_lo, v_hi - v_lo) / buffer_size),
                      1.0)
 
-  def covered_cells(center, half, lo, extent, invalid):
-    """[M, S] cell indices on one axis, ``invalid`` outside the footprint."""
-    start = (center - half - lo) / cell
-    stop = (center + half - lo) / cell
-    first = jnp.ceil(start - 0.5)
-    index = first[:, None] + jnp.arange(splats, dtype=jnp.float32)
-    inside = index + 0.5 <= stop[:, None]
+  def covered_range(center, half, lo, extent):
+    """First cell [M] on one axis and the range [M] of offsets j in [0, S) covered.
+
+    Cell ``first + j`` is covered when its centre lies in the footprint and
+    inside the buffer and the image; the covered offsets are contiguous.
+    """
+    first = jnp.ceil((center - half - lo) / cell - 0.5)
+    count = jnp.floor((center + half - lo) / cell - 0.5 - first) + 1.0
     # With cells coarser than pixels, a footprint may contain pixel centres
     # but no cell centre: use the cell under its projected centre. With
     # one-pixel cells the samples are the pixel centres, as in the exact
     # rendering, and a token that covers none of them is not seen.
-    fallback = jnp.floor((center - lo) / cell)
-    none_inside = ~inside[:, 0] & (cell > 1.0)
-    index = jnp.where(none_inside[:, None], fallback[:, None], index)
-    inside = jnp.where(none_inside[:, None], jnp.arange(splats) == 0, inside)
-    in_buffer = (index >= 0) & (index < buffer_size) & ((index + 0.5) * cell + lo < extent)
-    ok = inside & in_buffer & in_front[:, None]
-    return jnp.where(ok, index.astype(jnp.int32), invalid)
+    fallback = (count < 1.0) & (cell > 1.0)
+    first = jnp.where(fallback, jnp.floor((center - lo) / cell), first)
+    count = jnp.where(fallback, 1.0, jnp.clip(count, 0.0, splats))
+    # Cell i lies in the buffer and the image when 0 <= i < limit.
+    limit = jnp.minimum(float(buffer_size), jnp.ceil((extent - lo) / cell - 0.5))
+    begin = jnp.maximum(-first, 0.0)
+    end = jnp.where(in_front, jnp.minimum(count, limit - first), 0.0)
+    return first.astype(jnp.int32), begin.astype(jnp.int32), end.astype(jnp.int32)
 
-  num_cells = buffer_size * buffer_size
-  # Invalid samples get indices that push the flat index to >= num_cells.
-  col = covered_cells(u, half_u, u_lo, width, num_cells)
-  row = covered_cells(v, half_v, v_lo, height, buffer_size)
+  col = covered_range(u, half_u, u_lo, width)
+  row = covered_range(v, half_v, v_lo, height)
   distance = jnp.sqrt(x * x + y * y + depth * depth)
   return row, col, distance
 
 
-def _winners(row, col, distance, buffer_size):
+def _winners(row, col, distance, *, buffer_size, splats):
   """Which tokens win at least one of their footprint cells, for N cameras.
 
   One flat scatter-min over all cameras' buffers: XLA's CPU scatter is several
-  times faster on a flat index than on a vmapped (batched) one.
+  times faster on a flat index than on a vmapped (batched) one. Everything
+  per footprint sample is a few integer operations on per-token values, since
+  XLA recomputes fused producers for every sample.
 
   Args:
-    row: [N, M, S] int32 buffer row of each footprint sample, ``buffer_size``
-      where the sample is not covered.
-    col: [N, M, S] int32 buffer column, ``buffer_size^2`` where not covered.
+    row: ``(first, begin, end)``, each [N, M] int32: the buffer rows
+      ``first + j`` with ``begin <= j < end`` are covered.
+    col: the same for the columns.
     distance: [N, M] distance of each token from the camera centre.
     buffer_size: static R.
+    splats: static S, the largest footprint in cells per axis.
 
   Returns:
     [N, M] bool.
   """
-  num_cameras, num_tokens, splats = row.shape
+  num_cameras, num_tokens = distance.shape
   num_cells = buffer_size * buffer_size
   stride = num_cells + 1  # the last cell of each camera absorbs uncovered samples
-  cell = jnp.minimum(row[:, :, :, None] * buffer_size + col[:, :, None, :], num_cells)
-  flat = (cell + (jnp.arange(num_cameras, dtype=jnp.int32) * stride)[:, None, None, None])
-  flat = flat.reshape(num_cameras, -1)
-  key = jnp.broadcast_to(distance[:, :, None], (num_cameras, num_tokens, splats * splats))
-  key = key.reshape(num_cameras, -1)
+  offset = jnp.arange(splats, dtype=jnp.int32)
+  row_first, row_begin, row_end = (a[:, :, None, None] for a in row)
+  col_first, col_begin, col_end = (a[:, :, None, None] for a in col)
+  j_row, j_col = offset[:, None], offset[None, :]
+  covered = ((j_row >= row_begin) & (j_row < row_end) & (j_col >= col_begin)
+             & (j_col < col_end))  # [N, M, S, S]
+  cell = (row_first + j_row) * buffer_size + col_first + j_col
+  camera_base = (jnp.arange(num_cameras, dtype=jnp.int32) * stride)[:, None, None, None]
+  flat = jnp.where(covered, cell, num_cells) + camera_base
+  key = jnp.broadcast_to(distance[:, :, None, None], flat.shape)
   zbuffer = jnp.full((num_cameras * stride,), jnp.inf, jnp.float32)
   zbuffer = zbuffer.at[flat.reshape(-1)].min(key.reshape(-1), mode="promise_in_bounds")
   # No token wins the absorbing cell.
   zbuffer = zbuffer.at[jnp.arange(1, num_cameras + 1) * stride - 1].set(-jnp.inf)
-  wins = zbuffer[flat] >= key
-  return jnp.any(wins.reshape(num_cameras, num_tokens, -1), axis=-1)
+  wins = (zbuffer[flat] >= key).reshape(num_cameras, num_tokens, -1)
+  return jnp.max(wins.astype(jnp.int8), axis=-1) > 0
 
 
 def _check_visibility_inputs(points, occupied, token_size):
@@ -205,9 +213,15 @@ def _visible_tokens_batched(cameras, points, occupied, token_size, *, max_occupi
                              footprint_scale=footprint_scale)
   row, col, distance = jax.vmap(kernel, in_axes=(0, None, None, None))(
       cameras, compact_points, mask, compact_half)
-  compact_visible = _winners(row, col, distance, buffer_size)
-  visible = jnp.zeros(cameras.batch_shape + (num_points + 1,), bool)
-  return visible.at[:, index].set(compact_visible)[:, :num_points]
+  compact_visible = _winners(row, col, distance, buffer_size=buffer_size, splats=splats)
+  # Keep XLA from fusing the whole depth test into the gather below, which
+  # would redo it for every one of the N x P outputs.
+  compact_visible = jax.lax.optimization_barrier(compact_visible)
+  # Back to [N, P] by a gather: point p reads its compact slot, or a False column.
+  slot = jnp.cumsum(occupied) - 1
+  slot = jnp.where(occupied & (slot < index.shape[0]), slot, index.shape[0])
+  padded = jnp.concatenate([compact_visible, jnp.zeros((compact_visible.shape[0], 1), bool)], 1)
+  return padded[:, slot]
 
 
 def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
