@@ -147,3 +147,68 @@ def _cells_on_axis(center, half, lo, cell, splats, buffer_size, extent):
   if not cells and cell > 1.0:
     cells = [np.floor((center - lo) / cell)]
   return [int(c) for c in cells if 0 <= c < buffer_size and (c + 0.5) * cell + lo < extent]
+
+
+def _axis_ranges_numpy(center, half, lo, cell, splats, buffer_size, extent, in_front):
+  """Vectorized (first, begin, end) per token on one axis; see the JAX kernel."""
+  first = np.ceil((center - half - lo) / cell - 0.5)
+  count = np.floor((center + half - lo) / cell - 0.5 - first) + 1.0
+  fallback = (count < 1.0) & (cell > 1.0)
+  first = np.where(fallback, np.floor((center - lo) / cell), first)
+  count = np.where(fallback, 1.0, np.clip(count, 0.0, splats))
+  limit = np.minimum(float(buffer_size), np.ceil((extent - lo) / cell - 0.5))
+  begin = np.maximum(-first, 0.0)
+  end = np.where(in_front, np.minimum(count, limit - first), 0.0)
+  return first.astype(np.int64), begin.astype(np.int64), end.astype(np.int64)
+
+
+def footprint_visible_numpy_vectorized(intrinsics, world_from_camera, width: int, height: int,
+                                       points, occupied, token_size, *, buffer_size: int = 64,
+                                       splats: int = 3, footprint_scale: float = 1.0
+                                       ) -> np.ndarray:
+  """The same footprint z-buffer vectorized over tokens with ``np.minimum.at``.
+
+  One camera; the NumPy baseline of ``benchmarks/scoring.py`` (the plain loop
+  :func:`footprint_visible_numpy` is the reference the tests use).
+  """
+  k = np.asarray(intrinsics, np.float32)
+  pose = np.asarray(world_from_camera, np.float32)
+  occupied = np.asarray(occupied, bool)
+  index = np.flatnonzero(occupied)
+  visible = np.zeros(occupied.shape[0], bool)
+  if index.size == 0:
+    return visible
+  points = np.asarray(points, np.float32)[index]
+  half = np.float32(0.5) * np.broadcast_to(np.asarray(token_size, np.float32),
+                                           (occupied.shape[0],))[index]
+  local = (points - pose[:3, 3]) @ pose[:3, :3]
+  x, y, z = local[:, 0], local[:, 1], local[:, 2]
+  in_front = z > half * np.float32(np.sqrt(3.0))
+  inverse = np.where(in_front, 1.0 / np.where(in_front, z, 1.0), 0.0).astype(np.float32)
+  u = k[0, 0] * x * inverse + k[0, 2]
+  v = k[1, 1] * y * inverse + k[1, 2]
+  half_u = footprint_scale * k[0, 0] * np.abs(pose[:3, 0]).sum() * half * inverse
+  half_v = footprint_scale * k[1, 1] * np.abs(pose[:3, 1]).sum() * half * inverse
+  if not np.any(in_front):
+    return visible
+  u_lo = np.floor(np.clip((u - half_u)[in_front].min(), 0, width))
+  v_lo = np.floor(np.clip((v - half_v)[in_front].min(), 0, height))
+  u_hi = np.clip((u + half_u)[in_front].max(), 0, width)
+  v_hi = np.clip((v + half_v)[in_front].max(), 0, height)
+  widest = (2 * np.maximum(half_u, half_v))[in_front].max()
+  cell = max(widest / splats, max(u_hi - u_lo, v_hi - v_lo) / buffer_size, 1.0)
+  col = _axis_ranges_numpy(u, half_u, u_lo, cell, splats, buffer_size, width, in_front)
+  row = _axis_ranges_numpy(v, half_v, v_lo, cell, splats, buffer_size, height, in_front)
+  j = np.arange(splats)
+  jr, jc = j[None, :, None], j[None, None, :]
+  covered = ((jr >= row[1][:, None, None]) & (jr < row[2][:, None, None])
+             & (jc >= col[1][:, None, None]) & (jc < col[2][:, None, None]))
+  cells = (row[0][:, None, None] + jr) * buffer_size + col[0][:, None, None] + jc
+  distance = np.sqrt(x * x + y * y + z * z)
+  key = np.broadcast_to(distance[:, None, None], covered.shape)
+  zbuffer = np.full(buffer_size * buffer_size, np.inf, np.float32)
+  np.minimum.at(zbuffer, cells[covered], key[covered])
+  wins = np.zeros(covered.shape, bool)
+  wins[covered] = zbuffer[cells[covered]] >= key[covered]
+  visible[index] = wins.any(axis=(1, 2))
+  return visible

@@ -9,12 +9,14 @@ candidate.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
-from matisse_jax.visibility import visible_tokens_batched
+from matisse_jax import visibility
 
 _METRICS = ("euclidean", "angular")
 
@@ -243,11 +245,18 @@ def greedy_select(scores, valid) -> jax.Array:
 
 
 def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_size,
-                occluders=None, max_occupied: int | None = None, **visibility_options
-                ) -> jax.Array:
+                occluders=None, max_occupied: int | None = None,
+                buffer_size: int = visibility.DEFAULT_BUFFER_SIZE,
+                splats: int = visibility.DEFAULT_SPLATS,
+                footprint_scale: float = visibility.DEFAULT_FOOTPRINT_SCALE) -> jax.Array:
   """Object-balanced information gain of N candidate cameras (visibility + IG).
 
-  All objects share one depth buffer per camera, so they occlude each other.
+  Equal to ``scene_information_gain(uncertainty, visible, occupied, active)``
+  with ``visible`` from :func:`~matisse_jax.visible_tokens_batched`, but
+  reduced in the compacted token space: the gain is linear in the visibility,
+  so each compact token gets its weight ``U / (|Q_i| * #counted objects)`` and
+  the [N, O, Q] visibility is never built. All objects share one depth buffer
+  per camera, so they occlude each other.
 
   Args:
     cameras: a :class:`~matisse_jax.Camera` with batch shape [N].
@@ -262,27 +271,54 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
       cheaper). Defaults to ``occupied``.
     max_occupied: static bound on the number of occluders (see
       :func:`~matisse_jax.visible_tokens_batched`).
-    **visibility_options: ``buffer_size``, ``splats``, ``footprint_scale``.
+    buffer_size: static depth-buffer cells per axis.
+    splats: static cells rasterized per footprint axis.
+    footprint_scale: static scale of the footprint box.
 
   Returns:
     [N] float32 scene gain of each camera, in [0, 1] when U is in (0, 1].
   """
   token_centers = jnp.asarray(token_centers)
   occupied = jnp.asarray(occupied)
+  uncertainty = jnp.asarray(uncertainty)
+  active = jnp.asarray(active)
   _checks.check_shape("token_centers", token_centers, (None, None, 3))
   num_objects, num_tokens = token_centers.shape[:2]
   _checks.check_shape("occupied", occupied, (num_objects, num_tokens))
+  _checks.check_bool("occupied", occupied)
   _checks.check_shape("uncertainty", uncertainty, (num_objects, num_tokens))
+  _checks.check_floating("uncertainty", uncertainty)
   _checks.check_shape("active", active, (num_objects,))
+  _checks.check_bool("active", active)
   occluders = occupied if occluders is None else jnp.asarray(occluders)
   _checks.check_shape("occluders", occluders, (num_objects, num_tokens))
+  _checks.check_bool("occluders", occluders)
   sizes = jnp.asarray(token_size, jnp.float32)
   if sizes.ndim not in (0, 1) or (sizes.ndim == 1 and sizes.shape[0] != num_objects):
     raise ValueError(f"token_size must be a scalar or have shape ({num_objects},), "
                      f"got {sizes.shape}")
+  points = token_centers.reshape(-1, 3)
+  in_buffer = (occluders & occupied).reshape(-1)
   per_point = jnp.broadcast_to(jnp.reshape(sizes, (-1, 1)), (num_objects, num_tokens))
-  visible = visible_tokens_batched(
-      cameras, token_centers.reshape(-1, 3), (occluders & occupied).reshape(-1),
-      token_size=per_point.reshape(-1), max_occupied=max_occupied, **visibility_options)
-  visible = visible.reshape(-1, num_objects, num_tokens)
-  return scene_information_gain(uncertainty, visible, occupied, active)
+  visibility.check_camera(cameras, 1)
+  visibility.check_visibility_inputs(points, in_buffer, per_point.reshape(-1))
+  visibility.check_options(buffer_size, splats, footprint_scale, max_occupied, in_buffer)
+  return _scene_gains(cameras, points, in_buffer, per_point.reshape(-1), occupied,
+                      uncertainty, active, max_occupied=max_occupied,
+                      buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("max_occupied", "buffer_size", "splats", "footprint_scale"))
+def _scene_gains(cameras, points, in_buffer, token_size, occupied, uncertainty, active, *,
+                 max_occupied, buffer_size, splats, footprint_scale):
+  index, visible = visibility.compact_visibility(
+      cameras, points, in_buffer, token_size, max_occupied=max_occupied,
+      buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)
+  counts = jnp.sum(occupied, axis=1)  # [O]
+  counted = active & (counts > 0)
+  per_object = jnp.where(counted, 1.0 / jnp.maximum(counts, 1), 0.0)
+  per_object = per_object / jnp.maximum(jnp.sum(counted), 1)
+  weight = jnp.where(occupied, uncertainty * per_object[:, None], 0.0).reshape(-1)
+  weight = jnp.concatenate([weight, jnp.zeros(1, weight.dtype)])[index]  # [M]
+  return visible.astype(weight.dtype) @ weight

@@ -14,10 +14,13 @@ the occupied tokens, clipped to the image:
    centre (``r_x``, ``r_y`` the camera axes in world coordinates), scaled by
    ``footprint_scale``.
 2. The buffer cell size is chosen from the projected token size: the largest
-   footprint spans at most ``splats`` cells per axis (and the buffer covers the
-   whole box). So each footprint is rasterized *exactly* (every cell whose
-   centre lies inside it) with a fixed ``splats x splats`` scatter per token,
-   and tokens cannot leak through gaps between neighbours' footprints.
+   footprint spans at most ``splats`` cells per axis, the buffer covers the
+   whole box, and a cell is never smaller than a pixel. So each footprint is
+   rasterized *exactly* (every cell whose centre lies inside it) with a fixed
+   ``splats x splats`` scatter per token, and tokens cannot leak through gaps
+   between neighbours' footprints. The buffer starts on a pixel corner: with
+   one-pixel cells (small tokens) its samples are the exact rendering's pixel
+   centres.
 3. Each cell keeps the smallest distance from the camera centre among the
    tokens covering it (``scatter-min``).
 4. A token is visible when it wins (holds the minimum of) at least one of its
@@ -25,7 +28,17 @@ the occupied tokens, clipped to the image:
    visible, unlike a test at its centre pixel only.
 
 Only occupied tokens are splatted, so the cost is ``splats^2`` scatters per
-occupied token; ``max_occupied`` compacts them to a static count first.
+occupied token; ``max_occupied`` compacts them to a static count first, and
+:func:`exposed_tokens` drops interior tokens (exactly: they are never hit
+first).
+
+Defaults (``buffer_size=64``, ``splats=3``, ``footprint_scale=1``) were
+chosen on the 30 single-object development meshes seen from the 26 valid
+positions of the 1 m cube at 256x256: F1 against the exact rendering 0.92 to
+0.98 per object (mean 0.94; ``benchmarks/scoring.py`` reports it). The
+largest footprint sets the cell size, so a scene whose tokens project to very
+different sizes (one token very near the camera) gets a coarse buffer; a
+finer buffer (``buffer_size``, ``splats``) converges to the exact rendering.
 
 Kernels are written for one camera and vmapped once over the cameras.
 """
@@ -167,7 +180,7 @@ def _winners(row, col, distance, *, buffer_size, splats):
   return jnp.max(wins.astype(jnp.int8), axis=-1) > 0
 
 
-def _check_visibility_inputs(points, occupied, token_size):
+def check_visibility_inputs(points, occupied, token_size):
   _checks.check_shape("points", points, (None, 3))
   _checks.check_floating("points", points)
   num_points = points.shape[0]
@@ -182,7 +195,7 @@ def _check_visibility_inputs(points, occupied, token_size):
   _checks.check_positive("token_size", token_size)
 
 
-def _check_camera(camera: Camera, batch_rank: int):
+def check_camera(camera: Camera, batch_rank: int):
   if not isinstance(camera, Camera):
     raise ValueError(f"camera must be a Camera, got {type(camera).__name__}")
   _checks.check_rank("camera.world_from_camera", camera.world_from_camera, 2 + batch_rank)
@@ -199,10 +212,18 @@ def _compact(occupied: jax.Array, max_occupied: int | None):
   return index, index < num_points
 
 
-@functools.partial(
-    jax.jit, static_argnames=("max_occupied", "buffer_size", "splats", "footprint_scale"))
-def _visible_tokens_batched(cameras, points, occupied, token_size, *, max_occupied,
-                            buffer_size, splats, footprint_scale):
+def compact_visibility(cameras: Camera, points, occupied, token_size, *, max_occupied,
+                       buffer_size, splats, footprint_scale):
+  """Visibility of the occupied tokens only, in compacted order (no checks).
+
+  The building block of :func:`visible_tokens_batched` for consumers that
+  reduce over tokens right away (the scene gain): they avoid the [N, P]
+  expansion.
+
+  Returns:
+    ``(index, visible)``: [M] int32 point index of each compact slot (``P``
+    for unused slots) and [N, M] bool visibility of the slots.
+  """
   num_points = points.shape[0]
   half_size = 0.5 * jnp.broadcast_to(jnp.asarray(token_size, jnp.float32), (num_points,))
   index, mask = _compact(occupied, max_occupied)
@@ -213,10 +234,17 @@ def _visible_tokens_batched(cameras, points, occupied, token_size, *, max_occupi
                              footprint_scale=footprint_scale)
   row, col, distance = jax.vmap(kernel, in_axes=(0, None, None, None))(
       cameras, compact_points, mask, compact_half)
-  compact_visible = _winners(row, col, distance, buffer_size=buffer_size, splats=splats)
-  # Keep XLA from fusing the whole depth test into the gather below, which
-  # would redo it for every one of the N x P outputs.
-  compact_visible = jax.lax.optimization_barrier(compact_visible)
+  return index, _winners(row, col, distance, buffer_size=buffer_size, splats=splats)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("max_occupied", "buffer_size", "splats", "footprint_scale"))
+def _visible_tokens_batched(cameras, points, occupied, token_size, *, max_occupied,
+                            buffer_size, splats, footprint_scale):
+  num_points = points.shape[0]
+  index, compact_visible = compact_visibility(
+      cameras, points, occupied, token_size, max_occupied=max_occupied,
+      buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)
   # Back to [N, P] by a gather: point p reads its compact slot, or a False column.
   slot = jnp.cumsum(occupied) - 1
   slot = jnp.where(occupied & (slot < index.shape[0]), slot, index.shape[0])
@@ -251,11 +279,11 @@ def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
   Returns:
     [N, P] bool visibility.
   """
-  _check_camera(cameras, 1)
+  check_camera(cameras, 1)
   points = jnp.asarray(points)
   occupied = jnp.asarray(occupied)
-  _check_visibility_inputs(points, occupied, token_size)
-  _check_options(buffer_size, splats, footprint_scale, max_occupied, occupied)
+  check_visibility_inputs(points, occupied, token_size)
+  check_options(buffer_size, splats, footprint_scale, max_occupied, occupied)
   return _visible_tokens_batched(cameras, points, occupied, token_size,
                                  max_occupied=max_occupied, buffer_size=buffer_size,
                                  splats=splats, footprint_scale=footprint_scale)
@@ -275,18 +303,18 @@ def visible_tokens(camera: Camera, points, occupied, *, token_size,
     [P] bool, True where the occupied token is the first one seen by at least
     one cell of the depth buffer.
   """
-  _check_camera(camera, 0)
+  check_camera(camera, 0)
   points = jnp.asarray(points)
   occupied = jnp.asarray(occupied)
-  _check_visibility_inputs(points, occupied, token_size)
-  _check_options(buffer_size, splats, footprint_scale, max_occupied, occupied)
+  check_visibility_inputs(points, occupied, token_size)
+  check_options(buffer_size, splats, footprint_scale, max_occupied, occupied)
   batched = jax.tree_util.tree_map(lambda leaf: leaf[None], camera)
   return _visible_tokens_batched(batched, points, occupied, token_size,
                                  max_occupied=max_occupied, buffer_size=buffer_size,
                                  splats=splats, footprint_scale=footprint_scale)[0]
 
 
-def _check_options(buffer_size, splats, footprint_scale, max_occupied, occupied):
+def check_options(buffer_size, splats, footprint_scale, max_occupied, occupied):
   _checks.check_static_int("buffer_size", buffer_size, minimum=1)
   _checks.check_static_int("splats", splats, minimum=1)
   if max_occupied is not None:

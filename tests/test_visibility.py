@@ -285,3 +285,30 @@ def test_finer_buffer_approaches_the_exact_rendering():
       for size, splats in ((64, 2), (128, 6))]
   assert scores[1] >= 0.99
   assert scores[1] > scores[0]
+
+
+def test_scene_gains_equals_gain_of_the_visibility_for_several_objects():
+  from matisse_jax import scene_gains, scene_information_gain  # pylint: disable=import-outside-toplevel
+  rng = np.random.default_rng(5)
+  size = 0.01
+  block = rng.random((3, 8, 8, 8)) < 0.6
+  origins = [(0.1, -0.04, -0.04), (-0.1, -0.02, 0.0), (0.0, 0.15, 0.0)]
+  grids = [_grid_tokens(block[i], origin=origins[i], size=size) for i in range(3)]
+  centers = np.stack([g[0] for g in grids])
+  occupied = np.stack([g[1] for g in grids])
+  occupied[2] = False  # an object without occupied tokens is not counted
+  uncertainty = rng.uniform(0.1, 1.0, occupied.shape).astype(np.float32)
+  active = np.array([True, True, True])
+  eyes = np.array([[0.6, 0.0, 0.0], [0.0, 0.6, 0.2], [-0.5, -0.3, 0.3]], np.float32)
+  poses = look_at(jnp.asarray(eyes), jnp.zeros(3))
+  cameras = make_camera(INTRINSICS, poses, width=WIDTH, height=HEIGHT)
+  visible = np.asarray(visible_tokens_batched(cameras, centers.reshape(-1, 3),
+                                              occupied.reshape(-1), token_size=size))
+  expected = scene_information_gain(uncertainty, visible.reshape(3, 3, -1), occupied, active)
+  gains = scene_gains(cameras, centers, occupied, uncertainty, active, token_size=size)
+  np.testing.assert_allclose(gains, expected, rtol=1e-5, atol=1e-7)
+  # Brute force for camera 0: mean over the two counted objects.
+  per_object = [uncertainty[i][visible[0].reshape(3, -1)[i]].sum() / occupied[i].sum()
+                for i in (0, 1)]
+  np.testing.assert_allclose(gains[0], np.mean(per_object), rtol=1e-5)
+  assert np.all(np.asarray(gains) > 0)

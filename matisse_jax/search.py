@@ -1,0 +1,414 @@
+"""Discounted receding-horizon search over branches of candidate views.
+
+A branch ``b = (c_1, ..., c_L)`` is scored (paper App. B) as
+
+  ``R(b) = sum_h gamma^(h-1) * gains[c_h] * w(c_h; acquired + {c_1..c_(h-1)})``
+
+with ``w`` the exploration factor of :func:`matisse_jax.exploration_factor`.
+The gains stay fixed during the search (hypothetical views never update the
+evidence), so any gain vector works: the evidential gain of Matisse, or an
+occupancy/frontier gain for an occupancy receding-horizon baseline.
+
+Because ``w`` does not decrease with the distance ``rho`` to the nearest pose,
+the factor of a candidate given a set of poses is the minimum of its factors
+given each pose alone. A search therefore carries, for every prefix of a
+branch, the factor of every candidate given the acquired poses and the
+prefix (``[P, N]``), and one level of expansion is an elementwise minimum
+with a table of pairwise factors computed once. Three methods share this
+level-by-level expansion:
+
+- ``"exhaustive"``: every prefix is kept, so the last level holds all
+  ``N^L`` branches (a static C-order table) and one argmax picks the best.
+- ``"exact"``: branch and bound, level by level over a frontier of at most
+  ``width`` prefixes. Each child prefix gets an upper bound on every
+  completion: since factors only shrink as poses are added, a future view
+  ``c`` is worth at most ``gains[c]`` times its factor under the parent
+  prefix, so the ``L - h`` largest such values, paired with the largest
+  remaining discounts, bound the rest of the branch. The frontier keeps the
+  children with the largest bounds; the result is ``certified`` when the
+  best complete branch scores at least the bound of every pruned prefix,
+  which proves that no pruned branch is better.
+- ``"beam"``: the same expansion keeping the ``width`` children with the
+  largest values (classic beam search); it reports the same certificate,
+  so it is only ``certified`` when that proof holds.
+
+``"auto"`` picks the exhaustive table when it has at most
+:data:`AUTO_EXHAUSTIVE_BRANCHES` branches and the exact search otherwise.
+Every method is one fixed-shape computation (no Python loop over branches
+or candidates, a static loop over the ``L`` levels only), written for one
+planning problem: ``vmap`` it over problems or configurations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from matisse_jax import _checks
+from matisse_jax.scoring import _check_metric, exploration_factor
+
+METHODS = ("auto", "exhaustive", "exact", "beam")
+# N^L up to which "auto" enumerates every branch (N = 38 at L = 4); beyond it
+# the bounded search is faster.
+AUTO_EXHAUSTIVE_BRANCHES = 1 << 21
+# N^L up to which "exhaustive" may be asked for (the last level holds two
+# [N^(L-1), N] arrays).
+MAX_EXHAUSTIVE_BRANCHES = 1 << 24
+DEFAULT_EXACT_WIDTH = 2048
+DEFAULT_BEAM_WIDTH = 32
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class SearchResult:
+  """The best branch of a receding-horizon search (batch it with leading axes).
+
+  Attributes:
+    branch: [..., L] int32 candidate indices of the best branch; when fewer
+      than L candidates can be visited the tail is ``NO_CANDIDATE`` (-1).
+    score: [...] its discounted value ``R(branch)``.
+    first: [...] int32 ``branch[..., 0]``, the view to execute, or
+      ``NO_CANDIDATE`` when no candidate is valid.
+    certified: [...] bool, True when ``branch`` is proven optimal.
+    upper_bound: [...] an upper bound on the optimal value (``score`` when
+      certified; otherwise the largest bound of a pruned prefix).
+  """
+
+  NO_CANDIDATE = -1  # Index of an empty branch slot (a class constant, not a leaf).
+
+  branch: jax.Array  # [..., L]
+  score: jax.Array  # [...]
+  first: jax.Array  # [...]
+  certified: jax.Array  # [...]
+  upper_bound: jax.Array  # [...]
+
+  @property
+  def horizon(self) -> int:
+    """L, the number of slots of a branch."""
+    return self.branch.shape[-1]
+
+  @property
+  def length(self) -> jax.Array:
+    """[...] int32 number of views in the branch (not ``NO_CANDIDATE``)."""
+    return jnp.sum(self.branch != self.NO_CANDIDATE, axis=-1, dtype=jnp.int32)
+
+
+class _Tables(NamedTuple):
+  """Per-problem quantities computed once before the expansion."""
+
+  gains: jax.Array  # [N] gains, 0 on invalid candidates
+  base: jax.Array  # [N] factor of each candidate given the acquired poses
+  pairwise: jax.Array  # [N, N] factor of candidate c (column) given candidate j (row)
+  discount: jax.Array  # [L] gamma^h for h = 0..L-1
+  length: jax.Array  # [] int32 number of views a branch holds (<= L)
+
+
+class _Frontier(NamedTuple):
+  """P branch prefixes of depth d."""
+
+  digits: jax.Array | np.ndarray  # [P, d] int32 candidate indices (0 in padding slots)
+  value: jax.Array  # [P] discounted value so far, -inf for an empty slot
+  factor: jax.Array  # [P, N] factor of every candidate given acquired + prefix
+  allowed: jax.Array  # [P, N] bool, candidates the prefix may visit next
+
+
+def _tables(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center, *,
+            horizon, metric, allow_repeats) -> _Tables:
+  num = candidates.shape[0]
+  base = exploration_factor(candidates, acquired, acquired_mask, lam=lam, ell=ell,
+                            metric=metric, center=center)  # [N]
+  one = jnp.ones((1,), bool)
+  pairwise = jax.vmap(lambda pose: exploration_factor(
+      candidates, pose[None], one, lam=lam, ell=ell, metric=metric, center=center))(
+          candidates)  # [N, N]
+  dtype = jnp.result_type(gains.dtype, base.dtype)
+  gains = jnp.where(valid, gains.astype(dtype), 0.0)
+  discount = jnp.asarray(gamma, dtype) ** jnp.arange(horizon, dtype=dtype)
+  count = jnp.sum(valid, dtype=jnp.int32)
+  if allow_repeats:
+    length = jnp.where(count > 0, jnp.int32(horizon), jnp.int32(0))
+  else:
+    length = jnp.minimum(count, horizon)
+  del num
+  return _Tables(gains, base.astype(dtype), pairwise.astype(dtype), discount, length)
+
+
+def _root(tables: _Tables, valid) -> _Frontier:
+  num = tables.gains.shape[0]
+  return _Frontier(digits=np.zeros((1, 0), np.int32),
+                   value=jnp.zeros((1,), tables.gains.dtype),
+                   factor=tables.base[None, :], allowed=jnp.reshape(valid, (1, num)))
+
+
+def _child_values(tables: _Tables, frontier: _Frontier, depth: int) -> jax.Array:
+  """[P, N] value of each prefix extended by each candidate (-inf: not allowed).
+
+  Beyond ``tables.length`` a branch is padded: its only child is slot 0, worth 0.
+  """
+  num = tables.gains.shape[0]
+  active = depth < tables.length
+  open_ = jnp.where(active, frontier.allowed, (jnp.arange(num) == 0)[None, :])
+  gain = tables.discount[depth] * (tables.gains[None, :] * frontier.factor)
+  gain = jnp.where(active, gain, 0.0)
+  return jnp.where(open_, frontier.value[:, None] + gain, -jnp.inf)
+
+
+def _completion_bound(tables: _Tables, frontier: _Frontier, depth: int, *,
+                      allow_repeats: bool) -> jax.Array:
+  """Upper bound on the levels after ``depth`` of every child: [P, N] or [P, 1].
+
+  A later view ``c`` is worth at most ``gains[c]`` times its factor under the
+  parent prefix (factors only shrink as poses are added). Without repeats the
+  ``R`` later views are distinct and differ from the child's own candidate,
+  so the ``R`` largest of these values among the others, matched with the
+  discounts in decreasing order (rearrangement inequality), bound them.
+  """
+  horizon = tables.discount.shape[0]
+  remaining = horizon - depth - 1
+  if remaining == 0:
+    return jnp.zeros((frontier.value.shape[0], 1), tables.gains.dtype)
+  levels = jnp.arange(depth + 1, horizon)
+  weights = jnp.where(levels < tables.length, tables.discount[depth + 1:], 0.0)  # [R]
+  reach = jnp.where(frontier.allowed, tables.gains[None, :] * frontier.factor, 0.0)  # [P, N]
+  if allow_repeats:
+    return (jnp.max(reach, axis=1) * jnp.sum(weights))[:, None]
+  num = reach.shape[1]
+  count = remaining + 1
+  padded = jnp.concatenate([reach, jnp.zeros((reach.shape[0], count), reach.dtype)], axis=1)
+  # The barrier keeps XLA from fusing the slices of the result into the
+  # consumer, which would turn the TopK call back into a full row sort.
+  top, index = lax.optimization_barrier(lax.top_k(padded, count))  # [P, R + 1]
+  candidate = jnp.arange(num)[None, :]
+  removed = jnp.zeros(reach.shape, bool)
+  total = jnp.zeros(reach.shape, reach.dtype)
+  # The k-th largest value other than the child's own is top[k + 1] once the
+  # child's entry has been passed in the sorted list, top[k] before.
+  for k in range(remaining):
+    removed = removed | (index[:, k, None] == candidate)
+    kth = jnp.where(removed, top[:, k + 1, None], top[:, k, None])
+    total = total + weights[k] * kth
+  return total
+
+
+def _expand_all(tables: _Tables, frontier: _Frontier, values, depth: int, *,
+                allow_repeats: bool) -> _Frontier:
+  """Keeps every child, in C order (the static branch table of the exhaustive search)."""
+  count, num = values.shape
+  active = depth < tables.length
+  digits = np.concatenate([np.repeat(frontier.digits, num, axis=0),
+                           np.tile(np.arange(num, dtype=np.int32), count)[:, None]], axis=1)
+  factor = jnp.minimum(frontier.factor[:, None, :], tables.pairwise[None, :, :])
+  factor = jnp.where(active, factor, frontier.factor[:, None, :]).reshape(count * num, num)
+  allowed = jnp.broadcast_to(frontier.allowed[:, None, :], (count, num, num))
+  if not allow_repeats:
+    allowed = allowed & (~np.eye(num, dtype=bool) | ~active)[None]
+  return _Frontier(digits, values.reshape(-1), factor, allowed.reshape(count * num, num))
+
+
+def _expand_top(tables: _Tables, frontier: _Frontier, values, key, depth: int, *,
+                width: int, allow_repeats: bool) -> tuple[_Frontier, jax.Array]:
+  """Keeps the ``width`` children with the largest ``key``; returns them and the pick."""
+  num = values.shape[1]
+  active = depth < tables.length
+  # Sorting the picks keeps the frontier in lexicographic order of the
+  # prefixes (children of a sorted frontier in flat order are sorted).
+  pick = jnp.sort(lax.top_k(key.reshape(-1), width)[1])  # [B]
+  parent = pick // num
+  child = (pick % num).astype(jnp.int32)
+  digits = jnp.concatenate([jnp.asarray(frontier.digits)[parent], child[:, None]], axis=1)
+  parent_factor = frontier.factor[parent]
+  factor = jnp.where(active, jnp.minimum(parent_factor, tables.pairwise[child]), parent_factor)
+  allowed = frontier.allowed[parent]
+  if not allow_repeats:
+    allowed = allowed & ((jnp.arange(num)[None, :] != child[:, None]) | ~active)
+  return _Frontier(digits, values.reshape(-1)[pick], factor, allowed), pick
+
+
+def _first_argmax(values):
+  """First index of the maximum of [M] ``values`` and the maximum.
+
+  A max and an integer min vectorize on CPU; XLA's fused argmax (a variadic
+  reduction) runs element by element and dominates the exhaustive search.
+  """
+  best = jnp.max(values)
+  index = jnp.min(jnp.where(values == best, jnp.arange(values.shape[0], dtype=jnp.int32),
+                            jnp.iinfo(jnp.int32).max))
+  return index, best
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "metric", "allow_repeats", "method",
+                                             "width"))
+def _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center, *,
+            horizon, metric, allow_repeats, method, width):
+  tables = _tables(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center,
+                   horizon=horizon, metric=metric, allow_repeats=allow_repeats)
+  dtype = tables.gains.dtype
+  # A bound is computed with other roundings than the branch values it bounds;
+  # widening it by a few ulps per level keeps the certificate sound.
+  slack = 4.0 * (horizon + 1) * float(jnp.finfo(dtype).eps)
+  frontier = _root(tables, valid)
+  pruned = jnp.array(-jnp.inf, dtype)
+  for depth in range(horizon - 1):
+    values = _child_values(tables, frontier, depth)
+    if method == "exhaustive" or values.size <= width:
+      frontier = _expand_all(tables, frontier, values, depth, allow_repeats=allow_repeats)
+      continue
+    bound = values + _completion_bound(tables, frontier, depth, allow_repeats=allow_repeats)
+    bound = bound + slack * jnp.abs(bound)
+    key = bound if method == "exact" else values
+    frontier, pick = _expand_top(tables, frontier, values, key, depth, width=width,
+                                 allow_repeats=allow_repeats)
+    kept = jnp.zeros((values.size,), bool).at[pick].set(True)
+    pruned = jnp.maximum(pruned, jnp.max(jnp.where(kept, -jnp.inf, bound.reshape(-1))))
+  leaves = _child_values(tables, frontier, horizon - 1)  # [P, N]
+  # The frontier is in lexicographic order, so the first best row and its
+  # first best column give the lexicographically smallest best branch. The
+  # row maxima take one pass over the leaves.
+  row, score = _first_argmax(jnp.max(leaves, axis=1))
+  column, _ = _first_argmax(leaves[row])
+  if isinstance(frontier.digits, np.ndarray):  # every level kept: C-order digits
+    num = leaves.shape[1]
+    prefix = (row // (num ** np.arange(horizon - 2, -1, -1))) % num
+  else:
+    prefix = frontier.digits[row]
+  digits = jnp.concatenate([prefix.astype(jnp.int32), column[None]])
+  branch = jnp.where(jnp.arange(horizon) < tables.length, digits,
+                     jnp.int32(SearchResult.NO_CANDIDATE))
+  return SearchResult(branch=branch, score=score, first=branch[0],
+                      certified=score >= pruned, upper_bound=jnp.maximum(score, pruned))
+
+
+def _check_scalar(name, value):
+  value = jnp.asarray(value)
+  if jnp.ndim(value) != 0:
+    raise ValueError(f"{name} must be a scalar (vmap over batches), got shape "
+                     f"{jnp.shape(value)}")
+  if value.dtype == jnp.bool_ or not (jnp.issubdtype(value.dtype, jnp.floating)
+                                      or jnp.issubdtype(value.dtype, jnp.integer)):
+    raise ValueError(f"{name} must be a real number, got dtype {value.dtype}")
+  _checks.check_finite(name, value)
+  return value
+
+
+def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horizon: int,
+                     gamma, lam, ell, metric: str = "euclidean", center=None,
+                     allow_repeats: bool = False, method: str = "auto",
+                     width: int | None = None) -> SearchResult:
+  """The best branch of the discounted receding-horizon search (paper App. B).
+
+  ``R(b) = sum_h gamma^(h-1) * gains[c_h] * w(c_h; acquired + {c_1..c_(h-1)})``
+  with ``w`` as in :func:`matisse_jax.exploration_factor` (same ``metric``,
+  ``center``, ``lam`` and ``ell``). The gains stay fixed: pass any gain
+  vector (evidential, occupancy/frontier, ...) to plan with it. Invalid
+  candidates never appear; without ``allow_repeats`` a branch visits a
+  candidate at most once, and when fewer than ``horizon`` valid candidates
+  exist the branch holds all of them and ends in ``SearchResult.NO_CANDIDATE``.
+  Ties go to the lexicographically smallest branch. ``horizon = 1`` is the
+  greedy choice (:func:`matisse_jax.greedy_select` of ``gains * w``).
+
+  Methods (see the module docstring): ``"exhaustive"`` scores all ``N^L``
+  branches; ``"exact"`` is a branch and bound over at most ``width``
+  prefixes per level (default :data:`DEFAULT_EXACT_WIDTH`) that is
+  ``certified`` when it proves the result optimal (and says False, never a
+  wrong certificate, when its width does not suffice); ``"beam"`` keeps the
+  ``width`` best-valued prefixes (default :data:`DEFAULT_BEAM_WIDTH`) and is
+  certified only when the same proof holds; ``"auto"`` is exhaustive for at
+  most :data:`AUTO_EXHAUSTIVE_BRANCHES` branches and exact otherwise. When a
+  level has at most ``width`` children the bounded methods keep them all,
+  so they are exhaustive for small problems.
+
+  Written for one planning problem; ``gamma``, ``lam`` and ``ell`` may be
+  traced, so ``vmap`` over problems and configurations. The search itself is
+  jit-compiled (one program per shape and static option).
+
+  Args:
+    gains: [N] float gain of each candidate (>= 0 on valid candidates;
+      invalid entries are ignored).
+    candidates: [N, 3] candidate camera positions.
+    acquired: [S, 3] acquired camera positions (S may be 0).
+    acquired_mask: [S] bool, which rows of ``acquired`` are real poses.
+    valid: [N] bool, which candidates may be visited.
+    horizon: static L >= 1, the number of views of a branch.
+    gamma: scalar discount in (0, 1].
+    lam: scalar exploration strength in [0, 1].
+    ell: scalar length scale (> 0; metres, or radians for ``"angular"``).
+    metric: static ``"euclidean"`` or ``"angular"`` (see
+      :func:`matisse_jax.pose_distance`).
+    center: [3] scene centre, required for ``"angular"``.
+    allow_repeats: static; whether a branch may visit a candidate again.
+    method: static ``"auto"``, ``"exhaustive"``, ``"exact"`` or ``"beam"``.
+    width: static frontier size of ``"exact"`` and ``"beam"`` (>= 1).
+
+  Returns:
+    A :class:`SearchResult` with ``branch`` [L] int32, ``score`` [],
+    ``first`` [] int32, ``certified`` [] bool and ``upper_bound`` [].
+
+  Raises:
+    ValueError: on bad shapes, dtypes or options, and (on concrete inputs) on
+      negative or non-finite gains of valid candidates or parameters out of
+      range.
+  """
+  horizon = _checks.check_static_int("horizon", horizon, minimum=1)
+  if method not in METHODS:
+    raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+  if not isinstance(allow_repeats, (bool, np.bool_)):
+    raise ValueError(f"allow_repeats must be a bool, got {type(allow_repeats).__name__}")
+  if width is not None:
+    width = _checks.check_static_int("width", width, minimum=1)
+  gains = jnp.asarray(gains)
+  candidates = jnp.asarray(candidates)
+  acquired = jnp.asarray(acquired)
+  acquired_mask = jnp.asarray(acquired_mask)
+  valid = jnp.asarray(valid)
+  _checks.check_floating("gains", gains)
+  _checks.check_shape("gains", gains, (None,))
+  num = gains.shape[0]
+  if num == 0:
+    raise ValueError("gains must hold at least one candidate, got an empty candidate set")
+  _checks.check_floating("candidates", candidates)
+  _checks.check_shape("candidates", candidates, (num, 3))
+  _checks.check_floating("acquired", acquired)
+  _checks.check_shape("acquired", acquired, (None, 3))
+  _checks.check_bool("acquired_mask", acquired_mask)
+  _checks.check_shape("acquired_mask", acquired_mask, (acquired.shape[0],))
+  _checks.check_bool("valid", valid)
+  _checks.check_shape("valid", valid, (num,))
+  _checks.check_finite("candidates", candidates)
+  _checks.check_finite("acquired", acquired)
+  if _checks.is_concrete(gains, valid):
+    chosen = np.asarray(gains)[np.asarray(valid)]
+    if not np.all(np.isfinite(chosen)):
+      raise ValueError("gains must be finite (no NaN or inf) on valid candidates")
+    if np.any(chosen < 0):
+      raise ValueError("gains must be >= 0 on valid candidates")
+  center = _check_metric(metric, center)
+  if metric == "euclidean":
+    center = None
+  gamma = _check_scalar("gamma", gamma)
+  lam = _check_scalar("lam", lam)
+  ell = _check_scalar("ell", ell)
+  if _checks.is_concrete(gamma) and not 0.0 < float(gamma) <= 1.0:
+    raise ValueError(f"gamma must lie in (0, 1], got {float(gamma)}")
+  if _checks.is_concrete(lam) and not 0.0 <= float(lam) <= 1.0:
+    raise ValueError(f"lam must lie in [0, 1], got {float(lam)}")
+  _checks.check_positive("ell", ell)
+
+  branches = num ** horizon
+  if method == "auto":
+    method = "exhaustive" if branches <= AUTO_EXHAUSTIVE_BRANCHES else "exact"
+  if method == "exhaustive":
+    if branches > MAX_EXHAUSTIVE_BRANCHES:
+      raise ValueError(f"method='exhaustive' would score N^L = {num}^{horizon} = {branches} "
+                       f"branches (at most {MAX_EXHAUSTIVE_BRANCHES}); use method='exact'")
+    width = None
+  elif width is None:
+    width = DEFAULT_EXACT_WIDTH if method == "exact" else DEFAULT_BEAM_WIDTH
+  return _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center,
+                 horizon=horizon, metric=metric, allow_repeats=bool(allow_repeats),
+                 method=method, width=width)
