@@ -3,6 +3,7 @@ same algorithm, and the geometric invariants of occlusion."""
 
 import functools
 
+import chex
 import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
@@ -212,7 +213,7 @@ def test_vmap_over_batched_camera_equals_batched_form_and_loop():
                                               token_size=obj.token_size))
   vmapped = jax.vmap(lambda cam: visible_tokens(cam, obj.token_centers, occupied,
                                                 token_size=obj.token_size))(cameras)
-  np.testing.assert_array_equal(batched, vmapped)
+  chex.assert_trees_all_equal(batched, np.asarray(vmapped))
   for i in (0, 5, 25):
     camera = jax.tree_util.tree_map(lambda leaf, i=i: leaf[i], cameras)
     single = visible_tokens(camera, obj.token_centers, occupied, token_size=obj.token_size)
