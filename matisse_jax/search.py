@@ -60,8 +60,11 @@ AUTO_EXHAUSTIVE_BRANCHES = 1 << 21
 # N^L up to which "exhaustive" may be asked for (the last level holds two
 # [N^(L-1), N] arrays).
 MAX_EXHAUSTIVE_BRANCHES = 1 << 24
-DEFAULT_EXACT_WIDTH = 2048
+DEFAULT_EXACT_WIDTH = 128  # prefixes the branch and bound expands per step
+DEFAULT_CAPACITY = 1 << 15  # prefixes the branch and bound can hold
+DEFAULT_MAX_STEPS = 256  # expansion steps of the branch and bound
 DEFAULT_BEAM_WIDTH = 32
+SEED_BEAM_WIDTH = 16  # the beam that gives the branch and bound its first incumbent
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -146,38 +149,56 @@ def _root(tables: _Tables, valid) -> _Frontier:
                    factor=tables.base[None, :], allowed=jnp.reshape(valid, (1, num)))
 
 
-def _child_values(tables: _Tables, frontier: _Frontier, depth: int) -> jax.Array:
+def _column(x):
+  """A per-row quantity [P] as a column [P, 1]; a scalar stays a scalar."""
+  x = jnp.asarray(x)
+  return x[:, None] if x.ndim == 1 else x
+
+
+def _child_values(tables: _Tables, frontier: _Frontier, depth) -> jax.Array:
   """[P, N] value of each prefix extended by each candidate (-inf: not allowed).
 
-  Beyond ``tables.length`` a branch is padded: its only child is slot 0, worth 0.
+  ``depth`` is the prefixes' depth, a Python int or [P] int32. Beyond
+  ``tables.length`` a branch is padded: its only child is slot 0, worth 0.
   """
   num = tables.gains.shape[0]
-  active = depth < tables.length
+  active = _column(depth < tables.length)
   open_ = jnp.where(active, frontier.allowed, (jnp.arange(num) == 0)[None, :])
-  gain = tables.discount[depth] * (tables.gains[None, :] * frontier.factor)
+  discount = _column(tables.discount[depth])
+  gain = discount * (tables.gains[None, :] * frontier.factor)
   gain = jnp.where(active, gain, 0.0)
   return jnp.where(open_, frontier.value[:, None] + gain, -jnp.inf)
 
 
-def _completion_bound(tables: _Tables, frontier: _Frontier, depth: int, *,
+def _completion_bound(tables: _Tables, frontier: _Frontier, depth, *, remaining: int,
                       allow_repeats: bool) -> jax.Array:
-  """Upper bound on the levels after ``depth`` of every child: [P, N] or [P, 1].
+  """Upper bound on the levels after each child of the prefixes: [P, N] or [P, 1].
 
   A later view ``c`` is worth at most ``gains[c]`` times its factor under the
   parent prefix (factors only shrink as poses are added). Without repeats the
-  ``R`` later views are distinct and differ from the child's own candidate,
-  so the ``R`` largest of these values among the others, matched with the
-  discounts in decreasing order (rearrangement inequality), bound them.
+  later views are distinct and differ from the child's own candidate, so the
+  largest of these values among the others, matched with the discounts in
+  decreasing order (rearrangement inequality), bound them; with repeats the
+  largest value bounds every later view.
+
+  Args:
+    tables: the problem tables.
+    frontier: P prefixes.
+    depth: their depth, a Python int or [P] int32.
+    remaining: static number of discount slots to fill (``L - depth - 1`` for
+      an int depth, ``L - 1`` for per-row depths; slots at or beyond the
+      branch length get weight 0).
+    allow_repeats: static.
   """
   horizon = tables.discount.shape[0]
-  remaining = horizon - depth - 1
   if remaining == 0:
     return jnp.zeros((frontier.value.shape[0], 1), tables.gains.dtype)
-  levels = jnp.arange(depth + 1, horizon)
-  weights = jnp.where(levels < tables.length, tables.discount[depth + 1:], 0.0)  # [R]
+  levels = jnp.asarray(depth)[..., None] + 1 + jnp.arange(remaining)  # [R] or [P, R]
+  weights = jnp.where(levels < jnp.minimum(tables.length, horizon),
+                      tables.discount[jnp.minimum(levels, horizon - 1)], 0.0)
   reach = jnp.where(frontier.allowed, tables.gains[None, :] * frontier.factor, 0.0)  # [P, N]
   if allow_repeats:
-    return (jnp.max(reach, axis=1) * jnp.sum(weights))[:, None]
+    return jnp.max(reach, axis=1, keepdims=True) * _column(jnp.sum(weights, axis=-1))
   num = reach.shape[1]
   count = remaining + 1
   padded = jnp.concatenate([reach, jnp.zeros((reach.shape[0], count), reach.dtype)], axis=1)
@@ -192,8 +213,18 @@ def _completion_bound(tables: _Tables, frontier: _Frontier, depth: int, *,
   for k in range(remaining):
     removed = removed | (index[:, k, None] == candidate)
     kth = jnp.where(removed, top[:, k + 1, None], top[:, k, None])
-    total = total + weights[k] * kth
+    total = total + _column(weights[..., k]) * kth
   return total
+
+
+def _widen(bound, horizon: int):
+  """Widens bounds by a few ulps per level.
+
+  A bound is summed in another order than the branch values it bounds, so
+  without this margin rounding could put a bound just below a value.
+  """
+  slack = 4.0 * (horizon + 1) * float(jnp.finfo(bound.dtype).eps)
+  return bound + slack * jnp.abs(jnp.where(jnp.isfinite(bound), bound, 0.0))
 
 
 def _expand_all(tables: _Tables, frontier: _Frontier, values, depth: int, *,
@@ -242,28 +273,28 @@ def _first_argmax(values):
   return index, best
 
 
-@functools.partial(jax.jit, static_argnames=("horizon", "metric", "allow_repeats", "method",
-                                             "width"))
-def _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center, *,
-            horizon, metric, allow_repeats, method, width):
-  tables = _tables(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center,
-                   horizon=horizon, metric=metric, allow_repeats=allow_repeats)
-  dtype = tables.gains.dtype
-  # A bound is computed with other roundings than the branch values it bounds;
-  # widening it by a few ulps per level keeps the certificate sound.
-  slack = 4.0 * (horizon + 1) * float(jnp.finfo(dtype).eps)
+def _level_search(tables: _Tables, valid, *, width: int | None, by_bound: bool,
+                  allow_repeats: bool):
+  """Level-by-level search over at most ``width`` prefixes (all when None).
+
+  Returns:
+    ``(digits, score, pruned)``: [L] int32 best branch (0 in padding slots),
+    its value, and the largest widened bound of a pruned prefix (-inf when
+    nothing was pruned).
+  """
+  horizon = tables.discount.shape[0]
   frontier = _root(tables, valid)
-  pruned = jnp.array(-jnp.inf, dtype)
+  pruned = jnp.array(-jnp.inf, tables.gains.dtype)
   for depth in range(horizon - 1):
     values = _child_values(tables, frontier, depth)
-    if method == "exhaustive" or values.size <= width:
+    if width is None or values.size <= width:
       frontier = _expand_all(tables, frontier, values, depth, allow_repeats=allow_repeats)
       continue
-    bound = values + _completion_bound(tables, frontier, depth, allow_repeats=allow_repeats)
-    bound = bound + slack * jnp.abs(bound)
-    key = bound if method == "exact" else values
-    frontier, pick = _expand_top(tables, frontier, values, key, depth, width=width,
-                                 allow_repeats=allow_repeats)
+    bound = values + _completion_bound(tables, frontier, depth, remaining=horizon - depth - 1,
+                                       allow_repeats=allow_repeats)
+    bound = _widen(bound, horizon)
+    frontier, pick = _expand_top(tables, frontier, values, bound if by_bound else values,
+                                 depth, width=width, allow_repeats=allow_repeats)
     kept = jnp.zeros((values.size,), bool).at[pick].set(True)
     pruned = jnp.maximum(pruned, jnp.max(jnp.where(kept, -jnp.inf, bound.reshape(-1))))
   leaves = _child_values(tables, frontier, horizon - 1)  # [P, N]
@@ -277,11 +308,187 @@ def _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, 
     prefix = (row // (num ** np.arange(horizon - 2, -1, -1))) % num
   else:
     prefix = frontier.digits[row]
-  digits = jnp.concatenate([prefix.astype(jnp.int32), column[None]])
+  digits = jnp.concatenate([jnp.asarray(prefix, jnp.int32), column[None]])
+  return digits, score, pruned
+
+
+# ------------------------------------------------------------- branch and bound
+
+
+class _Pool(NamedTuple):
+  """The carry of the best-first branch and bound (C pooled prefixes)."""
+
+  digits: jax.Array  # [C, L-1] int32 pooled prefixes, -1 past their depth (0 in padding)
+  bound: jax.Array  # [C] widened upper bound of each pooled prefix, -inf for a free slot
+  best: jax.Array  # [L] int32 incumbent branch (0 in padding slots)
+  score: jax.Array  # [] the incumbent's value
+  lost: jax.Array  # [] largest bound of a prefix dropped for lack of room, or -inf
+  steps: jax.Array  # [] int32 expansion steps taken
+
+
+def _lex_sign(digits, reference):
+  """Sign (-1, 0, 1) of each prefix against the same-length start of ``reference``.
+
+  Args:
+    digits: [..., K] int32 prefixes, -1 past their depth.
+    reference: [>= K] int32 branch.
+
+  Returns:
+    [...] int32: -1 when the prefix is lexicographically smaller than the
+    start of ``reference``, 0 when equal, 1 when larger.
+  """
+  sign = jnp.zeros(digits.shape[:-1], jnp.int32)
+  for k in range(digits.shape[-1]):
+    digit = digits[..., k]
+    differs = (sign == 0) & (digit >= 0) & (digit != reference[k])
+    sign = jnp.where(differs, jnp.where(digit < reference[k], -1, 1), sign)
+  return sign
+
+
+def _may_improve(bound, sign, score):
+  """Whether a prefix may hold a better branch, or an equal one that is smaller."""
+  return (bound > score) | ((bound == score) & (sign <= 0))
+
+
+def _prefix_state(tables: _Tables, digits, valid, *, allow_repeats: bool):
+  """Rebuilds value, factors and allowed moves of [P, L-1] prefixes (-1 past depth).
+
+  The value is accumulated in the same order as in the level-by-level
+  expansion, so both give bitwise the same branch values.
+  """
+  count = digits.shape[0]
+  num = tables.gains.shape[0]
+  factor = jnp.broadcast_to(tables.base[None, :], (count, num))
+  value = jnp.zeros((count,), tables.gains.dtype)
+  allowed = jnp.broadcast_to(valid[None, :], (count, num))
+  candidate = jnp.arange(num)[None, :]
+  for k in range(digits.shape[1]):
+    digit = jnp.maximum(digits[:, k], 0)
+    active = (digits[:, k] >= 0) & (k < tables.length)
+    here = jnp.take_along_axis(factor, digit[:, None], axis=1)[:, 0]
+    gain = tables.discount[k] * (tables.gains[digit] * here)
+    value = jnp.where(active, value + gain, value)
+    factor = jnp.where(active[:, None], jnp.minimum(factor, tables.pairwise[digit]), factor)
+    if not allow_repeats:
+      allowed = allowed & ~(active[:, None] & (candidate == digit[:, None]))
+  depth = jnp.sum(digits >= 0, axis=1, dtype=jnp.int32)
+  return _Frontier(digits, value, factor, allowed), depth
+
+
+def _best_leaf(digits, leaves):
+  """Best of [P, N] complete branches (prefix rows ``digits`` [P, L-1]).
+
+  Ties go to the lexicographically smallest branch. Returns ``(branch [L],
+  score)``.
+  """
+  big = jnp.iinfo(jnp.int32).max
+  row_best = jnp.max(leaves, axis=1)  # [P]
+  candidate = jnp.arange(leaves.shape[1], dtype=jnp.int32)[None, :]
+  row_first = jnp.min(jnp.where(leaves == row_best[:, None], candidate, big), axis=1)
+  score = jnp.max(row_best)
+  tie = row_best == score
+  for k in range(digits.shape[1]):
+    smallest = jnp.min(jnp.where(tie, digits[:, k], big))
+    tie = tie & (digits[:, k] == smallest)
+  last = jnp.min(jnp.where(tie, row_first, big))
+  row = jnp.argmax(tie & (row_first == last))
+  return jnp.concatenate([digits[row], last[None]]), score
+
+
+def _branch_and_bound(tables: _Tables, valid, seed, seed_score, *, width: int, capacity: int,
+                      max_steps: int, allow_repeats: bool):
+  """Best-first branch and bound from an incumbent; returns the final ``_Pool``."""
+  horizon = tables.discount.shape[0]
+  num = tables.gains.shape[0]
+  depth_slots = horizon - 1
+  dtype = tables.gains.dtype
+  root = _Pool(
+      digits=jnp.full((capacity, depth_slots), -1, jnp.int32),
+      bound=jnp.full((capacity,), -jnp.inf, dtype).at[0].set(jnp.inf),
+      best=seed, score=seed_score, lost=jnp.array(-jnp.inf, dtype),
+      steps=jnp.int32(0))
+
+  def prune(pool: _Pool) -> _Pool:
+    sign = _lex_sign(pool.digits, pool.best)
+    keep = _may_improve(pool.bound, sign, pool.score)
+    return pool._replace(bound=jnp.where(keep, pool.bound, -jnp.inf))
+
+  def step(pool: _Pool) -> _Pool:
+    top, pop = lax.top_k(pool.bound, width)  # best first
+    popped = top > -jnp.inf
+    bound = pool.bound.at[pop].set(-jnp.inf)
+    digits = pool.digits[pop]  # [B, L-1]
+    frontier, depth = _prefix_state(tables, digits, valid, allow_repeats=allow_repeats)
+    values = jnp.where(popped[:, None], _child_values(tables, frontier, depth), -jnp.inf)
+    is_leaf = depth == depth_slots
+
+    branch, score = _best_leaf(digits, jnp.where(is_leaf[:, None], values, -jnp.inf))
+    better = (score > pool.score) | ((score == pool.score)
+                                     & (_lex_sign(branch[None], pool.best)[0] < 0))
+    best = jnp.where(better, branch, pool.best)
+    score = jnp.where(better, score, pool.score)
+
+    children = values + _completion_bound(tables, frontier, depth, remaining=depth_slots,
+                                          allow_repeats=allow_repeats)
+    children = jnp.where(is_leaf[:, None], -jnp.inf, _widen(children, horizon))  # [B, N]
+    parent_sign = _lex_sign(digits, best)
+    slot_digit = best[jnp.minimum(depth, horizon - 1)]
+    candidate = jnp.arange(num, dtype=jnp.int32)[None, :]
+    child_sign = jnp.where(parent_sign[:, None] != 0, parent_sign[:, None],
+                           jnp.sign(candidate - slot_digit[:, None]))
+    keep = _may_improve(children, child_sign, score).reshape(-1)
+    child_digits = jnp.where(jnp.arange(depth_slots)[None, None, :] == depth[:, None, None],
+                             candidate[:, :, None], digits[:, None, :])
+    # First fit of the kept children into the free slots; the rest is lost.
+    free = bound == -jnp.inf
+    (slots,) = jnp.nonzero(free, size=capacity, fill_value=capacity)
+    rank = jnp.cumsum(keep, dtype=jnp.int32) - 1
+    fits = keep & (rank < jnp.sum(free, dtype=jnp.int32))
+    target = jnp.where(fits, slots[jnp.clip(rank, 0, capacity - 1)], capacity)
+    flat = children.reshape(-1)
+    lost = jnp.maximum(pool.lost, jnp.max(jnp.where(keep & ~fits, flat, -jnp.inf)))
+    return prune(_Pool(
+        digits=pool.digits.at[target].set(child_digits.reshape(-1, depth_slots), mode="drop"),
+        bound=bound.at[target].set(flat, mode="drop"),
+        best=best, score=score, lost=lost, steps=pool.steps + 1))
+
+  def running(pool: _Pool):
+    return (pool.steps < max_steps) & jnp.any(pool.bound > -jnp.inf)
+
+  return lax.while_loop(running, step, prune(root))
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "metric", "allow_repeats", "method",
+                                             "width", "capacity", "max_steps"))
+def _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center, *,
+            horizon, metric, allow_repeats, method, width, capacity, max_steps):
+  tables = _tables(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center,
+                   horizon=horizon, metric=metric, allow_repeats=allow_repeats)
+  num = gains.shape[0]
+  if method == "exhaustive" or (method == "exact" and num ** (horizon - 1) <= width):
+    digits, score, _ = _level_search(tables, valid, width=None, by_bound=False,
+                                     allow_repeats=allow_repeats)
+    certified = jnp.array(True)
+    upper_bound = score
+  elif method == "beam":
+    digits, score, pruned = _level_search(tables, valid, width=width, by_bound=False,
+                                          allow_repeats=allow_repeats)
+    # A pruned prefix holding a tie has a widened bound above the score, so
+    # the strict test also proves the lexicographic tie-break.
+    certified = score > pruned
+    upper_bound = jnp.maximum(score, pruned)
+  else:
+    seed, seed_score, _ = _level_search(tables, valid, width=min(width, SEED_BEAM_WIDTH),
+                                        by_bound=False, allow_repeats=allow_repeats)
+    pool = _branch_and_bound(tables, valid, seed, seed_score, width=width, capacity=capacity,
+                             max_steps=max_steps, allow_repeats=allow_repeats)
+    digits, score = pool.best, pool.score
+    certified = ~jnp.any(pool.bound > -jnp.inf) & (pool.lost < score)
+    upper_bound = jnp.maximum(jnp.maximum(score, pool.lost), jnp.max(pool.bound))
   branch = jnp.where(jnp.arange(horizon) < tables.length, digits,
                      jnp.int32(SearchResult.NO_CANDIDATE))
-  return SearchResult(branch=branch, score=score, first=branch[0],
-                      certified=score >= pruned, upper_bound=jnp.maximum(score, pruned))
+  return SearchResult(branch=branch, score=score, first=branch[0], certified=certified,
+                      upper_bound=upper_bound)
 
 
 def _check_scalar(name, value):
@@ -299,7 +506,8 @@ def _check_scalar(name, value):
 def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horizon: int,
                      gamma, lam, ell, metric: str = "euclidean", center=None,
                      allow_repeats: bool = False, method: str = "auto",
-                     width: int | None = None) -> SearchResult:
+                     width: int | None = None, capacity: int = DEFAULT_CAPACITY,
+                     max_steps: int = DEFAULT_MAX_STEPS) -> SearchResult:
   """The best branch of the discounted receding-horizon search (paper App. B).
 
   ``R(b) = sum_h gamma^(h-1) * gains[c_h] * w(c_h; acquired + {c_1..c_(h-1)})``
@@ -361,6 +569,8 @@ def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horiz
     raise ValueError(f"allow_repeats must be a bool, got {type(allow_repeats).__name__}")
   if width is not None:
     width = _checks.check_static_int("width", width, minimum=1)
+  capacity = _checks.check_static_int("capacity", capacity, minimum=1)
+  max_steps = _checks.check_static_int("max_steps", max_steps, minimum=1)
   gains = jnp.asarray(gains)
   candidates = jnp.asarray(candidates)
   acquired = jnp.asarray(acquired)
@@ -409,6 +619,8 @@ def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horiz
     width = None
   elif width is None:
     width = DEFAULT_EXACT_WIDTH if method == "exact" else DEFAULT_BEAM_WIDTH
+  if method == "exact" and capacity < width:
+    raise ValueError(f"capacity ({capacity}) must be at least width ({width})")
   return _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center,
                  horizon=horizon, metric=metric, allow_repeats=bool(allow_repeats),
-                 method=method, width=width)
+                 method=method, width=width, capacity=capacity, max_steps=max_steps)

@@ -200,6 +200,8 @@ def check_camera(camera: Camera, batch_rank: int):
     raise ValueError(f"camera must be a Camera, got {type(camera).__name__}")
   _checks.check_rank("camera.world_from_camera", camera.world_from_camera, 2 + batch_rank)
   _checks.check_rank("camera.intrinsics", camera.intrinsics, 2 + batch_rank)
+  if batch_rank and camera.world_from_camera.shape[0] == 0:
+    raise ValueError("cameras must hold at least one camera, got an empty candidate set")
   _checks.check_finite("camera.world_from_camera", camera.world_from_camera)
   _checks.check_finite("camera.intrinsics", camera.intrinsics)
 

@@ -13,7 +13,7 @@ from hypothesis import given
 
 from benchmarks._reference_visibility import (exact_visible_tokens, f1_score,
                                               footprint_visible_numpy)
-from matisse_jax.camera import look_at, make_camera, pinhole_intrinsics
+from matisse_jax.camera import Camera, look_at, make_camera, pinhole_intrinsics
 from matisse_jax.sim.voxelize import load_mesh, voxelize
 from matisse_jax.visibility import exposed_tokens, visible_tokens, visible_tokens_batched
 
@@ -269,12 +269,16 @@ def test_bad_inputs_raise_value_errors_naming_the_argument():
     visible_tokens(camera, np.full((4, 3), np.nan, np.float32), occupied, token_size=0.1)
   with pytest.raises(ValueError, match="camera"):
     visible_tokens_batched(camera, points, occupied, token_size=0.1)  # unbatched camera
-  bad_pose = jax.tree_util.tree_map(lambda leaf: leaf, camera)
-  bad_pose = make_camera(INTRINSICS, np.asarray(camera.world_from_camera), width=WIDTH,
-                         height=HEIGHT)
+  empty = jax.tree_util.tree_map(lambda leaf: leaf[None][:0], camera)
+  with pytest.raises(ValueError, match="empty candidate set"):
+    visible_tokens_batched(empty, points, occupied, token_size=0.1)
+  bad_pose = Camera(intrinsics=camera.intrinsics,
+                    world_from_camera=jnp.full((4, 4), jnp.nan), width=WIDTH, height=HEIGHT)
   with pytest.raises(ValueError, match="world_from_camera"):
-    make_camera(INTRINSICS, np.full((4, 4), np.inf), width=WIDTH, height=HEIGHT)
-  del bad_pose
+    visible_tokens(bad_pose, points, occupied, token_size=0.1)
+  # Under jit the value checks are skipped; the result is defined (nothing seen).
+  traced = jax.jit(lambda cam: visible_tokens(cam, points, occupied, token_size=0.1))(bad_pose)
+  assert not np.any(np.asarray(traced))
 
 
 def test_finer_buffer_approaches_the_exact_rendering():
