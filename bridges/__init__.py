@@ -1,0 +1,75 @@
+"""bridges: the torch side of matisse_jax.
+
+DLPack exchange between torch and JAX (:func:`to_jax`, :func:`to_torch`),
+the sparse-structure generator protocol, Stream3D's mass-relative evidence
+from cross-attention (torch and JAX), a forward-hook adapter for SAM 3D
+Objects' flow model, a small reference torch generator, and the planning
+loop that runs a torch generator step by step with planning in JAX.
+
+This package imports torch; ``matisse_jax`` never does. See
+``bridges/README.md`` for what was and was not run.
+"""
+
+from bridges.dlpack import BridgeCopyError
+from bridges.dlpack import BridgeCopyWarning
+from bridges.dlpack import TransferReport
+from bridges.dlpack import TransferStats
+from bridges.dlpack import reset_transfer_stats
+from bridges.dlpack import to_jax
+from bridges.dlpack import to_torch
+from bridges.dlpack import transfer_stats
+from bridges.evidence import evidence_from_statistics
+from bridges.evidence import mass_relative_evidence
+from bridges.evidence import patch_attention_statistics
+from bridges.evidence_jax import evidence_from_statistics_jax
+from bridges.evidence_jax import mass_relative_evidence_jax
+from bridges.evidence_jax import patch_attention_statistics_jax
+from bridges.planner import PlanResult
+from bridges.planner import PlanStep
+from bridges.planner import plan_with_generator
+from bridges.planner import pool_occupancy
+from bridges.planner import world_token_centers
+from bridges.protocol import GeneratorOutput
+from bridges.protocol import SparseStructureGenerator
+from bridges.protocol import ViewBatch
+from bridges.protocol import check_generator_output
+from bridges.reference import ReferenceGenerator
+from bridges.sam3d import AttentionEvidence
+from bridges.sam3d import CrossAttentionRecorder
+from bridges.sam3d import attention_evidence
+from bridges.sam3d import cross_attention_logits
+from bridges.sam3d import find_cross_attention
+from bridges.sam3d import fixed_noise
+
+__all__ = (
+    "AttentionEvidence",
+    "BridgeCopyError",
+    "BridgeCopyWarning",
+    "CrossAttentionRecorder",
+    "GeneratorOutput",
+    "PlanResult",
+    "PlanStep",
+    "ReferenceGenerator",
+    "SparseStructureGenerator",
+    "TransferReport",
+    "TransferStats",
+    "ViewBatch",
+    "attention_evidence",
+    "check_generator_output",
+    "cross_attention_logits",
+    "evidence_from_statistics",
+    "evidence_from_statistics_jax",
+    "find_cross_attention",
+    "fixed_noise",
+    "mass_relative_evidence",
+    "mass_relative_evidence_jax",
+    "patch_attention_statistics",
+    "patch_attention_statistics_jax",
+    "plan_with_generator",
+    "pool_occupancy",
+    "reset_transfer_stats",
+    "to_jax",
+    "to_torch",
+    "transfer_stats",
+    "world_token_centers",
+)

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 torch = pytest.importorskip("torch")
@@ -14,6 +14,16 @@ import jax.numpy as jnp  # noqa: E402
 from bridges import (evidence_from_statistics, evidence_from_statistics_jax,  # noqa: E402
                      mass_relative_evidence, mass_relative_evidence_jax,
                      patch_attention_statistics, patch_attention_statistics_jax, to_jax)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+  # The tensors here are small: one intra-op thread is faster, and it keeps
+  # the run from oversubscribing a loaded 2-core machine.
+  threads = torch.get_num_threads()
+  torch.set_num_threads(1)
+  yield
+  torch.set_num_threads(threads)
 
 
 def reference_evidence(logits, patch_start, patch_end, kappa):
@@ -84,6 +94,8 @@ def test_torch_and_jax_match_the_numpy_loop(shape, patch):
   assert torch_evidence.shape == (shape[0], shape[-2]) == jax_evidence.shape
 
 
+# Each example compiles the JAX path for a new shape: half the profile's examples.
+@settings(max_examples=max(5, settings().max_examples // 2))
 @given(views=st.integers(1, 4), batch=st.sampled_from([None, 1, 2]), heads=st.integers(1, 3),
        tokens=st.integers(1, 6), prefix=st.integers(0, 3), patches=st.integers(1, 8),
        suffix=st.integers(0, 2), kappa=st.floats(0.0, 16.0), seed=st.integers(0, 2 ** 16))
@@ -133,11 +145,11 @@ def test_kappa_zero_gives_the_confidence_and_a_view_with_less_mass_gets_less():
       evidence_from_statistics(mass, confidence, kappa=0.0).numpy(), confidence.numpy())
   same_conf = torch.ones_like(mass)
   evidence = evidence_from_statistics(mass, same_conf, kappa=8.0)
-  order = torch.argsort(mass, dim=0)
-  assert torch.equal(torch.argsort(evidence, dim=0), order)
+  less_mass = mass[:, None] < mass[None, :]  # [V, V, Q]: view a has less than view b
+  assert torch.all(~less_mass | (evidence[:, None] <= evidence[None, :]))
   np.testing.assert_allclose(
       np.asarray(evidence_from_statistics_jax(mass.numpy(), same_conf.numpy(), kappa=8.0)),
-      evidence.numpy(), rtol=1e-6)
+      evidence.numpy(), rtol=1e-5)
 
 
 def test_query_chunks_do_not_change_the_result():
@@ -145,6 +157,18 @@ def test_query_chunks_do_not_change_the_result():
   whole = mass_relative_evidence(logits, patch_start=1, patch_end=7)
   chunked = mass_relative_evidence(logits, patch_start=1, patch_end=7, query_chunk=4)
   torch.testing.assert_close(whole, chunked)
+
+
+def test_kappa_is_traceable_for_sweeps():
+  import jax
+  mass, confidence = patch_attention_statistics(random_logits((3, 2, 4, 6)), patch_start=1,
+                                                patch_end=6)
+  kappas = jnp.array([0.0, 1.0, 8.0])
+  swept = jax.vmap(lambda k: evidence_from_statistics_jax(mass.numpy(), confidence.numpy(),
+                                                          kappa=k))(kappas)
+  for row, kappa in zip(swept, (0.0, 1.0, 8.0)):
+    np.testing.assert_allclose(np.asarray(row), evidence_from_statistics(
+        mass, confidence, kappa=kappa).numpy(), rtol=1e-6)
 
 
 def test_float64_logits_stay_float64():

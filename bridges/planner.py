@@ -1,0 +1,408 @@
+"""Active view planning with a torch generator in the loop.
+
+Each step runs the generator in torch on all views acquired so far, moves its
+outputs to JAX through DLPack (:func:`bridges.to_jax`), and plans in JAX with
+``matisse_jax``:
+
+```
+acquired views --render_view--> images [V, 3, H, W]   (torch)
+  -> generator(ViewBatch)   evidence [V, Q] (or attention logits), features
+                            [V, Q, C], occupancy logits [G, G, G]
+  -> to_jax (zero-copy)      (evidence from logits in JAX or torch)
+  -> memory: memory_init + memory_update of the V views        (JAX)
+  -> U = evidential_uncertainty(total_evidence(memory), alpha)
+  -> occupancy = logits > 0; tokens = any over each (G/T)^3 block
+  -> stop when is_stable(previous, current) or V == budget
+  -> gains = scene_gains(candidates, token centres, tokens, U)  (visibility)
+     x exploration_factor(candidates, acquired); greedy_select over the
+     valid candidates not yet acquired -> render it, repeat
+```
+
+What is and is not modelled, plainly:
+
+* The gain is Matisse's first-order view gain (``scene_gains``: the sum of U
+  over the occupied tokens a candidate sees, by the token depth buffer, over
+  the number of occupied tokens); no evidence is predicted for unseen
+  candidates, and the generator is not run on candidates before choosing.
+* The memory is rebuilt from scratch at every step, because mass-relative
+  evidence is relative across views: an earlier view's evidence changes
+  when a view is added, and ``memory_update`` keeps the max per frame.
+* The generator runs on all acquired views at every step (as multi-view
+  conditioning does), so its cost grows with V.
+* The scoring step is one compiled JAX function of fixed shapes (padded
+  acquired poses), so it compiles once per run shape.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import torch
+
+import matisse_jax as mj
+from matisse_jax import _checks
+from bridges.dlpack import to_jax, to_torch
+from bridges.evidence import mass_relative_evidence
+from bridges.evidence_jax import mass_relative_evidence_jax
+from bridges.protocol import (GeneratorOutput, SparseStructureGenerator, ViewBatch,
+                              check_generator_output)
+
+EVIDENCE_BACKENDS = ("jax", "torch")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanStep:
+  """One planning step (one generator call).
+
+  Attributes:
+    views: the candidate indices given to the generator, in acquisition order.
+    choice: the next candidate chosen, or -1 when the run stopped here.
+    scores: [N] one-step scores ``gain * exploration`` (NaN when not scored).
+    gains: [N] object-balanced view gains (NaN when not scored).
+    exploration: [N] exploration factors (NaN when not scored).
+    occupancy_change: Delta against the previous step's occupancy (None at
+      the first step).
+    stable: whether the occupancy was stable (``Delta < tau_occ``).
+    timings: seconds spent in ``render`` (this step's new view),
+      ``generator`` (the torch call), ``transfer`` (DLPack conversions of
+      inputs and outputs, and the logits-to-evidence reduction when the
+      generator returns logits), ``memory`` (memory rebuild and
+      uncertainty), and ``plan`` (scoring and choice).
+    copies: how many of this step's transfers copied instead of sharing.
+  """
+
+  views: tuple[int, ...]
+  choice: int
+  scores: np.ndarray  # [N]
+  gains: np.ndarray  # [N]
+  exploration: np.ndarray  # [N]
+  occupancy_change: float | None
+  stable: bool
+  timings: dict
+  copies: int
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanResult:
+  """The outcome of :func:`plan_with_generator`.
+
+  Attributes:
+    selected: candidate indices in acquisition order (the first included).
+    stop_reason: ``"budget"``, ``"stable"`` or ``"no_candidates"``.
+    steps: one :class:`PlanStep` per generator call.
+    memory: the final :class:`matisse_jax.EvidenceMemory` [Q, D].
+    evidence: [V, Q] float32 final per-view evidence (rows in ``selected``
+      order).
+    uncertainty: [Q] float32 final evidential uncertainty.
+    occupancy: [G, G, G] bool final decoded occupancy.
+    token_occupancy: [Q] bool final token occupancy.
+    fused_features: [Q, C] evidence-weighted fusion of the final features.
+  """
+
+  selected: tuple[int, ...]
+  stop_reason: str
+  steps: tuple[PlanStep, ...]
+  memory: mj.EvidenceMemory
+  evidence: jax.Array  # [V, Q]
+  uncertainty: jax.Array  # [Q]
+  occupancy: jax.Array  # [G, G, G]
+  token_occupancy: jax.Array  # [Q]
+  fused_features: jax.Array  # [Q, C]
+
+
+def world_token_centers(*, cube_center, cube_edge: float, token_grid: int) -> jax.Array:
+  """[T^3, 3] float32 token centres of a canonical cube in world coordinates.
+
+  Tokens are flattened in C order of ``[x, y, z]`` (like
+  ``matisse_jax.sim.voxelize``).
+
+  Args:
+    cube_center: [3] centre of the object's canonical cube.
+    cube_edge: edge length of the cube (> 0).
+    token_grid: T, tokens per axis.
+  """
+  steps = (jnp.arange(token_grid, dtype=jnp.float32) + 0.5) / token_grid - 0.5
+  grid = jnp.stack(jnp.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
+  return jnp.asarray(cube_center, jnp.float32) + jnp.float32(cube_edge) * grid
+
+
+def pool_occupancy(occupancy: jax.Array, token_grid: int) -> jax.Array:
+  """Token occupancy [T^3] of a grid [G, G, G]: a token is occupied when any cell is."""
+  size = occupancy.shape[0]
+  pool = size // token_grid
+  blocks = occupancy.reshape(token_grid, pool, token_grid, pool, token_grid, pool)
+  return jnp.any(blocks, axis=(1, 3, 5)).reshape(-1)
+
+
+@functools.partial(jax.jit, static_argnames=("token_grid", "token_size", "metric",
+                                             "visibility"))
+def _score_step(cameras, centers, occupied, uncertainty, acquired, acquired_mask, available,
+                lam, ell, center, *, token_grid, token_size, metric, visibility):
+  """Gains, exploration factors, scores [N] and the greedy choice [] of one step."""
+  grid = occupied.reshape((token_grid,) * 3)
+  occluders = mj.exposed_tokens(grid).reshape(1, -1)
+  gains = mj.scene_gains(cameras, centers[None], occupied[None], uncertainty[None],
+                         jnp.ones((1,), bool), token_size=token_size, occluders=occluders,
+                         **dict(visibility))
+  factor = mj.exploration_factor(cameras.center, acquired, acquired_mask, lam=lam, ell=ell,
+                                 metric=metric, center=center)
+  scores = gains * factor
+  return gains, factor, scores, mj.greedy_select(scores, available)
+
+
+def _as_image(value, index: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+  """An image [3, H, W] float32 tensor (and an optional mask [H, W]) from render_view."""
+  mask = None
+  if isinstance(value, tuple):
+    if len(value) != 2:
+      raise ValueError(f"render_view({index}) must return an image or (image, mask)")
+    value, mask = value
+  converted = []
+  for item in (value, mask):
+    if item is None or isinstance(item, torch.Tensor):
+      converted.append(item)
+    elif isinstance(item, jax.Array):
+      converted.append(to_torch(item, on_copy="allow"))
+    else:
+      converted.append(torch.from_numpy(np.array(item)))
+  image, mask = converted
+  if image.dim() != 3 or image.shape[0] != 3:
+    raise ValueError(f"render_view({index}) must give an image of shape [3, H, W], got "
+                     f"{tuple(image.shape)}")
+  if mask is not None and tuple(mask.shape) != tuple(image.shape[1:]):
+    raise ValueError(f"render_view({index}) mask must have shape {tuple(image.shape[1:])}, "
+                     f"got {tuple(mask.shape)}")
+  return image.to(torch.float32), None if mask is None else mask.to(torch.bool)
+
+
+def _generator_device(generator) -> torch.device:
+  if isinstance(generator, torch.nn.Module):
+    for parameter in generator.parameters():
+      return parameter.device
+  return torch.device("cpu")
+
+
+def plan_with_generator(generator: SparseStructureGenerator,
+                        render_view: Callable[[int], object], cameras: mj.Camera, *,
+                        cube_center, cube_edge: float, budget: int = 5, first: int = 0,
+                        valid=None, alpha: float = 1.0, lam: float = 0.5, ell: float = 0.5,
+                        metric: str = "euclidean", center=None, tau_occ: float = 0.1,
+                        memory_depth: int = 5, evidence_backend: str = "jax",
+                        on_copy: str = "warn", device: torch.device | None = None,
+                        visibility: dict | None = None) -> PlanResult:
+  """Plans views of one object with a torch generator, step by step.
+
+  See the module docstring for the loop and what it does and does not model.
+
+  Args:
+    generator: a :class:`bridges.SparseStructureGenerator` (torch).
+    render_view: ``render_view(index)`` gives candidate ``index``'s image
+      [3, H, W] float in [0, 1] (torch, NumPy or JAX), or ``(image, mask)``
+      with a [H, W] bool mask. Called once per acquired view.
+    cameras: a :class:`matisse_jax.Camera` of batch shape [N], the candidates
+      (world coordinates).
+    cube_center: [3] centre of the object's canonical cube (world).
+    cube_edge: edge length of the canonical cube (> 0); poses are mapped to
+      the canonical frame, where the cube is ``[-0.5, 0.5]^3``.
+    budget: the most views to acquire, the first included (>= 1).
+    first: index of the first view.
+    valid: optional [N] bool, which candidates may be chosen (default all).
+    alpha: prior pseudo-evidence (> 0).
+    lam: exploration strength in [0, 1].
+    ell: exploration length scale (metres, or radians for ``"angular"``).
+    metric: ``"euclidean"`` or ``"angular"`` pose distance.
+    center: [3] scene centre for ``"angular"``.
+    tau_occ: occupancy-stability threshold (0 disables the stability stop).
+    memory_depth: D, evidence slots per token.
+    evidence_backend: where evidence is computed when the generator returns
+      attention logits: ``"jax"`` (after a zero-copy transfer of the logits)
+      or ``"torch"``.
+    on_copy: the :func:`bridges.to_jax` policy for the generator's outputs.
+    device: torch device for the generator's inputs (default: the device of
+      the generator's first parameter, or the CPU).
+    visibility: optional options of the token depth buffer
+      (``buffer_size``, ``splats``, ``footprint_scale``).
+
+  Returns:
+    A :class:`PlanResult`.
+  """
+  if not isinstance(generator, SparseStructureGenerator):
+    raise ValueError("generator must be callable and have token_grid and grid_size "
+                     "(bridges.SparseStructureGenerator)")
+  if not callable(render_view):
+    raise ValueError("render_view must be callable")
+  if not isinstance(cameras, mj.Camera) or len(cameras.batch_shape) != 1:
+    raise ValueError("cameras must be a matisse_jax.Camera with batch shape [N]")
+  if evidence_backend not in EVIDENCE_BACKENDS:
+    raise ValueError(f"evidence_backend must be one of {EVIDENCE_BACKENDS}, got "
+                     f"{evidence_backend!r}")
+  num_candidates = cameras.batch_shape[0]
+  token_grid = int(generator.token_grid)
+  grid_size = int(generator.grid_size)
+  if token_grid < 1 or grid_size % token_grid:
+    raise ValueError(f"generator.grid_size ({grid_size}) must be a multiple of "
+                     f"generator.token_grid ({token_grid})")
+  budget = _checks.check_static_int("budget", budget, minimum=1)
+  first = _checks.check_static_int("first", first, minimum=0)
+  if first >= num_candidates:
+    raise ValueError(f"first must index the {num_candidates} candidates, got {first}")
+  cube_edge = float(cube_edge)
+  if not cube_edge > 0:
+    raise ValueError(f"cube_edge must be > 0, got {cube_edge}")
+  cube_center_np = np.asarray(cube_center, np.float32)
+  if cube_center_np.shape != (3,):
+    raise ValueError(f"cube_center must have shape (3,), got {cube_center_np.shape}")
+  if not alpha > 0:
+    raise ValueError(f"alpha must be > 0, got {alpha}")
+  valid = (jnp.ones((num_candidates,), bool) if valid is None
+           else jnp.asarray(valid))
+  _checks.check_bool("valid", valid)
+  _checks.check_shape("valid", valid, (num_candidates,))
+  visibility = tuple(sorted((visibility or {}).items()))
+  device = _generator_device(generator) if device is None else torch.device(device)
+  num_tokens = token_grid ** 3
+  token_size = cube_edge / token_grid
+  centers = world_token_centers(cube_center=cube_center_np, cube_edge=cube_edge,
+                                token_grid=token_grid)
+  alpha_j = jnp.float32(alpha)
+  tau = jnp.float32(tau_occ)
+  lam_j, ell_j = jnp.float32(lam), jnp.float32(ell)
+  center_j = None if center is None else jnp.asarray(center, jnp.float32)
+
+  # Candidate poses in the generator's canonical frame, once (zero-copy out).
+  poses = to_torch(cameras.world_from_camera, on_copy="allow").clone()
+  poses[:, :3, 3] = (poses[:, :3, 3] - torch.from_numpy(cube_center_np)) / cube_edge
+  poses = poses.to(device)
+  intrinsics = to_torch(cameras.intrinsics, on_copy="allow").to(device)
+  positions = np.asarray(cameras.center)
+
+  selected = [first]
+  images, masks = [], []
+  steps = []
+  previous = None
+  render_s = _render(render_view, first, images, masks)
+  while True:
+    timings = dict(render=render_s)
+    copies = 0
+    frames = torch.tensor(selected, dtype=torch.int64)
+    index = frames.to(device)
+    views = ViewBatch(
+        images=torch.stack(images).to(device), world_from_camera=poses[index],
+        intrinsics=intrinsics[index],
+        masks=None if any(m is None for m in masks) else torch.stack(masks).to(device),
+        frames=frames)
+    start = time.perf_counter()
+    with torch.no_grad():
+      output = generator(views)
+    _synchronize(device)
+    timings["generator"] = time.perf_counter() - start
+    check_generator_output(output, num_views=len(selected), token_grid=token_grid,
+                           grid_size=grid_size)
+
+    start = time.perf_counter()
+    evidence, features, occupancy_logits, step_copies = _outputs_to_jax(
+        output, evidence_backend=evidence_backend, on_copy=on_copy)
+    copies += step_copies
+    jax.block_until_ready((evidence, features, occupancy_logits))
+    timings["transfer"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    memory = mj.memory_init(num_tokens, memory_depth)
+    for row, frame in enumerate(selected):
+      memory = mj.memory_update(memory, evidence[row:row + 1], jnp.array([frame], jnp.int32))
+    uncertainty = mj.evidential_uncertainty(mj.total_evidence(memory), alpha_j)
+    occupancy = occupancy_logits > 0
+    token_occupancy = pool_occupancy(occupancy, token_grid)
+    jax.block_until_ready((uncertainty, token_occupancy))
+    timings["memory"] = time.perf_counter() - start
+
+    change, stable = None, False
+    if previous is not None:
+      change = float(mj.occupancy_change(previous, occupancy))
+      stable = bool(mj.is_stable(previous, occupancy, tau_occ=tau, has_previous=True))
+    previous = occupancy
+
+    nan = np.full((num_candidates,), np.nan, np.float32)
+    stop = "stable" if stable else "budget" if len(selected) >= budget else None
+    if stop is None:
+      start = time.perf_counter()
+      acquired = np.zeros((budget, 3), np.float32)
+      acquired[:len(selected)] = positions[selected]
+      acquired_mask = np.arange(budget) < len(selected)
+      taken = np.zeros((num_candidates,), bool)
+      taken[selected] = True
+      available = valid & ~jnp.asarray(taken)
+      gains, factor, scores, choice = _score_step(
+          cameras, centers, token_occupancy, uncertainty, jnp.asarray(acquired),
+          jnp.asarray(acquired_mask), available, lam_j, ell_j, center_j,
+          token_grid=token_grid, token_size=token_size, metric=metric, visibility=visibility)
+      choice = int(choice)
+      timings["plan"] = time.perf_counter() - start
+      gains, factor, scores = (np.asarray(x) for x in (gains, factor, scores))
+      if choice < 0:
+        stop = "no_candidates"
+    else:
+      gains = factor = scores = nan
+      choice = -1
+      timings["plan"] = 0.0
+    steps.append(PlanStep(views=tuple(selected), choice=choice if stop is None else -1,
+                          scores=scores, gains=gains, exploration=factor,
+                          occupancy_change=change, stable=stable, timings=timings,
+                          copies=copies))
+    if stop is not None:
+      break
+    selected.append(choice)
+    render_s = _render(render_view, choice, images, masks)
+
+  fused = mj.fuse_features(evidence, features)
+  return PlanResult(selected=tuple(selected), stop_reason=stop, steps=tuple(steps),
+                    memory=memory, evidence=evidence, uncertainty=uncertainty,
+                    occupancy=occupancy, token_occupancy=token_occupancy,
+                    fused_features=fused)
+
+
+def _render(render_view, index, images, masks) -> float:
+  start = time.perf_counter()
+  image, mask = _as_image(render_view(index), index)
+  if images and tuple(image.shape) != tuple(images[0].shape):
+    raise ValueError(f"render_view({index}) gave shape {tuple(image.shape)}, the first view "
+                     f"{tuple(images[0].shape)}")
+  images.append(image)
+  masks.append(mask)
+  return time.perf_counter() - start
+
+
+def _synchronize(device: torch.device) -> None:
+  if device.type == "cuda":
+    torch.cuda.synchronize(device)
+
+
+def _outputs_to_jax(output: GeneratorOutput, *, evidence_backend: str, on_copy: str):
+  """Evidence [V, Q], features [V, Q, C] and occupancy logits [G, G, G] as JAX arrays."""
+  copies = 0
+
+  def move(tensor):
+    nonlocal copies
+    array, report = to_jax(tensor, on_copy=on_copy, dtype_policy="cast", return_report=True)
+    copies += int(report.copied)
+    return array
+
+  if output.evidence is not None:
+    evidence = move(output.evidence)
+  elif evidence_backend == "torch":
+    evidence = move(mass_relative_evidence(output.attention_logits,
+                                           patch_start=output.patch_start,
+                                           patch_end=output.patch_end))
+  else:
+    evidence = mass_relative_evidence_jax(move(output.attention_logits),
+                                          patch_start=output.patch_start,
+                                          patch_end=output.patch_end)
+  features = move(output.token_features)
+  occupancy_logits = move(output.occupancy_logits)
+  return evidence.astype(jnp.float32), features, occupancy_logits, copies

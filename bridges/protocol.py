@@ -1,0 +1,138 @@
+"""The generator protocol for the sparse-structure stage (torch side).
+
+A generator takes a batch of V posed views of one object and returns, per
+view, evidence for each of its Q = T^3 shape tokens (or the raw cross-
+attention logits that the evidence is computed from), per-view token
+features, and the decoded occupancy logits of the reconstruction from all
+V views. :func:`bridges.plan_with_generator` runs it in torch and plans in
+JAX.
+
+Frames: poses are given in the object's canonical frame, where the
+canonical cube is ``[-0.5, 0.5]^3`` (edge 1, centred at the origin); the
+planner maps world poses into it. Tokens and occupancy cells are indexed
+``[x, y, z]`` over that cube and flattened in C order, like
+``matisse_jax.sim.voxelize``. Cameras use OpenCV axes (x right, y down, z
+forward), like :class:`matisse_jax.Camera`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Protocol, runtime_checkable
+
+import torch
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewBatch:
+  """V posed views of one object (torch tensors on one device).
+
+  Attributes:
+    images: [V, 3, H, W] float32 RGB in [0, 1].
+    world_from_camera: [V, 4, 4] float32 camera-to-canonical rigid transforms.
+    intrinsics: [V, 3, 3] float32 pinhole intrinsics in pixels.
+    masks: optional [V, H, W] bool object masks.
+    frames: [V] int64 frame (candidate) index of each view.
+  """
+
+  images: torch.Tensor  # [V, 3, H, W]
+  world_from_camera: torch.Tensor  # [V, 4, 4]
+  intrinsics: torch.Tensor  # [V, 3, 3]
+  masks: torch.Tensor | None = None  # [V, H, W]
+  frames: torch.Tensor | None = None  # [V]
+
+  @property
+  def num_views(self) -> int:
+    return self.images.shape[0]
+
+  @property
+  def image_size(self) -> tuple[int, int]:
+    """``(H, W)``."""
+    return tuple(self.images.shape[-2:])
+
+
+@dataclasses.dataclass(frozen=True)
+class GeneratorOutput:
+  """What a sparse-structure generator returns for V views.
+
+  Give ``evidence`` or ``attention_logits`` (with the patch range); when both
+  are given, ``evidence`` is used.
+
+  Attributes:
+    token_features: [V, Q, C] float per-view token features V_v[q] (C = 8 in
+      SAM3D's shape latent).
+    occupancy_logits: [G, G, G] float decoded occupancy logits of the
+      reconstruction from all V views (occupied where > 0; G = 64).
+    evidence: optional [V, Q] float evidence M_v[q] >= 0.
+    attention_logits: optional [V, H, Q, L] or [V, B, H, Q, L] float
+      pre-softmax cross-attention logits.
+    patch_start: first image-patch condition token (with ``attention_logits``).
+    patch_end: end (exclusive) of the image-patch tokens.
+  """
+
+  token_features: torch.Tensor  # [V, Q, C]
+  occupancy_logits: torch.Tensor  # [G, G, G]
+  evidence: torch.Tensor | None = None  # [V, Q]
+  attention_logits: torch.Tensor | None = None  # [V, H, Q, L] or [V, B, H, Q, L]
+  patch_start: int | None = None
+  patch_end: int | None = None
+
+
+@runtime_checkable
+class SparseStructureGenerator(Protocol):
+  """A torch generator of the sparse-structure stage.
+
+  Attributes:
+    token_grid: T, tokens per axis (16 in SAM3D; Q = T^3).
+    grid_size: G, occupancy cells per axis (64 in SAM3D); a multiple of T.
+  """
+
+  token_grid: int
+  grid_size: int
+
+  def __call__(self, views: ViewBatch) -> GeneratorOutput:
+    """Runs the generator on V views (see :class:`GeneratorOutput`)."""
+    ...
+
+
+def check_generator_output(output: GeneratorOutput, *, num_views: int, token_grid: int,
+                           grid_size: int) -> None:
+  """Checks the shapes and dtypes of a :class:`GeneratorOutput`.
+
+  Args:
+    output: what the generator returned.
+    num_views: V, the number of views given to it.
+    token_grid: T (Q = T^3).
+    grid_size: G.
+
+  Raises:
+    ValueError: naming the first field that does not match.
+  """
+  if not isinstance(output, GeneratorOutput):
+    raise ValueError(f"the generator must return a GeneratorOutput, got "
+                     f"{type(output).__name__}")
+  num_tokens = token_grid ** 3
+
+  def floating(name, value, shape):
+    if not isinstance(value, torch.Tensor) or not value.dtype.is_floating_point:
+      raise ValueError(f"output.{name} must be a floating-point torch.Tensor")
+    if len(value.shape) != len(shape) or any(
+        want is not None and want != got for want, got in zip(shape, value.shape)):
+      spec = tuple("*" if s is None else s for s in shape)
+      raise ValueError(f"output.{name} must have shape {spec}, got {tuple(value.shape)}")
+
+  floating("token_features", output.token_features, (num_views, num_tokens, None))
+  floating("occupancy_logits", output.occupancy_logits, (grid_size,) * 3)
+  if output.evidence is not None:
+    floating("evidence", output.evidence, (num_views, num_tokens))
+  elif output.attention_logits is not None:
+    logits = output.attention_logits
+    rank = logits.dim() if isinstance(logits, torch.Tensor) else 0
+    floating("attention_logits", logits,
+             (num_views,) + (None,) * (rank - 3) + (num_tokens, None) if rank in (4, 5)
+             else (num_views, None, num_tokens, None))
+    if output.patch_start is None or output.patch_end is None:
+      raise ValueError("output.patch_start and output.patch_end are required with "
+                       "attention_logits")
+  else:
+    raise ValueError("output must carry evidence or attention_logits")

@@ -1,0 +1,56 @@
+"""The bridges package's curated API, and the torch boundary of matisse_jax."""
+
+import inspect
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import bridges  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+  # The tensors here are small: one intra-op thread is faster, and it keeps
+  # the run from oversubscribing a loaded 2-core machine.
+  threads = torch.get_num_threads()
+  torch.set_num_threads(1)
+  yield
+  torch.set_num_threads(threads)
+
+
+CONTRACT = ("to_jax", "to_torch", "TransferReport", "transfer_stats", "mass_relative_evidence",
+            "mass_relative_evidence_jax", "SparseStructureGenerator", "GeneratorOutput",
+            "ViewBatch", "ReferenceGenerator", "plan_with_generator", "attention_evidence",
+            "CrossAttentionRecorder", "find_cross_attention")
+
+
+def test_all_is_sorted_unique_and_documented():
+  assert list(bridges.__all__) == sorted(set(bridges.__all__))
+  for name in bridges.__all__:
+    assert inspect.getdoc(getattr(bridges, name)), f"{name} has no docstring"
+
+
+def test_the_issue_contract_is_exported():
+  assert not [name for name in CONTRACT if name not in bridges.__all__]
+
+
+def test_matisse_jax_imports_without_torch():
+  code = "import sys, matisse_jax; assert 'torch' not in sys.modules, 'torch was imported'"
+  subprocess.run([sys.executable, "-c", code], check=True, cwd=pathlib.Path(__file__).parents[1])
+
+
+def test_the_jax_evidence_module_does_not_use_torch():
+  source = pathlib.Path(bridges.__file__).with_name("evidence_jax.py").read_text()
+  assert "import torch" not in source and "from torch" not in source
+
+
+def test_the_gpu_check_script_dry_runs_on_the_cpu(capsys):
+  # The CUDA checks themselves need a GPU; this runs the same script on the
+  # CPU so that its own code is exercised (the CUDA-only checks are skipped).
+  from bridges import gpu_check
+  assert gpu_check.main(["--device", "cpu"]) == 0
+  assert "skipped" in capsys.readouterr().out

@@ -1,0 +1,116 @@
+"""The reference torch generator: deterministic, protocol-conformant, camera-aware."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import matisse_jax as mj  # noqa: E402
+
+import bridges  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+  # The tensors here are small: one intra-op thread is faster, and it keeps
+  # the run from oversubscribing a loaded 2-core machine.
+  threads = torch.get_num_threads()
+  torch.set_num_threads(1)
+  yield
+  torch.set_num_threads(threads)
+
+
+def views_on_a_circle(num_views, *, radius=1.5, size=64, fov=40.0, seed=0, masks=False):
+  """V views on a circle around the canonical cube, looking at its centre."""
+  angles = np.linspace(0.0, 2.0 * np.pi, num_views, endpoint=False)
+  eyes = np.stack([radius * np.cos(angles), radius * np.sin(angles),
+                   np.full(num_views, 0.5)], axis=-1).astype(np.float32)
+  poses = np.array(mj.look_at(eyes, np.zeros(3, np.float32)))
+  intrinsics = np.broadcast_to(np.array(mj.pinhole_intrinsics(size, size, fov_x_deg=fov)),
+                               (num_views, 3, 3)).copy()
+  generator = torch.Generator().manual_seed(seed)
+  images = torch.rand(num_views, 3, size, size, generator=generator)
+  mask = torch.ones(num_views, size, size, dtype=torch.bool) if masks else None
+  return bridges.ViewBatch(images=images, world_from_camera=torch.from_numpy(poses),
+                           intrinsics=torch.from_numpy(intrinsics), masks=mask,
+                           frames=torch.arange(num_views))
+
+
+@pytest.fixture(scope="module")
+def generator():
+  return bridges.ReferenceGenerator()
+
+
+@pytest.fixture(scope="module")
+def output(generator):
+  return generator(views_on_a_circle(8))
+
+
+def test_it_satisfies_the_protocol_and_its_shapes(generator, output):
+  assert isinstance(generator, bridges.SparseStructureGenerator)
+  bridges.check_generator_output(output, num_views=8, token_grid=16, grid_size=64)
+  assert output.token_features.shape == (8, 4096, 8)
+  assert output.occupancy_logits.shape == (64, 64, 64)
+  assert output.evidence.shape == (8, 4096)
+  assert torch.all(output.evidence >= 0)
+  assert not output.evidence.requires_grad
+
+
+def test_weights_are_seeded_and_the_global_rng_is_untouched(output):
+  state = torch.random.get_rng_state()
+  again = bridges.ReferenceGenerator(seed=0)
+  assert torch.equal(state, torch.random.get_rng_state())
+  other = bridges.ReferenceGenerator(seed=1)
+  views = views_on_a_circle(8)
+  torch.testing.assert_close(again(views).evidence, output.evidence, rtol=0, atol=0)
+  assert not torch.allclose(other(views).evidence, output.evidence)
+
+
+def test_evidence_comes_from_its_own_cross_attention(generator):
+  views = views_on_a_circle(4)
+  raw = bridges.ReferenceGenerator(return_logits=True)(views)
+  assert raw.evidence is None and raw.attention_logits.shape == (4, 2, 4096, 69)
+  assert (raw.patch_start, raw.patch_end) == (5, 69)
+  expected = bridges.mass_relative_evidence(raw.attention_logits, patch_start=5, patch_end=69)
+  torch.testing.assert_close(generator(views).evidence, expected)
+
+
+def test_attention_follows_the_camera(generator):
+  views = views_on_a_circle(8)
+  raw = bridges.ReferenceGenerator(return_logits=True)(views)
+  uv, inside = generator.project(views)
+  attention = torch.softmax(raw.attention_logits, dim=-1)[..., 5:].mean(dim=1)  # [V, Q, 64]
+  peak = attention.argmax(dim=-1)
+  row = ((uv[..., 1] + 1) / 2 * 8).clamp(0, 7.999).floor().long()
+  col = ((uv[..., 0] + 1) / 2 * 8).clamp(0, 7.999).floor().long()
+  near = ((peak // 8 - row).abs() <= 1) & ((peak % 8 - col).abs() <= 1)
+  assert near[inside].float().mean() > 0.5  # chance: at most 9 / 64
+  evidence = generator(views).evidence
+  assert evidence[inside].mean() > 5 * evidence[~inside].mean()
+
+
+def test_masks_and_other_image_sizes():
+  views = views_on_a_circle(2, masks=True)
+  generator = bridges.ReferenceGenerator()
+  torch.testing.assert_close(generator(views).evidence,
+                             generator(views_on_a_circle(2)).evidence)
+  small = bridges.ReferenceGenerator(image_size=(32, 32))
+  out = small(views_on_a_circle(2, size=32))
+  assert out.evidence.shape == (2, 4096)
+  with pytest.raises(ValueError, match="images"):
+    small(views_on_a_circle(2, size=64))
+
+
+def test_occupancy_is_a_blob_that_depends_on_the_views(generator, output):
+  occupied = output.occupancy_logits > 0
+  assert 0.02 < occupied.float().mean() < 0.5
+  assert bool(occupied[32, 32, 32]) and not bool(occupied[0, 0, 0])
+  fewer = generator(views_on_a_circle(8, seed=5)).occupancy_logits > 0
+  assert not torch.equal(fewer, occupied)
+
+
+def test_invalid_configuration_is_named():
+  with pytest.raises(ValueError, match="grid_size"):
+    bridges.ReferenceGenerator(grid_size=32)
+  with pytest.raises(ValueError, match="image_size"):
+    bridges.ReferenceGenerator(image_size=(60, 64))
