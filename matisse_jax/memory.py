@@ -106,9 +106,12 @@ def memory_update(memory: EvidenceMemory, evidence, frames) -> EvidenceMemory:
   the smaller frame index; empty slots come last. New scores of exactly 0 are
   not votes and never occupy a slot (see the module docstring).
 
-  Fully vectorized (no loops over tokens or views) and unbatched: ``vmap`` it
-  over objects. Under a trace the value checks are skipped; there, a view
-  with a negative frame index or a NaN score is ignored.
+  Vectorized over tokens (the views are inserted one after the other, a
+  short loop over V, never over tokens) and unbatched: ``vmap`` it over
+  objects. The memory must meet the row invariant of :class:`EvidenceMemory`,
+  as every memory made by :func:`memory_init` and this function does. Under
+  a trace the value checks are skipped; there, a view with a negative frame
+  index or a NaN score is ignored.
 
   Args:
     memory: an unbatched :class:`EvidenceMemory` with fields [Q, D].
@@ -136,39 +139,148 @@ def memory_update(memory: EvidenceMemory, evidence, frames) -> EvidenceMemory:
   return _update(memory, evidence, frames)
 
 
+# Views inserted by one unrolled block of the update kernel. A batch with more
+# views runs as a loop over blocks of this many (compile time grows with the
+# unrolled length; each loop step costs a few microseconds on CPU).
+_VIEWS_PER_BLOCK = 8
+
+# Up to this depth, the rank and the matching slot of a new view come out of
+# one integer sum (see _insert_view); deeper memories use two sums.
+_MAX_PACKED_DEPTH = 1 << 13
+
+# A frame that never matches a slot, used for the views that are not votes.
+_NO_FRAME = np.iinfo(np.int32).max
+
+
+def _key_dtype(dtype) -> np.dtype:
+  """The signed integer type as wide as the float ``dtype``."""
+  return np.dtype(f"int{8 * np.dtype(dtype).itemsize}")
+
+
+def _insert_view(score: jax.Array, frame: jax.Array, key: jax.Array,
+                 view_frame: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Inserts one view into every token's sorted slot list.
+
+  Scores are handled as the bit patterns of non-negative floats, which order
+  as the floats do; a slot then beats the new entry, (score desc, frame asc),
+  iff ``score + (frame < view_frame) > key``, with no separate tie test.
+
+  Per token, the beaten slots form a prefix whose length ``rank`` is where the
+  new entry goes, and ``match`` is the slot already holding the view's frame
+  (D if none). If ``match < rank`` the stored score of that frame is higher
+  and nothing changes; otherwise the entry is written at ``rank`` and the
+  slots ``rank .. match - 1`` move down one, which drops the old entry of the
+  frame (or the last slot when the frame is new). A view that is not a vote
+  has ``key`` 0 and a frame that never matches, so every slot beats it
+  (filled slots have a score > 0, empty ones frame -1 < view_frame) and
+  ``rank = D``: nothing changes.
+
+  Each of the D rows is a long elementwise loop over Q. As plain elementwise
+  code, XLA would fuse the views into one loop that recomputes the earlier
+  views per element (exponentially in V); the two integers per token come
+  from a sum over the D rows instead, a reduction that XLA:CPU does not fuse
+  into its consumers, so the rows of every view are materialized once.
+
+  Args:
+    score: [D, Q] integer bit patterns of the slot scores (0 when empty).
+    frame: [D, Q] int32 slot frames (``EMPTY`` when empty).
+    key: [Q] integer bit patterns of the view's scores, 0 where not a vote.
+    view_frame: int32 scalar frame of the view, ``_NO_FRAME`` if not a vote.
+
+  Returns:
+    The updated ``(score, frame)``, both [D, Q].
+  """
+  depth = score.shape[0]
+  slot = jnp.arange(depth, dtype=jnp.int32)[:, None]  # [D, 1]
+  beaten = (score + (frame < view_frame).astype(score.dtype)) > key  # [D, Q]
+  match = frame == view_frame  # [D, Q], at most one per token
+  if depth <= _MAX_PACKED_DEPTH:
+    # code = rank + ((match - D) << bits) where a slot matches, else rank; so
+    # rank = its low bits and (slot <= match) <=> code >= (slot - D) << bits.
+    bits = depth.bit_length()  # 2**bits > D >= rank
+    code = jnp.sum(jnp.where(match, (slot - depth) << bits, 0) + beaten.astype(jnp.int32),
+                   axis=0, dtype=jnp.int32)  # [Q]
+    rank = code & ((1 << bits) - 1)
+    up_to_match = code >= ((slot - depth) << bits)  # [D, Q]
+  else:
+    rank = jnp.sum(beaten, axis=0, dtype=jnp.int32)
+    up_to_match = jnp.sum(jnp.where(match, slot - depth, 0), axis=0, dtype=jnp.int32) >= (
+        slot - depth)
+  put = (slot == rank) & up_to_match  # [D, Q]
+  moved = (slot > rank) & up_to_match
+  score_above = jnp.concatenate([score[:1], score[:-1]], axis=0)  # slot d - 1
+  frame_above = jnp.concatenate([frame[:1], frame[:-1]], axis=0)
+  score = jnp.where(put, key, jnp.where(moved, score_above, score))
+  frame = jnp.where(put, view_frame, jnp.where(moved, frame_above, frame))
+  return score, frame
+
+
+def _insert_views(score, frame, keys, frames):
+  """Inserts the views ``keys`` [V, Q], ``frames`` [V] in order (unrolled)."""
+  for view in range(keys.shape[0]):
+    score, frame = _insert_view(score, frame, keys[view], frames[view])
+  return score, frame
+
+
 @jax.jit
 def _update(memory: EvidenceMemory, evidence: jax.Array, frames: jax.Array) -> EvidenceMemory:
-  """The update kernel over [Q, n] candidates, n = D + V."""
-  depth = memory.depth
-  num_views, num_tokens = evidence.shape
-  score = jnp.concatenate([memory.evidence, evidence.T], axis=1)  # [Q, n]
-  frame = jnp.concatenate(
-      [memory.frames.astype(jnp.int32),
-       jnp.broadcast_to(frames[None, :], (num_tokens, num_views))], axis=1)  # [Q, n]
-  valid = jnp.concatenate(
-      [memory.frames != EvidenceMemory.EMPTY, (evidence.T > 0) & (frames[None, :] >= 0)],
-      axis=1)  # [Q, n]
+  """The update kernel: the V views are inserted into the slots one by one.
 
-  # Pairwise comparisons of the n = D + V candidates of each token (i, then
-  # j); with n ~ 13 this is much cheaper than two keyed sorts.
-  position = jnp.arange(score.shape[1])
-  s_i, s_j = score[:, :, None], score[:, None, :]  # [Q, n, 1], [Q, 1, n]
-  f_i, f_j = frame[:, :, None], frame[:, None, :]
-  # A candidate is a repeat if another valid candidate of the same frame has a
-  # higher score (or the same score and an earlier position).
-  earlier = position[None, :] < position[:, None]  # [n, n]
-  repeat = jnp.any(valid[:, None, :] & (f_j == f_i) & ((s_j > s_i) | ((s_j == s_i) & earlier)),
-                   axis=2)  # [Q, n]
-  keep = valid & ~repeat
-  # The kept candidates have distinct frames, so (score desc, frame asc) is a
-  # strict order on them and the ranks below are distinct.
-  beats = keep[:, None, :] & ((s_j > s_i) | ((s_j == s_i) & (f_j < f_i)))  # [Q, n, n]
-  rank = jnp.sum(beats, axis=2, dtype=jnp.int32)  # [Q, n]
-  slot = keep[:, :, None] & (rank[:, :, None] == jnp.arange(depth))  # [Q, n, D]
-  new_evidence = jnp.sum(jnp.where(slot, score[:, :, None], 0), axis=1)  # [Q, D]
-  new_frames = jnp.max(jnp.where(slot, frame[:, :, None], EvidenceMemory.EMPTY), axis=1)
-  return EvidenceMemory(evidence=new_evidence.astype(memory.evidence.dtype),
-                        frames=new_frames.astype(jnp.int32))
+  Inserting the views one after the other, keeping the D best after each,
+  gives the same memory as merging the D + V candidates at once. Per token,
+  let U_t map every frame of the old slots and of the first t views to its
+  best score, and S_t be the D best entries of U_t (a strict order: the
+  frames are distinct). A frame of U_t outside S_t is beaten by all D entries
+  of S_t. View t + 1, (s, g), changes only the entry of g, raising or adding
+  it, so every other entry outside S_t is still beaten by D entries and the
+  D best of U_{t+1} are among S_t and (s, g): what the insertion computes.
+  If g was dropped earlier with a score a >= s, U does not change and (s, g)
+  ranks after the D entries of S_t, so nothing is inserted; if s > a, the old
+  entry of g is not in S_t and g is inserted like a new frame. In short, the
+  D-th best score of a token never decreases, so a dropped entry could never
+  re-enter the D best of the whole merge.
+
+  The rows are kept in a [D, Q] layout (Q minor), so all the work is
+  elementwise over Q, which XLA:CPU vectorizes well. This relies on the input
+  memory meeting the row invariant of :class:`EvidenceMemory`.
+  """
+  dtype = memory.evidence.dtype
+  key_dtype = _key_dtype(dtype)
+  num_views, num_tokens = evidence.shape
+  # Votes are told apart on the bits, in integers: XLA:CPU treats subnormal
+  # floats as 0 in float comparisons, the reference loop does not. Negative
+  # scores (sign bit set) and NaNs (above +inf) are no votes.
+  keys = jax.lax.bitcast_convert_type(evidence, key_dtype)  # [V, Q]
+  inf_bits = jax.lax.bitcast_convert_type(jnp.asarray(jnp.inf, dtype), key_dtype)
+  vote = (keys > 0) & (keys <= inf_bits) & (frames[:, None] >= 0)
+  keys = jnp.where(vote, keys, 0)
+  frames = jnp.where(frames >= 0, frames, _NO_FRAME)
+  filled = memory.frames != EvidenceMemory.EMPTY
+  score = jnp.where(filled, jax.lax.bitcast_convert_type(memory.evidence, key_dtype), 0).T
+  frame = memory.frames.astype(jnp.int32).T  # [D, Q]
+  if num_views <= _VIEWS_PER_BLOCK:
+    score, frame = _insert_views(score, frame, keys, frames)
+  else:
+    # Padding views have key 0: they are no votes. Each loop step reads its
+    # block from the carry, where the previous step put it, so that the
+    # unrolled rows index it statically (a dynamic view index inside the row
+    # loops keeps XLA:CPU from vectorizing them).
+    num_blocks = -(-num_views // _VIEWS_PER_BLOCK)
+    block_size = -(-num_views // num_blocks)  # <= _VIEWS_PER_BLOCK, least padding
+    pad = num_blocks * block_size - num_views
+    keys = jnp.pad(keys, ((0, pad), (0, 0))).reshape(num_blocks, block_size, num_tokens)
+    frames = jnp.pad(frames, (0, pad), constant_values=_NO_FRAME).reshape(num_blocks, block_size)
+
+    def step(block, carry):
+      score, frame, block_keys, block_frames = carry
+      score, frame = _insert_views(score, frame, block_keys, block_frames)
+      following = jnp.minimum(block + 1, num_blocks - 1)
+      return score, frame, keys[following], frames[following]
+
+    score, frame, _, _ = jax.lax.fori_loop(0, num_blocks, step,
+                                           (score, frame, keys[0], frames[0]))
+  return EvidenceMemory(evidence=jax.lax.bitcast_convert_type(score.T, dtype),
+                        frames=frame.T)
 
 
 def memory_vote(memory: EvidenceMemory, k: int, *, num_frames: int | None = None) -> jax.Array:

@@ -10,6 +10,7 @@ from hypothesis.extra import numpy as hnp
 
 from benchmarks._reference_memory import (reference_accumulated, reference_update,
                                           reference_vote)
+from matisse_jax import memory as memory_module
 from matisse_jax.memory import (EvidenceMemory, accumulated_evidence, fuse_features,
                                 memory_init, memory_update, memory_vote, posterior,
                                 total_evidence)
@@ -216,6 +217,61 @@ def test_vmap_over_objects_equals_a_loop():
   votes = jax.vmap(memory_vote, in_axes=(0, None))(batched, 4)
   for i, memory in enumerate(memories):
     np.testing.assert_array_equal(np.asarray(votes[i]), np.asarray(memory_vote(memory, 4)))
+
+
+@pytest.mark.parametrize("num_views", [9, 13, 20])
+def test_long_batches_match_reference_loop(num_views):
+  # More views than one unrolled block of the kernel: the loop over blocks,
+  # with a padded last block; frames repeat within and across the batches.
+  for seed in range(3):
+    stream = _stream(seed, num_tokens=21, num_views=num_views, steps=3, num_frames=7,
+                     ties=seed != 1)
+    memory = memory_init(21, 4)
+    ref_e, ref_f = np.asarray(memory.evidence), np.asarray(memory.frames)
+    for evidence, frames in stream:
+      memory = memory_update(memory, evidence, frames)
+      ref_e, ref_f = reference_update(ref_e, ref_f, evidence, frames)
+      _assert_memory_equal(memory, ref_e, ref_f)
+    _assert_memory_invariants(memory)
+
+
+def test_vmap_of_a_long_batch_equals_a_loop():
+  rng = np.random.default_rng(7)
+  batch = [_random_batch(rng, 11, 9, num_frames=5, ties=True) for _ in range(3)]
+  memories = [memory_update(memory_init(9, 3), e[:4], f[:4]) for e, f in batch]
+  batched = jax.tree.map(lambda *xs: jnp.stack(xs), *memories)
+  batched = jax.vmap(memory_update)(batched, np.stack([e for e, _ in batch]),
+                                    np.stack([f for _, f in batch]))
+  for i, (memory, (evidence, frames)) in enumerate(zip(memories, batch)):
+    ref_e, ref_f = reference_update(np.asarray(memory.evidence), np.asarray(memory.frames),
+                                    evidence, frames)
+    _assert_memory_equal(jax.tree.map(lambda x: x[i], batched), ref_e, ref_f)
+
+
+def test_subnormal_scores_are_votes():
+  # Compared as floats, XLA:CPU would flush these to 0; the reference loop
+  # counts every score > 0 as a vote.
+  evidence = np.array([[1e-45, 0.0, 2.0], [1e-40, 1e-45, 0.0]], np.float32)
+  frames = np.array([3, 1], np.int32)
+  memory = memory_update(memory_init(3, 2), evidence, frames)
+  empty = memory_init(3, 2)
+  ref_e, ref_f = reference_update(np.asarray(empty.evidence), np.asarray(empty.frames),
+                                  evidence, frames)
+  _assert_memory_equal(memory, ref_e, ref_f)
+  np.testing.assert_array_equal(np.asarray(memory.frames), [[1, 3], [1, EMPTY], [3, EMPTY]])
+
+
+def test_very_deep_memory_matches_reference_loop():
+  # Past this depth the kernel finds the rank and the matching slot by two
+  # sums instead of one packed sum.
+  depth = memory_module._MAX_PACKED_DEPTH + 3
+  stream = _stream(4, num_tokens=3, num_views=6, steps=3, num_frames=9, ties=True)
+  memory = memory_init(3, depth)
+  ref_e, ref_f = np.asarray(memory.evidence), np.asarray(memory.frames)
+  for evidence, frames in stream:
+    memory = memory_update(memory, evidence, frames)
+    ref_e, ref_f = reference_update(ref_e, ref_f, evidence, frames)
+    _assert_memory_equal(memory, ref_e, ref_f)
 
 
 def test_jit_equals_eager():
