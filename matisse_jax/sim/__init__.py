@@ -1,1 +1,81 @@
-"""The embedded geometric stand-in for the generator: meshes and voxel grids."""
+"""The embedded geometric stand-in for the generator (DESIGN.md section 5).
+
+Scenes of real meshes (one object, a tabletop, a room), exact depth
+observations by ray casting, and, per candidate view, the geometric
+evidence, the space-carving free-space mask and the observed true surface,
+precomputed once per scene so that a whole episode runs inside one ``jit``
+call. Also the reconstruction metrics (Chamfer distance, IoU, coverage).
+
+What is a stand-in: the "generator" reconstruction is space carving of the
+acquired depth images (never-seen cells stay occupied), and the evidence is
+the cosine-weighted solid angle under which a view sees each token's
+surface, not a generator's cross-attention.
+"""
+
+from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.sim.arrays import carve_view
+from matisse_jax.sim.arrays import cell_centers
+from matisse_jax.sim.arrays import initial_reconstruction
+from matisse_jax.sim.arrays import reconstruction_tokens
+from matisse_jax.sim.carving import carve
+from matisse_jax.sim.carving import pack_cells
+from matisse_jax.sim.carving import token_occupancy
+from matisse_jax.sim.carving import unpack_cells
+from matisse_jax.sim.metrics import ReconstructionMetrics
+from matisse_jax.sim.metrics import chamfer_distance
+from matisse_jax.sim.metrics import occupancy_iou
+from matisse_jax.sim.metrics import reconstruction_metrics
+from matisse_jax.sim.metrics import surface_cells
+from matisse_jax.sim.metrics import surface_coverage
+from matisse_jax.sim.precompute import precompute
+from matisse_jax.sim.precompute import surface_samples
+from matisse_jax.sim.render import NO_HIT
+from matisse_jax.sim.render import NOT_CAST
+from matisse_jax.sim.render import Observation
+from matisse_jax.sim.scene import SETTINGS
+from matisse_jax.sim.scene import TABLETOP_DEV_SPECS
+from matisse_jax.sim.scene import YCB_V_OBJECTS
+from matisse_jax.sim.scene import Scene
+from matisse_jax.sim.scene import object_scene
+from matisse_jax.sim.scene import room_scene
+from matisse_jax.sim.scene import tabletop_dev_scenes
+from matisse_jax.sim.scene import tabletop_scene
+from matisse_jax.sim.voxelize import VoxelizedObject
+from matisse_jax.sim.voxelize import clean_mesh
+from matisse_jax.sim.voxelize import load_mesh
+from matisse_jax.sim.voxelize import voxelize
+
+__all__ = (
+    "NOT_CAST",
+    "NO_HIT",
+    "Observation",
+    "ReconstructionMetrics",
+    "SETTINGS",
+    "Scene",
+    "SceneArrays",
+    "TABLETOP_DEV_SPECS",
+    "VoxelizedObject",
+    "YCB_V_OBJECTS",
+    "carve",
+    "carve_view",
+    "cell_centers",
+    "chamfer_distance",
+    "clean_mesh",
+    "initial_reconstruction",
+    "load_mesh",
+    "object_scene",
+    "occupancy_iou",
+    "pack_cells",
+    "precompute",
+    "reconstruction_metrics",
+    "reconstruction_tokens",
+    "room_scene",
+    "surface_cells",
+    "surface_coverage",
+    "surface_samples",
+    "tabletop_dev_scenes",
+    "tabletop_scene",
+    "token_occupancy",
+    "unpack_cells",
+    "voxelize",
+)

@@ -1,0 +1,135 @@
+"""Per-scene precomputation: every candidate's observation, reduced to arrays.
+
+The candidate set is fixed, so each candidate view is rendered once
+(:mod:`matisse_jax.sim.render`) and reduced to what an episode needs: its
+geometric evidence (:mod:`matisse_jax.sim.evidence`), the cells it proves
+empty (:mod:`matisse_jax.sim.carving`, packed to bits) and, for the Oracle
+and the coverage metric, which true surface samples it observes. Invalid
+candidates are not rendered (their rows are zero).
+
+Only the pixels where some object's canonical cube projects are cast: the
+evidence, the carving and the observed samples depend on nothing else.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import jax.numpy as jnp
+import numpy as np
+import trimesh
+
+from matisse_jax import _checks
+from matisse_jax.sim import carving, evidence as evidence_lib, render as render_lib
+from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.sim.scene import Scene
+
+DEFAULT_NUM_SAMPLES = 4096
+
+
+def surface_samples(scene: Scene, *, num_samples: int = DEFAULT_NUM_SAMPLES) -> np.ndarray:
+  """[O, S, 3] float32 seeded area-uniform samples of each object's surface.
+
+  Object ``i`` of a scene with seed ``s`` uses the sample seed ``s * 1000 + i``.
+  """
+  samples = []
+  for i, mesh in enumerate(scene.meshes):
+    points, _ = trimesh.sample.sample_surface(mesh, num_samples, seed=scene.seed * 1000 + i)
+    samples.append(np.asarray(points, np.float32))
+  return np.stack(samples)
+
+
+class _Progress:
+  """A single progress line on stderr, rewritten in place."""
+
+  def __init__(self, label: str, total: int, enabled: bool):
+    self.label, self.total, self.enabled = label, total, enabled
+    self.start = time.perf_counter()
+
+  def update(self, done: int):
+    if self.enabled:
+      elapsed = time.perf_counter() - self.start
+      sys.stderr.write(f"\r{self.label}: view {done}/{self.total} ({elapsed:.1f} s)")
+      sys.stderr.flush()
+
+  def close(self):
+    if self.enabled:
+      sys.stderr.write("\n")
+      sys.stderr.flush()
+
+
+def precompute(scene: Scene, *, num_samples: int = DEFAULT_NUM_SAMPLES,
+               reference_distance: float = evidence_lib.DEFAULT_REFERENCE_DISTANCE,
+               static_margin: float | None = None, progress: bool = True) -> SceneArrays:
+  """Renders every valid candidate of ``scene`` and reduces it to :class:`SceneArrays`.
+
+  Args:
+    scene: a :class:`~matisse_jax.sim.Scene`.
+    num_samples: S, true surface samples per object.
+    reference_distance: ``d_ref`` of the geometric evidence (metres).
+    static_margin: depth behind static geometry that cannot hold an object
+      (see :mod:`matisse_jax.sim.carving`); defaults to two cells of the
+      coarsest grid.
+    progress: print a progress line to stderr.
+
+  Returns:
+    The scene's :class:`SceneArrays`.
+  """
+  if not isinstance(scene, Scene):
+    raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+  num_samples = _checks.check_static_int("num_samples", num_samples, minimum=1)
+  if not reference_distance > 0:
+    raise ValueError(f"reference_distance must be > 0, got {reference_distance}")
+  objects = scene.objects
+  num_objects, num_views = scene.num_objects, scene.num_candidates
+  grid, tokens = scene.grid_size, scene.token_grid
+  cell_size = np.array([obj.edge / grid for obj in objects], np.float32)
+  if static_margin is None:
+    static_margin = 2.0 * float(cell_size.max())
+  if not static_margin >= 0:
+    raise ValueError(f"static_margin must be >= 0, got {static_margin}")
+  origin = np.stack([np.asarray(obj.center, np.float64) - obj.edge / 2 for obj in objects])
+  origin = origin.astype(np.float32)
+  token_size = np.array([obj.token_size for obj in objects], np.float32)
+  samples = surface_samples(scene, num_samples=num_samples)
+  corners = scene.cube_corners()
+
+  evidence = np.zeros((num_views, num_objects, tokens ** 3), np.float32)
+  free_bits = np.zeros((num_views, num_objects, grid ** 3 // 8), np.uint8)
+  observed = np.zeros((num_views, num_objects, num_samples), bool)
+  origin_j, cell_j, token_j = (jnp.asarray(a) for a in (origin, cell_size, token_size))
+  views = np.flatnonzero(scene.valid)
+  meter = _Progress(f"precompute {scene.setting}", len(views), progress)
+  for done, view in enumerate(views):
+    camera = scene.camera(int(view))
+    window = render_lib.cube_window(camera, corners)
+    obs = scene.render(camera, window=window)
+    free_bits[view] = np.asarray(carving.view_free_cells(
+        camera, obs.depth, obs.object_id, origin_j, cell_j, float(static_margin),
+        grid_size=grid, num_objects=num_objects))
+    evidence[view] = np.asarray(evidence_lib.view_evidence(
+        camera, np.nan_to_num(obs.points), obs.object_id, obs.cos_incidence, origin_j, token_j,
+        token_grid=tokens, num_objects=num_objects, reference_distance=reference_distance))
+    observed[view] = evidence_lib.observed_samples(obs.points, obs.object_id, samples, cell_size)
+    meter.update(done + 1)
+  meter.close()
+
+  true_occupancy = np.stack([obj.occupancy.reshape(-1) for obj in objects])
+  return SceneArrays(
+      positions=jnp.asarray(scene.positions, jnp.float32),
+      cameras=scene.cameras,
+      valid=jnp.asarray(scene.valid),
+      evidence=jnp.asarray(evidence),
+      free_bits=jnp.asarray(free_bits),
+      token_centers=jnp.asarray(np.stack([obj.token_centers for obj in objects])),
+      token_size=jnp.asarray(token_size),
+      cube_origin=jnp.asarray(origin),
+      cell_size=jnp.asarray(cell_size),
+      samples=jnp.asarray(samples),
+      observed=jnp.asarray(observed),
+      true_occupancy=jnp.asarray(true_occupancy),
+      object_centers=jnp.asarray(np.stack([obj.center for obj in objects]).astype(np.float32)),
+      target=jnp.asarray(scene.target, jnp.float32),
+      ell=jnp.asarray(scene.ell, jnp.float32),
+      metric=scene.metric, grid_size=grid, token_grid=tokens)
