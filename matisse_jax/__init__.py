@@ -2,7 +2,7 @@
 
 Pure functions over immutable pytrees (Matisse's planning core): evidence
 memory, evidential uncertainty and information gain, token visibility,
-exploration, greedy selection and termination.
+exploration, greedy selection, the receding-horizon search and termination.
 """
 
 from matisse_jax.camera import Camera
@@ -29,6 +29,8 @@ from matisse_jax.scoring import greedy_select
 from matisse_jax.scoring import pose_distance
 from matisse_jax.scoring import scene_gains
 from matisse_jax.scoring import scene_information_gain
+from matisse_jax.search import SearchResult
+from matisse_jax.search import receding_horizon
 from matisse_jax.termination import is_stable
 from matisse_jax.termination import occupancy_change
 from matisse_jax.uncertainty import evidential_uncertainty
@@ -44,6 +46,7 @@ __all__ = (
     "Camera",
     "EvidenceMemory",
     "PlannerConfig",
+    "SearchResult",
     "accumulated_evidence",
     "cameras_looking_at",
     "cube_grid_positions",
@@ -64,6 +67,7 @@ __all__ = (
     "pose_distance",
     "posterior",
     "project",
+    "receding_horizon",
     "scene_gains",
     "scene_information_gain",
     "spherical_cap_positions",

@@ -11,32 +11,37 @@ occupancy/frontier gain for an occupancy receding-horizon baseline.
 
 Because ``w`` does not decrease with the distance ``rho`` to the nearest pose,
 the factor of a candidate given a set of poses is the minimum of its factors
-given each pose alone. A search therefore carries, for every prefix of a
+given each pose alone. The search therefore carries, for every prefix of a
 branch, the factor of every candidate given the acquired poses and the
-prefix (``[P, N]``), and one level of expansion is an elementwise minimum
-with a table of pairwise factors computed once. Three methods share this
-level-by-level expansion:
+prefix ([P, N]); extending a prefix by candidate ``j`` is an elementwise
+minimum with row ``j`` of a table of pairwise factors computed once.
 
-- ``"exhaustive"``: every prefix is kept, so the last level holds all
-  ``N^L`` branches (a static C-order table) and one argmax picks the best.
-- ``"exact"``: branch and bound, level by level over a frontier of at most
-  ``width`` prefixes. Each child prefix gets an upper bound on every
-  completion: since factors only shrink as poses are added, a future view
-  ``c`` is worth at most ``gains[c]`` times its factor under the parent
-  prefix, so the ``L - h`` largest such values, paired with the largest
-  remaining discounts, bound the rest of the branch. The frontier keeps the
-  children with the largest bounds; the result is ``certified`` when the
-  best complete branch scores at least the bound of every pruned prefix,
-  which proves that no pruned branch is better.
-- ``"beam"``: the same expansion keeping the ``width`` children with the
-  largest values (classic beam search); it reports the same certificate,
-  so it is only ``certified`` when that proof holds.
+Methods:
 
-``"auto"`` picks the exhaustive table when it has at most
+- ``"exhaustive"``: level by level, every prefix is kept (a static C-order
+  branch table), so the last level holds all ``N^L`` branches and one
+  vectorized pass picks the best.
+- ``"exact"``: a best-first branch and bound in a ``lax.while_loop`` over a
+  pool of at most ``capacity`` prefixes. Bound: factors only shrink as poses
+  are added, so a later view ``c`` is worth at most ``gains[c]`` times its
+  factor under the parent prefix; the largest of these values (other than
+  the prefix's own views), matched with the remaining discounts in
+  decreasing order, bound every completion. Each step expands the
+  ``width`` pooled prefixes with the largest bounds, scores the complete
+  branches among their children, and pools the children whose bound may
+  still beat the incumbent (first found by a small beam). The result is
+  ``certified`` when the pool empties with no prefix dropped for lack of
+  room (or the dropped bounds are below the result) within ``max_steps``.
+- ``"beam"``: level by level, keeping the ``width`` children with the
+  largest values (classic beam search). It computes the same bounds and is
+  ``certified`` only when the result beats the bound of every pruned prefix.
+
+Bounds are widened by a few ulps so that rounding cannot make a certificate
+wrong. ``"auto"`` picks the exhaustive table when it has at most
 :data:`AUTO_EXHAUSTIVE_BRANCHES` branches and the exact search otherwise.
-Every method is one fixed-shape computation (no Python loop over branches
-or candidates, a static loop over the ``L`` levels only), written for one
-planning problem: ``vmap`` it over problems or configurations.
+There is no Python loop over branches or candidates (only over the ``L``
+levels, at trace time). Everything is written for one planning problem:
+``vmap`` it over problems or configurations.
 """
 
 from __future__ import annotations
@@ -60,9 +65,9 @@ AUTO_EXHAUSTIVE_BRANCHES = 1 << 21
 # N^L up to which "exhaustive" may be asked for (the last level holds two
 # [N^(L-1), N] arrays).
 MAX_EXHAUSTIVE_BRANCHES = 1 << 24
-DEFAULT_EXACT_WIDTH = 128  # prefixes the branch and bound expands per step
+DEFAULT_EXACT_WIDTH = 64  # prefixes the branch and bound expands per step
 DEFAULT_CAPACITY = 1 << 15  # prefixes the branch and bound can hold
-DEFAULT_MAX_STEPS = 256  # expansion steps of the branch and bound
+DEFAULT_MAX_STEPS = 512  # expansion steps of the branch and bound
 DEFAULT_BEAM_WIDTH = 32
 SEED_BEAM_WIDTH = 16  # the beam that gives the branch and bound its first incumbent
 
@@ -78,9 +83,12 @@ class SearchResult:
     score: [...] its discounted value ``R(branch)``.
     first: [...] int32 ``branch[..., 0]``, the view to execute, or
       ``NO_CANDIDATE`` when no candidate is valid.
-    certified: [...] bool, True when ``branch`` is proven optimal.
-    upper_bound: [...] an upper bound on the optimal value (``score`` when
-      certified; otherwise the largest bound of a pruned prefix).
+    certified: [...] bool, True when ``branch`` is proven optimal (False
+      when, under a trace, ``gamma``, ``lam`` or the gains lie outside their
+      documented ranges).
+    upper_bound: [...] an upper bound on the optimal value: ``score`` when
+      certified, otherwise also the largest bound of a prefix the search left
+      unexplored.
   """
 
   NO_CANDIDATE = -1  # Index of an empty branch slot (a class constant, not a leaf).
@@ -115,7 +123,8 @@ class _Tables(NamedTuple):
 class _Frontier(NamedTuple):
   """P branch prefixes of depth d."""
 
-  digits: jax.Array | np.ndarray  # [P, d] int32 candidate indices (0 in padding slots)
+  digits: jax.Array | np.ndarray  # [P, d] int32 candidate indices (0 in padding); NumPy
+  # (a static table) while every level has kept all children in C order
   value: jax.Array  # [P] discounted value so far, -inf for an empty slot
   factor: jax.Array  # [P, N] factor of every candidate given acquired + prefix
   allowed: jax.Array  # [P, N] bool, candidates the prefix may visit next
@@ -123,7 +132,7 @@ class _Frontier(NamedTuple):
 
 def _tables(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center, *,
             horizon, metric, allow_repeats) -> _Tables:
-  num = candidates.shape[0]
+  """The gains, factor tables, discounts and branch length of one problem."""
   base = exploration_factor(candidates, acquired, acquired_mask, lam=lam, ell=ell,
                             metric=metric, center=center)  # [N]
   one = jnp.ones((1,), bool)
@@ -138,7 +147,6 @@ def _tables(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, 
     length = jnp.where(count > 0, jnp.int32(horizon), jnp.int32(0))
   else:
     length = jnp.minimum(count, horizon)
-  del num
   return _Tables(gains, base.astype(dtype), pairwise.astype(dtype), discount, length)
 
 
@@ -261,26 +269,16 @@ def _expand_top(tables: _Tables, frontier: _Frontier, values, key, depth: int, *
   return _Frontier(digits, values.reshape(-1)[pick], factor, allowed), pick
 
 
-def _first_argmax(values):
-  """First index of the maximum of [M] ``values`` and the maximum.
-
-  A max and an integer min vectorize on CPU; XLA's fused argmax (a variadic
-  reduction) runs element by element and dominates the exhaustive search.
-  """
-  best = jnp.max(values)
-  index = jnp.min(jnp.where(values == best, jnp.arange(values.shape[0], dtype=jnp.int32),
-                            jnp.iinfo(jnp.int32).max))
-  return index, best
-
-
 def _level_search(tables: _Tables, valid, *, width: int | None, by_bound: bool,
-                  allow_repeats: bool):
+                  allow_repeats: bool, certify: bool = True):
   """Level-by-level search over at most ``width`` prefixes (all when None).
+
+  Keeps the children with the largest bounds (``by_bound``) or values.
 
   Returns:
     ``(digits, score, pruned)``: [L] int32 best branch (0 in padding slots),
     its value, and the largest widened bound of a pruned prefix (-inf when
-    nothing was pruned).
+    nothing was pruned; not computed, -inf, without ``certify``).
   """
   horizon = tables.discount.shape[0]
   frontier = _root(tables, valid)
@@ -290,19 +288,29 @@ def _level_search(tables: _Tables, valid, *, width: int | None, by_bound: bool,
     if width is None or values.size <= width:
       frontier = _expand_all(tables, frontier, values, depth, allow_repeats=allow_repeats)
       continue
+    if not (certify or by_bound):
+      frontier, _ = _expand_top(tables, frontier, values, values, depth, width=width,
+                                allow_repeats=allow_repeats)
+      continue
     bound = values + _completion_bound(tables, frontier, depth, remaining=horizon - depth - 1,
                                        allow_repeats=allow_repeats)
     bound = _widen(bound, horizon)
     frontier, pick = _expand_top(tables, frontier, values, bound if by_bound else values,
                                  depth, width=width, allow_repeats=allow_repeats)
-    kept = jnp.zeros((values.size,), bool).at[pick].set(True)
-    pruned = jnp.maximum(pruned, jnp.max(jnp.where(kept, -jnp.inf, bound.reshape(-1))))
+    if certify:
+      kept = jnp.zeros((values.size,), bool).at[pick].set(True)
+      pruned = jnp.maximum(pruned, jnp.max(jnp.where(kept, -jnp.inf, bound.reshape(-1))))
   leaves = _child_values(tables, frontier, horizon - 1)  # [P, N]
   # The frontier is in lexicographic order, so the first best row and its
   # first best column give the lexicographically smallest best branch. The
-  # row maxima take one pass over the leaves.
-  row, score = _first_argmax(jnp.max(leaves, axis=1))
-  column, _ = _first_argmax(leaves[row])
+  # row maxima take one vectorized pass over the leaves; the argmaxes (slow
+  # variadic reductions on CPU) only see P and N values. Equality is never
+  # tested between two fusions of the leaves: XLA may round each copy
+  # differently (e.g. contract a multiply-add in one of them).
+  row_best = jnp.max(leaves, axis=1)  # [P]
+  row = jnp.argmax(row_best)
+  score = row_best[row]
+  column = jnp.argmax(leaves[row]).astype(jnp.int32)
   if isinstance(frontier.digits, np.ndarray):  # every level kept: C-order digits
     num = leaves.shape[1]
     prefix = (row // (num ** np.arange(horizon - 2, -1, -1))) % num
@@ -354,7 +362,8 @@ def _prefix_state(tables: _Tables, digits, valid, *, allow_repeats: bool):
   """Rebuilds value, factors and allowed moves of [P, L-1] prefixes (-1 past depth).
 
   The value is accumulated in the same order as in the level-by-level
-  expansion, so both give bitwise the same branch values.
+  expansion, so both compute the same branch values (up to XLA's rounding
+  choices in each fusion).
   """
   count = digits.shape[0]
   num = tables.gains.shape[0]
@@ -383,8 +392,8 @@ def _best_leaf(digits, leaves):
   """
   big = jnp.iinfo(jnp.int32).max
   row_best = jnp.max(leaves, axis=1)  # [P]
-  candidate = jnp.arange(leaves.shape[1], dtype=jnp.int32)[None, :]
-  row_first = jnp.min(jnp.where(leaves == row_best[:, None], candidate, big), axis=1)
+  # A separate argmax, not leaves == row_best: see _level_search.
+  row_first = jnp.argmax(leaves, axis=1).astype(jnp.int32)
   score = jnp.max(row_best)
   tie = row_best == score
   for k in range(digits.shape[1]):
@@ -396,28 +405,28 @@ def _best_leaf(digits, leaves):
 
 
 def _branch_and_bound(tables: _Tables, valid, seed, seed_score, *, width: int, capacity: int,
-                      max_steps: int, allow_repeats: bool):
-  """Best-first branch and bound from an incumbent; returns the final ``_Pool``."""
+                      max_steps: int, allow_repeats: bool) -> _Pool:
+  """Best-first branch and bound from an incumbent; returns the final ``_Pool``.
+
+  Each step pops the ``width`` pooled prefixes with the largest bounds,
+  scores the complete branches among their children (updating the
+  incumbent) and pools the other children that may still beat it. The pool
+  is pruned against the incumbent after every step, so it is empty exactly
+  when the incumbent is proven optimal.
+  """
   horizon = tables.discount.shape[0]
   num = tables.gains.shape[0]
   depth_slots = horizon - 1
   dtype = tables.gains.dtype
-  root = _Pool(
-      digits=jnp.full((capacity, depth_slots), -1, jnp.int32),
-      bound=jnp.full((capacity,), -jnp.inf, dtype).at[0].set(jnp.inf),
-      best=seed, score=seed_score, lost=jnp.array(-jnp.inf, dtype),
-      steps=jnp.int32(0))
+  candidate = jnp.arange(num, dtype=jnp.int32)[None, :]
 
   def prune(pool: _Pool) -> _Pool:
     sign = _lex_sign(pool.digits, pool.best)
     keep = _may_improve(pool.bound, sign, pool.score)
     return pool._replace(bound=jnp.where(keep, pool.bound, -jnp.inf))
 
-  def step(pool: _Pool) -> _Pool:
-    top, pop = lax.top_k(pool.bound, width)  # best first
-    popped = top > -jnp.inf
-    bound = pool.bound.at[pop].set(-jnp.inf)
-    digits = pool.digits[pop]  # [B, L-1]
+  def expand(pool: _Pool, digits, popped) -> _Pool:
+    """Expands [P, L-1] prefixes (rows where ``popped`` is False are ignored)."""
     frontier, depth = _prefix_state(tables, digits, valid, allow_repeats=allow_repeats)
     values = jnp.where(popped[:, None], _child_values(tables, frontier, depth), -jnp.inf)
     is_leaf = depth == depth_slots
@@ -430,17 +439,16 @@ def _branch_and_bound(tables: _Tables, valid, seed, seed_score, *, width: int, c
 
     children = values + _completion_bound(tables, frontier, depth, remaining=depth_slots,
                                           allow_repeats=allow_repeats)
-    children = jnp.where(is_leaf[:, None], -jnp.inf, _widen(children, horizon))  # [B, N]
+    children = jnp.where(is_leaf[:, None], -jnp.inf, _widen(children, horizon))  # [P, N]
     parent_sign = _lex_sign(digits, best)
     slot_digit = best[jnp.minimum(depth, horizon - 1)]
-    candidate = jnp.arange(num, dtype=jnp.int32)[None, :]
     child_sign = jnp.where(parent_sign[:, None] != 0, parent_sign[:, None],
                            jnp.sign(candidate - slot_digit[:, None]))
     keep = _may_improve(children, child_sign, score).reshape(-1)
     child_digits = jnp.where(jnp.arange(depth_slots)[None, None, :] == depth[:, None, None],
                              candidate[:, :, None], digits[:, None, :])
     # First fit of the kept children into the free slots; the rest is lost.
-    free = bound == -jnp.inf
+    free = pool.bound == -jnp.inf
     (slots,) = jnp.nonzero(free, size=capacity, fill_value=capacity)
     rank = jnp.cumsum(keep, dtype=jnp.int32) - 1
     fits = keep & (rank < jnp.sum(free, dtype=jnp.int32))
@@ -449,13 +457,22 @@ def _branch_and_bound(tables: _Tables, valid, seed, seed_score, *, width: int, c
     lost = jnp.maximum(pool.lost, jnp.max(jnp.where(keep & ~fits, flat, -jnp.inf)))
     return prune(_Pool(
         digits=pool.digits.at[target].set(child_digits.reshape(-1, depth_slots), mode="drop"),
-        bound=bound.at[target].set(flat, mode="drop"),
-        best=best, score=score, lost=lost, steps=pool.steps + 1))
+        bound=pool.bound.at[target].set(flat, mode="drop"),
+        best=best, score=score, lost=lost, steps=pool.steps))
+
+  def step(pool: _Pool) -> _Pool:
+    top, pop = lax.top_k(pool.bound, width)  # best first
+    pool = pool._replace(bound=pool.bound.at[pop].set(-jnp.inf), steps=pool.steps + 1)
+    return expand(pool, pool.digits[pop], top > -jnp.inf)
 
   def running(pool: _Pool):
     return (pool.steps < max_steps) & jnp.any(pool.bound > -jnp.inf)
 
-  return lax.while_loop(running, step, prune(root))
+  empty = _Pool(digits=jnp.full((capacity, depth_slots), -1, jnp.int32),
+                bound=jnp.full((capacity,), -jnp.inf, dtype), best=seed, score=seed_score,
+                lost=jnp.array(-jnp.inf, dtype), steps=jnp.int32(0))
+  root = jnp.full((1, depth_slots), -1, jnp.int32)
+  return lax.while_loop(running, step, expand(empty, root, jnp.ones((1,), bool)))
 
 
 @functools.partial(jax.jit, static_argnames=("horizon", "metric", "allow_repeats", "method",
@@ -479,16 +496,21 @@ def _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, 
     upper_bound = jnp.maximum(score, pruned)
   else:
     seed, seed_score, _ = _level_search(tables, valid, width=min(width, SEED_BEAM_WIDTH),
-                                        by_bound=False, allow_repeats=allow_repeats)
+                                        by_bound=False, allow_repeats=allow_repeats,
+                                        certify=False)
     pool = _branch_and_bound(tables, valid, seed, seed_score, width=width, capacity=capacity,
                              max_steps=max_steps, allow_repeats=allow_repeats)
     digits, score = pool.best, pool.score
     certified = ~jnp.any(pool.bound > -jnp.inf) & (pool.lost < score)
     upper_bound = jnp.maximum(jnp.maximum(score, pool.lost), jnp.max(pool.bound))
+  # The factor tables and the bounds rest on these ranges (checked on concrete
+  # inputs); under a trace, values outside them cannot be certified.
+  in_range = ((gamma > 0) & (gamma <= 1) & (lam >= 0) & (lam <= 1)
+              & jnp.all(jnp.where(valid, gains >= 0, True)))
   branch = jnp.where(jnp.arange(horizon) < tables.length, digits,
                      jnp.int32(SearchResult.NO_CANDIDATE))
-  return SearchResult(branch=branch, score=score, first=branch[0], certified=certified,
-                      upper_bound=upper_bound)
+  return SearchResult(branch=branch, score=score, first=branch[0],
+                      certified=certified & in_range, upper_bound=upper_bound)
 
 
 def _check_scalar(name, value):
@@ -521,15 +543,14 @@ def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horiz
   greedy choice (:func:`matisse_jax.greedy_select` of ``gains * w``).
 
   Methods (see the module docstring): ``"exhaustive"`` scores all ``N^L``
-  branches; ``"exact"`` is a branch and bound over at most ``width``
-  prefixes per level (default :data:`DEFAULT_EXACT_WIDTH`) that is
-  ``certified`` when it proves the result optimal (and says False, never a
-  wrong certificate, when its width does not suffice); ``"beam"`` keeps the
-  ``width`` best-valued prefixes (default :data:`DEFAULT_BEAM_WIDTH`) and is
-  certified only when the same proof holds; ``"auto"`` is exhaustive for at
-  most :data:`AUTO_EXHAUSTIVE_BRANCHES` branches and exact otherwise. When a
-  level has at most ``width`` children the bounded methods keep them all,
-  so they are exhaustive for small problems.
+  branches; ``"exact"`` is a branch and bound that is ``certified`` when it
+  proves the result optimal and says False (never a wrong certificate) when
+  ``capacity`` or ``max_steps`` do not suffice; ``"beam"`` keeps the
+  ``width`` best-valued prefixes per level and is certified only when the
+  same bounds prove it; ``"auto"`` is exhaustive for at most
+  :data:`AUTO_EXHAUSTIVE_BRANCHES` branches and exact otherwise. A certified
+  result is optimal and the lexicographically smallest optimal branch (up
+  to float rounding of the scores).
 
   Written for one planning problem; ``gamma``, ``lam`` and ``ell`` may be
   traced, so ``vmap`` over problems and configurations. The search itself is
@@ -551,7 +572,12 @@ def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horiz
     center: [3] scene centre, required for ``"angular"``.
     allow_repeats: static; whether a branch may visit a candidate again.
     method: static ``"auto"``, ``"exhaustive"``, ``"exact"`` or ``"beam"``.
-    width: static frontier size of ``"exact"`` and ``"beam"`` (>= 1).
+    width: static; for ``"exact"`` the prefixes expanded per step (default
+      :data:`DEFAULT_EXACT_WIDTH`), for ``"beam"`` the beam width (default
+      :data:`DEFAULT_BEAM_WIDTH`). Exact problems with at most ``width``
+      prefixes of depth ``L - 1`` are enumerated instead.
+    capacity: static number of prefixes the ``"exact"`` pool holds (>= width).
+    max_steps: static number of ``"exact"`` expansion steps (>= 1).
 
   Returns:
     A :class:`SearchResult` with ``branch`` [L] int32, ``score`` [],
@@ -603,6 +629,10 @@ def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horiz
   gamma = _check_scalar("gamma", gamma)
   lam = _check_scalar("lam", lam)
   ell = _check_scalar("ell", ell)
+  # One dtype whatever Python or NumPy scalars come in, so that changing a
+  # value never recompiles.
+  dtype = jnp.promote_types(gains.dtype, candidates.dtype)
+  gamma, lam, ell = (x.astype(dtype) for x in (gamma, lam, ell))
   if _checks.is_concrete(gamma) and not 0.0 < float(gamma) <= 1.0:
     raise ValueError(f"gamma must lie in (0, 1], got {float(gamma)}")
   if _checks.is_concrete(lam) and not 0.0 <= float(lam) <= 1.0:

@@ -9,7 +9,8 @@ CONTRACT = (
     "posterior", "evidential_uncertainty", "token_information_gain", "look_at",
     "visible_tokens", "visible_tokens_batched", "scene_information_gain",
     "exploration_factor", "greedy_select", "occupancy_change", "EvidenceMemory", "Camera",
-    "PlannerConfig", "cube_grid_positions", "spherical_cap_positions", "valid_positions")
+    "PlannerConfig", "cube_grid_positions", "spherical_cap_positions", "valid_positions",
+    "receding_horizon", "SearchResult")
 
 
 def test_all_is_sorted_and_unique():
