@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml Makefile
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m examples.greedy_demo
+	$(VENV)/bin/matisse demo
 
 test: $(STAMP)
 	$(PY) -m pytest -m "not slow"
