@@ -145,6 +145,22 @@ def pose_distance(a, b, *, metric: str, center=None) -> jax.Array:
   return jnp.sqrt(_pose_distance_squared_and_angle(a, b, metric, center))
 
 
+def check_poses(candidates, acquired, acquired_mask, *, num_candidates: int | None = None):
+  """Checks candidate positions [N, 3], acquired positions [S, 3] and their mask [S]."""
+  candidates = jnp.asarray(candidates)
+  acquired = jnp.asarray(acquired)
+  acquired_mask = jnp.asarray(acquired_mask)
+  _checks.check_floating("candidates", candidates)
+  _checks.check_shape("candidates", candidates, (num_candidates, 3))
+  _checks.check_floating("acquired", acquired)
+  _checks.check_shape("acquired", acquired, (None, 3))
+  _checks.check_bool("acquired_mask", acquired_mask)
+  _checks.check_shape("acquired_mask", acquired_mask, (acquired.shape[0],))
+  _checks.check_finite("candidates", candidates)
+  _checks.check_finite("acquired", acquired)
+  return candidates, acquired, acquired_mask
+
+
 def exploration_factor(candidates, acquired, acquired_mask, *, lam, ell,
                        metric: str = "euclidean", center=None) -> jax.Array:
   """Exploration factor ``w(c; S) = 1 - lam * exp(-rho(c, S)^2 / (2 ell^2))``.
@@ -168,17 +184,7 @@ def exploration_factor(candidates, acquired, acquired_mask, *, lam, ell,
   Returns:
     [N] factors in the dtype of ``candidates``.
   """
-  candidates = jnp.asarray(candidates)
-  acquired = jnp.asarray(acquired)
-  acquired_mask = jnp.asarray(acquired_mask)
-  _checks.check_floating("candidates", candidates)
-  _checks.check_shape("candidates", candidates, (None, 3))
-  _checks.check_floating("acquired", acquired)
-  _checks.check_shape("acquired", acquired, (None, 3))
-  _checks.check_bool("acquired_mask", acquired_mask)
-  _checks.check_shape("acquired_mask", acquired_mask, (acquired.shape[0],))
-  _checks.check_finite("candidates", candidates)
-  _checks.check_finite("acquired", acquired)
+  candidates, acquired, acquired_mask = check_poses(candidates, acquired, acquired_mask)
   center = _check_metric(metric, center)
   lam = jnp.asarray(lam)
   ell = jnp.asarray(ell)

@@ -56,7 +56,7 @@ import numpy as np
 from jax import lax
 
 from matisse_jax import _checks
-from matisse_jax.scoring import _check_metric, exploration_factor
+from matisse_jax.scoring import _check_metric, check_poses, exploration_factor
 
 METHODS = ("auto", "exhaustive", "exact", "beam")
 # N^L up to which "auto" enumerates every branch (N = 38 at L = 4); beyond it
@@ -598,25 +598,16 @@ def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horiz
   capacity = _checks.check_static_int("capacity", capacity, minimum=1)
   max_steps = _checks.check_static_int("max_steps", max_steps, minimum=1)
   gains = jnp.asarray(gains)
-  candidates = jnp.asarray(candidates)
-  acquired = jnp.asarray(acquired)
-  acquired_mask = jnp.asarray(acquired_mask)
   valid = jnp.asarray(valid)
   _checks.check_floating("gains", gains)
   _checks.check_shape("gains", gains, (None,))
   num = gains.shape[0]
   if num == 0:
     raise ValueError("gains must hold at least one candidate, got an empty candidate set")
-  _checks.check_floating("candidates", candidates)
-  _checks.check_shape("candidates", candidates, (num, 3))
-  _checks.check_floating("acquired", acquired)
-  _checks.check_shape("acquired", acquired, (None, 3))
-  _checks.check_bool("acquired_mask", acquired_mask)
-  _checks.check_shape("acquired_mask", acquired_mask, (acquired.shape[0],))
+  candidates, acquired, acquired_mask = check_poses(candidates, acquired, acquired_mask,
+                                                    num_candidates=num)
   _checks.check_bool("valid", valid)
   _checks.check_shape("valid", valid, (num,))
-  _checks.check_finite("candidates", candidates)
-  _checks.check_finite("acquired", acquired)
   if _checks.is_concrete(gains, valid):
     chosen = np.asarray(gains)[np.asarray(valid)]
     if not np.all(np.isfinite(chosen)):

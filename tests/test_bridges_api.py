@@ -12,14 +12,7 @@ torch = pytest.importorskip("torch")
 import bridges  # noqa: E402
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-  # The tensors here are small: one intra-op thread is faster, and it keeps
-  # the run from oversubscribing a loaded 2-core machine.
-  threads = torch.get_num_threads()
-  torch.set_num_threads(1)
-  yield
-  torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 CONTRACT = ("to_jax", "to_torch", "TransferReport", "transfer_stats", "mass_relative_evidence",

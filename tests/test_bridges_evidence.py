@@ -16,14 +16,7 @@ from bridges import (evidence_from_statistics, evidence_from_statistics_jax,  # 
                      patch_attention_statistics, patch_attention_statistics_jax, to_jax)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-  # The tensors here are small: one intra-op thread is faster, and it keeps
-  # the run from oversubscribing a loaded 2-core machine.
-  threads = torch.get_num_threads()
-  torch.set_num_threads(1)
-  yield
-  torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def reference_evidence(logits, patch_start, patch_end, kappa):

@@ -13,14 +13,7 @@ import bridges  # noqa: E402
 from bridges import planner  # noqa: E402
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-  # The tensors here are small: one intra-op thread is faster, and it keeps
-  # the run from oversubscribing a loaded 2-core machine.
-  threads = torch.get_num_threads()
-  torch.set_num_threads(1)
-  yield
-  torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 NUM_CANDIDATES = 10
 CUBE_EDGE = 0.3

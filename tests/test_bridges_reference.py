@@ -10,14 +10,7 @@ import matisse_jax as mj  # noqa: E402
 import bridges  # noqa: E402
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-  # The tensors here are small: one intra-op thread is faster, and it keeps
-  # the run from oversubscribing a loaded 2-core machine.
-  threads = torch.get_num_threads()
-  torch.set_num_threads(1)
-  yield
-  torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def views_on_a_circle(num_views, *, radius=1.5, size=64, fov=40.0, seed=0, masks=False):

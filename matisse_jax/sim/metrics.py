@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from matisse_jax import _checks
+from matisse_jax.termination import occupancy_change
 
 DEFAULT_CHUNK = 1024
 DEFAULT_MAX_POINTS = 4096
@@ -161,20 +162,13 @@ def occupancy_iou(predicted, target, *, batch_dims: int = 0) -> jax.Array:
   Returns:
     [*batch] float32 IoU (1 where both are empty).
   """
-  predicted = jnp.asarray(predicted)
-  target = jnp.asarray(target)
   _checks.check_bool("predicted", predicted)
   _checks.check_bool("target", target)
-  if predicted.shape != target.shape:
-    raise ValueError(f"predicted and target must have the same shape, got {predicted.shape} "
-                     f"and {target.shape}")
-  batch_dims = _checks.check_static_int("batch_dims", batch_dims, minimum=0)
-  if batch_dims > predicted.ndim:
-    raise ValueError(f"batch_dims ({batch_dims}) exceeds the rank ({predicted.ndim})")
-  axes = tuple(range(batch_dims, predicted.ndim))
-  both = jnp.sum(predicted & target, axis=axes, dtype=jnp.int32)
-  either = jnp.sum(predicted | target, axis=axes, dtype=jnp.int32)
-  return jnp.where(either > 0, both / jnp.maximum(either, 1), 1.0).astype(jnp.float32)
+  if jnp.shape(predicted) != jnp.shape(target):
+    raise ValueError(f"predicted and target must have the same shape, got "
+                     f"{jnp.shape(predicted)} and {jnp.shape(target)}")
+  # |P and T| / |P or T| = 1 - |P xor T| / |P or T|; both empty gives 1.
+  return 1.0 - occupancy_change(predicted, target, batch_dims=batch_dims)
 
 
 def surface_coverage(samples, points, *, radius, points_mask=None, samples_mask=None,
