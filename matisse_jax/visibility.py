@@ -60,8 +60,8 @@ DEFAULT_FOOTPRINT_SCALE = 1.0
 
 
 def _footprint_cells(camera: Camera, points: jax.Array, valid: jax.Array,
-                          half_size: jax.Array, *, buffer_size: int, splats: int,
-                          footprint_scale: float) -> jax.Array:
+                     half_size: jax.Array, *, buffer_size: int, splats: int,
+                     footprint_scale: float) -> tuple[tuple, tuple, jax.Array]:
   """Rasterizes the token footprints into one camera's depth buffer.
 
   Args:
@@ -177,10 +177,13 @@ def _winners(row, col, distance, *, buffer_size, splats):
   # No token wins the absorbing cell.
   zbuffer = zbuffer.at[jnp.arange(1, num_cameras + 1) * stride - 1].set(-jnp.inf)
   wins = (zbuffer[flat] >= key).reshape(num_cameras, num_tokens, -1)
+  # An int8 max is reduced in its own kernel; a boolean `any` over the few
+  # samples got fused into the [N, P] output gather and was redone per output.
   return jnp.max(wins.astype(jnp.int8), axis=-1) > 0
 
 
 def check_visibility_inputs(points, occupied, token_size):
+  """Checks points [P, 3], occupied [P] bool and token_size (scalar or [P])."""
   _checks.check_shape("points", points, (None, 3))
   _checks.check_floating("points", points)
   num_points = points.shape[0]
@@ -196,6 +199,7 @@ def check_visibility_inputs(points, occupied, token_size):
 
 
 def check_camera(camera: Camera, batch_rank: int):
+  """Checks that ``camera`` is a Camera with ``batch_rank`` batch axes and finite fields."""
   if not isinstance(camera, Camera):
     raise ValueError(f"camera must be a Camera, got {type(camera).__name__}")
   _checks.check_rank("camera.world_from_camera", camera.world_from_camera, 2 + batch_rank)
@@ -317,6 +321,7 @@ def visible_tokens(camera: Camera, points, occupied, *, token_size,
 
 
 def check_options(buffer_size, splats, footprint_scale, max_occupied, occupied):
+  """Checks the static visibility options (and max_occupied against a concrete count)."""
   _checks.check_static_int("buffer_size", buffer_size, minimum=1)
   _checks.check_static_int("splats", splats, minimum=1)
   if max_occupied is not None:
