@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from matisse_jax import _checks
 
-_METRICS = ("euclidean", "angular")
+METRICS = ("euclidean", "angular")  # pose distances of the exploration factor
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -108,8 +108,8 @@ def planner_config(
   _checks.check_static_int("token_grid", token_grid, minimum=1)
   if grid_size % token_grid:
     raise ValueError(f"grid_size ({grid_size}) must be a multiple of token_grid ({token_grid})")
-  if metric not in _METRICS:
-    raise ValueError(f"metric must be one of {_METRICS}, got {metric!r}")
+  if metric not in METRICS:
+    raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
   return PlannerConfig(**floats, memory_depth=memory_depth, num_selected=num_selected,
                        horizon=horizon, budget=budget, grid_size=grid_size,
                        token_grid=token_grid, metric=metric)

@@ -17,8 +17,8 @@ import numpy as np
 
 from matisse_jax import _checks
 from matisse_jax import visibility
+from matisse_jax.config import METRICS
 
-_METRICS = ("euclidean", "angular")
 
 
 def _leading_shapes(**arrays) -> tuple[int, ...]:
@@ -101,8 +101,8 @@ def _pose_distance_squared_and_angle(a, b, metric, center):
 
 
 def _check_metric(metric, center):
-  if metric not in _METRICS:
-    raise ValueError(f"metric must be one of {_METRICS}, got {metric!r}")
+  if metric not in METRICS:
+    raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
   if metric == "angular":
     if center is None:
       raise ValueError("center is required for metric='angular'")
