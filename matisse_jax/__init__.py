@@ -15,6 +15,9 @@ from matisse_jax.candidates import cube_grid_positions
 from matisse_jax.candidates import spherical_cap_positions
 from matisse_jax.candidates import valid_positions
 from matisse_jax.config import PlannerConfig
+from matisse_jax.episode import EpisodeResult
+from matisse_jax.episode import episode_metrics
+from matisse_jax.episode import run_episode
 from matisse_jax.config import planner_config
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.memory import accumulated_evidence
@@ -44,12 +47,14 @@ __version__ = "0.1.0"
 
 __all__ = (
     "Camera",
+    "EpisodeResult",
     "EvidenceMemory",
     "PlannerConfig",
     "SearchResult",
     "accumulated_evidence",
     "cameras_looking_at",
     "cube_grid_positions",
+    "episode_metrics",
     "evidential_uncertainty",
     "exploration_factor",
     "exposed_tokens",
@@ -68,6 +73,7 @@ __all__ = (
     "posterior",
     "project",
     "receding_horizon",
+    "run_episode",
     "scene_gains",
     "scene_information_gain",
     "spherical_cap_positions",

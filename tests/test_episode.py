@@ -1,0 +1,230 @@
+"""Episodes: the greedy first choice against the public API, view validity and
+budget, carving and per-object freezing, termination, the ground-truth
+firewall, random and oracle baselines, no retracing and vmap over
+configurations, keys and initial views."""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import matisse_jax as mj
+from matisse_jax import episode as episode_lib
+from matisse_jax.episode import EpisodeResult, PLANNERS, episode_metrics, run_episode
+from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
+                             reconstruction_tokens, tabletop_scene)
+
+BUDGET = 4
+
+
+@functools.lru_cache(maxsize=None)
+def _arrays():
+  scene = object_scene("030_fork", width=64, height=64, grid_size=32, token_grid=8)
+  return precompute(scene, num_samples=256, progress=False)
+
+
+def _config(**overrides):
+  options = dict(grid_size=32, token_grid=8, tau_occ=0.0, horizon=2, budget=BUDGET)
+  options.update(overrides)
+  return mj.planner_config(**options)
+
+
+def _initial():
+  return int(np.flatnonzero(np.asarray(_arrays().valid))[0])
+
+
+@functools.lru_cache(maxsize=None)
+def _episode(planner, seed=0):
+  return run_episode(_arrays(), _config(), initial_view=_initial(), planner=planner,
+                     key=jax.random.PRNGKey(seed))
+
+
+def test_greedy_first_choice_matches_the_public_api():
+  arrays, config, first = _arrays(), _config(), _initial()
+  memory = mj.memory_init(arrays.num_tokens, config.memory_depth)
+  memory = jax.vmap(lambda e: mj.memory_update(memory, e[None], jnp.array([first])))(
+      arrays.evidence[first])
+  carved = carve_view(initial_reconstruction(arrays), arrays, first)
+  occupied = reconstruction_tokens(carved, arrays)
+  uncertainty = mj.evidential_uncertainty(mj.total_evidence(memory), config.alpha)
+  t = arrays.token_grid
+  occluders = mj.exposed_tokens(occupied.reshape(-1, t, t, t)).reshape(occupied.shape)
+  active = jnp.ones(arrays.num_objects, bool)
+  gains = mj.scene_gains(arrays.cameras, arrays.token_centers, occupied, uncertainty, active,
+                         token_size=arrays.token_size, occluders=occluders)
+  acquired = jnp.zeros(arrays.num_candidates, bool).at[first].set(True)
+  factor = mj.exploration_factor(arrays.positions, arrays.positions, acquired, lam=config.lam,
+                                 ell=config.ell, metric=arrays.metric, center=arrays.target)
+  expected = int(mj.greedy_select(gains * factor, arrays.valid & ~acquired))
+  result = _episode("matisse-g")
+  assert int(result.views[1]) == expected
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_views_are_distinct_valid_and_respect_the_budget(planner):
+  arrays = _arrays()
+  result = _episode(planner)
+  assert isinstance(result, EpisodeResult)
+  views = np.asarray(result.views)
+  assert views.shape == (BUDGET,) and views.dtype == np.int32
+  count = int(result.num_views)
+  assert 1 <= count <= BUDGET and int(views[0]) == _initial()
+  taken = views[:count]
+  assert np.all(views[count:] == -1) and len(set(taken.tolist())) == count
+  assert np.all(np.asarray(arrays.valid)[taken])
+  np.testing.assert_array_equal(np.flatnonzero(np.asarray(result.acquired)), np.sort(taken))
+  # tau_occ = 0 never freezes: the whole budget is used.
+  assert count == BUDGET and bool(jnp.all(result.active))
+  assert result.deltas.shape == (BUDGET, arrays.num_objects)
+  assert result.memory.evidence.shape == (arrays.num_objects, arrays.num_tokens, 5)
+  metrics = episode_metrics(arrays, result)
+  assert metrics.coverage.shape == (arrays.num_objects,)
+
+
+def test_carving_follows_the_views():
+  arrays = _arrays()
+  result = _episode("matisse-g")
+  carved = initial_reconstruction(arrays)
+  deltas = []
+  for view in np.asarray(result.views):
+    new = carve_view(carved, arrays, int(view))
+    deltas.append(mj.occupancy_change(carved, new, batch_dims=1))
+    carved = new
+  np.testing.assert_array_equal(result.carved, carved)
+  np.testing.assert_allclose(result.deltas[1:], jnp.stack(deltas[1:]), rtol=1e-6)
+  np.testing.assert_array_equal(result.deltas[0], 0.0)
+
+
+def test_a_stable_reconstruction_stops_the_episode():
+  # Delta < 1 at the second view (any view leaves most cells unchanged).
+  result = run_episode(_arrays(), _config(tau_occ=1.0), initial_view=_initial(),
+                       planner="matisse-g")
+  assert int(result.num_views) == 2 and not bool(jnp.any(result.active))
+  assert np.all(np.asarray(result.views)[2:] == -1)
+
+
+def test_greedy_reads_no_ground_truth():
+  arrays = _arrays()
+  scrambled = dataclasses.replace(arrays, observed=~arrays.observed,
+                                  true_occupancy=~arrays.true_occupancy,
+                                  samples=arrays.samples[:, ::-1] + 1.0)
+  result = run_episode(scrambled, _config(), initial_view=_initial(), planner="matisse-g")
+  np.testing.assert_array_equal(result.views, _episode("matisse-g").views)
+
+
+def test_random_is_reproducible_and_depends_on_the_key():
+  again = run_episode(_arrays(), _config(), initial_view=_initial(), planner="random",
+                      key=jax.random.PRNGKey(0))
+  np.testing.assert_array_equal(again.views, _episode("random", 0).views)
+  others = [tuple(np.asarray(_episode("random", seed).views)) for seed in range(1, 5)]
+  assert any(views != tuple(np.asarray(again.views)) for views in others)
+  with pytest.raises(ValueError, match="key"):
+    run_episode(_arrays(), _config(), initial_view=_initial(), planner="random")
+
+
+def test_oracle_first_choice_maximizes_its_coverage_gain():
+  arrays, first = _arrays(), _initial()
+  seen = arrays.observed[first]  # [O, S]
+  gains = np.asarray(jnp.sum(arrays.observed & ~seen[None], axis=(1, 2)))
+  allowed = np.asarray(arrays.valid).copy()
+  allowed[first] = False
+  choice = int(_episode("oracle").views[1])
+  assert allowed[choice] and gains[choice] == gains[allowed].max()
+
+
+def test_no_ig_follows_the_exploration_factor():
+  arrays, config, first = _arrays(), _config(), _initial()
+  acquired = jnp.zeros(arrays.num_candidates, bool).at[first].set(True)
+  factor = mj.exploration_factor(arrays.positions, arrays.positions, acquired, lam=config.lam,
+                                 ell=config.ell, metric=arrays.metric, center=arrays.target)
+  expected = int(mj.greedy_select(factor, arrays.valid & ~acquired))
+  assert int(_episode("no-ig").views[1]) == expected
+
+
+def test_second_call_does_not_retrace():
+  arrays = _arrays()
+  valid = np.flatnonzero(np.asarray(arrays.valid))
+  run_episode(arrays, _config(lam=0.3), initial_view=int(valid[1]), planner="no-exploration")
+  size = episode_lib._run_episode._cache_size()
+  run_episode(arrays, _config(lam=0.7, alpha=2.0), initial_view=int(valid[2]),
+              planner="no-exploration")
+  assert episode_lib._run_episode._cache_size() == size
+
+
+def test_vmap_over_configurations_equals_a_loop():
+  arrays = _arrays()
+  lams, alphas = (0.0, 0.9), (1.0, 0.05)
+  batch = _config(lam=jnp.array(lams), alpha=jnp.array(alphas), ell=jnp.full(2, 0.5),
+                  gamma=jnp.full(2, 0.9), tau_occ=jnp.zeros(2))
+  batched = jax.vmap(lambda c: run_episode(arrays, c, initial_view=_initial(),
+                                           planner="matisse-g"))(batch)
+  for i, (lam, alpha) in enumerate(zip(lams, alphas)):
+    single = run_episode(arrays, _config(lam=lam, alpha=alpha), initial_view=_initial(),
+                         planner="matisse-g")
+    np.testing.assert_array_equal(batched.views[i], single.views)
+    np.testing.assert_array_equal(batched.carved[i], single.carved)
+    np.testing.assert_allclose(batched.deltas[i], single.deltas, rtol=1e-6)
+
+
+def test_bad_arguments_raise():
+  arrays = _arrays()
+  with pytest.raises(ValueError, match="planner"):
+    run_episode(arrays, _config(), initial_view=_initial(), planner="greedy")
+  with pytest.raises(ValueError, match="grid_size"):
+    run_episode(arrays, _config(grid_size=64), initial_view=_initial(), planner="matisse-g")
+  with pytest.raises(ValueError, match="initial_view"):
+    run_episode(arrays, _config(), initial_view=arrays.num_candidates, planner="matisse-g")
+  invalid = np.flatnonzero(~np.asarray(arrays.valid))
+  if invalid.size:
+    with pytest.raises(ValueError, match="initial_view"):
+      run_episode(arrays, _config(), initial_view=int(invalid[0]), planner="matisse-g")
+
+
+@functools.lru_cache(maxsize=None)
+def _tabletop():
+  scene = tabletop_scene(("025_mug", "011_banana"), seed=2, count=10, width=64, height=48,
+                         grid_size=32, token_grid=8)
+  return precompute(scene, num_samples=128, progress=False)
+
+
+def test_frozen_objects_keep_their_reconstruction():
+  arrays = _tabletop()
+  options = dict(metric="angular", ell=float(arrays.ell), budget=6)
+  first = int(np.flatnonzero(np.asarray(arrays.valid))[0])
+  # tau_occ between the two objects' first Deltas: one object freezes, one goes on.
+  probe = run_episode(arrays, _config(tau_occ=0.0, **options), initial_view=first,
+                      planner="matisse-g")
+  tau = float(np.mean(np.asarray(probe.deltas[1])))
+  config = _config(tau_occ=tau, **options)
+  result = run_episode(arrays, config, initial_view=first, planner="matisse-g")
+  assert int(np.sum(np.asarray(result.deltas[1]) < tau)) == 1
+  count = int(result.num_views)
+  views = np.asarray(result.views)[:count]
+  deltas = np.asarray(result.deltas)
+  # Replay: an object is carved by each view until its Delta drops below tau_occ.
+  carved = carve_view(initial_reconstruction(arrays), arrays, int(views[0]))
+  active = np.ones(arrays.num_objects, bool)
+  for step, view in enumerate(views[1:], start=1):
+    new = np.where(active[:, None], np.asarray(carve_view(carved, arrays, int(view))), carved)
+    delta = np.asarray(mj.occupancy_change(jnp.asarray(carved), jnp.asarray(new), batch_dims=1))
+    np.testing.assert_allclose(deltas[step], np.where(active, delta, 0.0), rtol=1e-6)
+    active &= ~(delta < tau)
+    carved = new
+  np.testing.assert_array_equal(result.carved, carved)
+  np.testing.assert_array_equal(result.active, active)
+  assert count == config.budget or not active.any()
+
+
+def test_vmap_over_keys_and_initial_views_equals_a_loop():
+  arrays, config = _arrays(), _config()
+  keys = jax.random.split(jax.random.PRNGKey(3), 2)
+  starts = np.flatnonzero(np.asarray(arrays.valid))[:2]
+  batched = jax.vmap(lambda k, v: run_episode(arrays, config, initial_view=v,
+                                              planner="random", key=k).views)(keys, starts)
+  for i in range(2):
+    single = run_episode(arrays, config, initial_view=int(starts[i]), planner="random",
+                         key=keys[i])
+    np.testing.assert_array_equal(batched[i], single.views)
