@@ -40,3 +40,14 @@ def test_bad_arguments_exit_with_usage():
   assert result.returncode == 2
   assert "matisse: error" in result.stderr and "no_such_object" in result.stderr
   assert "Traceback" not in result.stderr
+
+
+def test_episode_example_runs_each_planner():
+  result = subprocess.run([sys.executable, "-m", "examples.episode", "--object", "030_fork",
+                           "--planners", "matisse-g,oracle"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, check=False)
+  assert result.returncode == 0, result.stderr
+  rows = [line.split() for line in result.stdout.splitlines()
+          if line.strip().startswith(("matisse-g", "oracle"))]
+  assert [row[0] for row in rows] == ["matisse-g", "oracle"]
+  assert "stand-in" in result.stdout
