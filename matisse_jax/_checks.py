@@ -74,3 +74,16 @@ def check_static_int(name: str, value, *, minimum: int) -> int:
   if value < minimum:
     raise ValueError(f"{name} must be >= {minimum}, got {value}")
   return int(value)
+
+
+def check_real_scalar(name: str, value):
+  """A rank-0 real (float or int, not bool) finite value, e.g. a sweepable float."""
+  value = jnp.asarray(value)
+  if jnp.ndim(value) != 0:
+    raise ValueError(f"{name} must be a scalar (vmap over batches), got shape "
+                     f"{jnp.shape(value)}")
+  if value.dtype == jnp.bool_ or not (jnp.issubdtype(value.dtype, jnp.floating)
+                                      or jnp.issubdtype(value.dtype, jnp.integer)):
+    raise ValueError(f"{name} must be a real number, got dtype {value.dtype}")
+  check_finite(name, value)
+  return value

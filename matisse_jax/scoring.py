@@ -186,16 +186,8 @@ def exploration_factor(candidates, acquired, acquired_mask, *, lam, ell,
   """
   candidates, acquired, acquired_mask = check_poses(candidates, acquired, acquired_mask)
   center = _check_metric(metric, center)
-  lam = jnp.asarray(lam)
-  ell = jnp.asarray(ell)
-  for name, value in (("lam", lam), ("ell", ell)):
-    if jnp.ndim(value) != 0:
-      raise ValueError(f"{name} must be a scalar (vmap over batches), got shape "
-                       f"{jnp.shape(value)}")
-    if value.dtype == jnp.bool_ or not (jnp.issubdtype(value.dtype, jnp.floating)
-                                        or jnp.issubdtype(value.dtype, jnp.integer)):
-      raise ValueError(f"{name} must be a real number, got dtype {value.dtype}")
-    _checks.check_finite(name, value)
+  lam = _checks.check_real_scalar("lam", lam)
+  ell = _checks.check_real_scalar("ell", ell)
   if _checks.is_concrete(lam) and not 0.0 <= float(lam) <= 1.0:
     raise ValueError(f"lam must lie in [0, 1], got {float(lam)}")
   _checks.check_positive("ell", ell)

@@ -513,18 +513,6 @@ def _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, 
                       certified=certified & in_range, upper_bound=upper_bound)
 
 
-def _check_scalar(name, value):
-  value = jnp.asarray(value)
-  if jnp.ndim(value) != 0:
-    raise ValueError(f"{name} must be a scalar (vmap over batches), got shape "
-                     f"{jnp.shape(value)}")
-  if value.dtype == jnp.bool_ or not (jnp.issubdtype(value.dtype, jnp.floating)
-                                      or jnp.issubdtype(value.dtype, jnp.integer)):
-    raise ValueError(f"{name} must be a real number, got dtype {value.dtype}")
-  _checks.check_finite(name, value)
-  return value
-
-
 def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horizon: int,
                      gamma, lam, ell, metric: str = "euclidean", center=None,
                      allow_repeats: bool = False, method: str = "auto",
@@ -617,9 +605,9 @@ def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horiz
   center = _check_metric(metric, center)
   if metric == "euclidean":
     center = None
-  gamma = _check_scalar("gamma", gamma)
-  lam = _check_scalar("lam", lam)
-  ell = _check_scalar("ell", ell)
+  gamma = _checks.check_real_scalar("gamma", gamma)
+  lam = _checks.check_real_scalar("lam", lam)
+  ell = _checks.check_real_scalar("ell", ell)
   # One dtype whatever Python or NumPy scalars come in, so that changing a
   # value never recompiles.
   dtype = jnp.promote_types(gains.dtype, candidates.dtype)
