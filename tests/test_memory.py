@@ -60,6 +60,16 @@ def _assert_memory_invariants(memory):
 # --- memory_init ------------------------------------------------------------------
 
 
+
+def _replay_against_reference(memory, stream):
+  """Feeds every (evidence, frames) batch to both updates; equal after each one."""
+  ref_e, ref_f = np.asarray(memory.evidence), np.asarray(memory.frames)
+  for evidence, frames in stream:
+    memory = memory_update(memory, evidence, frames)
+    ref_e, ref_f = reference_update(ref_e, ref_f, evidence, frames)
+    _assert_memory_equal(memory, ref_e, ref_f)
+  _assert_memory_invariants(memory)
+
 def test_init_is_empty_with_requested_sizes():
   memory = memory_init(7, 3)
   assert memory.num_tokens == 7 and memory.depth == 3
@@ -95,12 +105,7 @@ def test_update_matches_reference_loop(num_tokens, depth, num_views, ties):
     stream = _stream(seed, num_tokens=num_tokens, num_views=num_views,
                      steps=4, num_frames=6, ties=ties)
     memory = memory_init(num_tokens, depth)
-    ref_e, ref_f = np.asarray(memory.evidence), np.asarray(memory.frames)
-    for evidence, frames in stream:
-      memory = memory_update(memory, evidence, frames)
-      ref_e, ref_f = reference_update(ref_e, ref_f, evidence, frames)
-      _assert_memory_equal(memory, ref_e, ref_f)
-    _assert_memory_invariants(memory)
+    _replay_against_reference(memory, stream)
 
 
 def test_repeated_frame_keeps_max_of_old_and_new():
@@ -227,12 +232,7 @@ def test_long_batches_match_reference_loop(num_views):
     stream = _stream(seed, num_tokens=21, num_views=num_views, steps=3, num_frames=7,
                      ties=seed != 1)
     memory = memory_init(21, 4)
-    ref_e, ref_f = np.asarray(memory.evidence), np.asarray(memory.frames)
-    for evidence, frames in stream:
-      memory = memory_update(memory, evidence, frames)
-      ref_e, ref_f = reference_update(ref_e, ref_f, evidence, frames)
-      _assert_memory_equal(memory, ref_e, ref_f)
-    _assert_memory_invariants(memory)
+    _replay_against_reference(memory, stream)
 
 
 def test_vmap_of_a_long_batch_equals_a_loop():
