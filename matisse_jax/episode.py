@@ -21,6 +21,8 @@ Planners (a static string):
 - ``"occupancy-f"``: the scene gain with ``U = 1`` on never-observed tokens
   (no evidence yet) and 0 on observed ones, i.e. the object-balanced share
   of visible never-observed occupied tokens, times ``w``.
+- ``"occupancy-rh"``: the receding-horizon search of ``"matisse-rh"`` on the
+  gains of ``"occupancy-f"``.
 - ``"no-ig"``: the exploration factor alone (ties go to the smallest index).
 - ``"no-exploration"``: the scene gain alone.
 - ``"oracle"``: the true coverage gain, the number of true surface samples
@@ -67,8 +69,8 @@ from matisse_jax.termination import occupancy_change
 from matisse_jax.uncertainty import evidential_uncertainty
 from matisse_jax.visibility import exposed_tokens
 
-PLANNERS = ("matisse-g", "matisse-rh", "random", "occupancy-f", "no-ig", "no-exploration",
-            "oracle")
+PLANNERS = ("matisse-g", "matisse-rh", "random", "occupancy-f", "occupancy-rh", "no-ig",
+            "no-exploration", "oracle")
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -156,14 +158,14 @@ def _choose(state: _State, arrays: SceneArrays, config: PlannerConfig, key, *, p
     return greedy_select(factor, allowed)
   occupied = reconstruction_tokens(state.carved, arrays)  # [O, Q]
   accumulated = total_evidence(state.memory)  # [O, Q]
-  if planner == "occupancy-f":
+  if planner in ("occupancy-f", "occupancy-rh"):
     uncertainty = (accumulated <= 0).astype(jnp.float32)
   else:
     uncertainty = evidential_uncertainty(accumulated, config.alpha)
   gains = _gains(arrays, occupied, uncertainty, state.active, max_occupied)
   if planner == "no-exploration":
     return greedy_select(gains, allowed)
-  if planner == "matisse-rh":
+  if planner in ("matisse-rh", "occupancy-rh"):
     result = receding_horizon(gains, arrays.positions, arrays.positions, state.acquired,
                               allowed, horizon=config.horizon, gamma=config.gamma,
                               lam=config.lam, ell=config.ell, metric=arrays.metric,

@@ -144,6 +144,27 @@ def test_no_ig_follows_the_exploration_factor():
   assert int(_episode("no-ig").views[1]) == expected
 
 
+def test_occupancy_rh_searches_the_never_observed_gains():
+  arrays, config, first = _arrays(), _config(), _initial()
+  memory = mj.memory_init(arrays.num_tokens, config.memory_depth)
+  memory = jax.vmap(lambda e: mj.memory_update(memory, e[None], jnp.array([first])))(
+      arrays.evidence[first])
+  occupied = reconstruction_tokens(carve_view(initial_reconstruction(arrays), arrays, first),
+                                   arrays)
+  never_observed = (mj.total_evidence(memory) <= 0).astype(jnp.float32)
+  t = arrays.token_grid
+  occluders = mj.exposed_tokens(occupied.reshape(-1, t, t, t)).reshape(occupied.shape)
+  gains = mj.scene_gains(arrays.cameras, arrays.token_centers, occupied, never_observed,
+                         jnp.ones(arrays.num_objects, bool), token_size=arrays.token_size,
+                         occluders=occluders)
+  acquired = jnp.zeros(arrays.num_candidates, bool).at[first].set(True)
+  search = mj.receding_horizon(gains, arrays.positions, arrays.positions, acquired,
+                               arrays.valid & ~acquired, horizon=config.horizon,
+                               gamma=config.gamma, lam=config.lam, ell=config.ell,
+                               metric=arrays.metric, center=arrays.target)
+  assert int(_episode("occupancy-rh").views[1]) == int(search.first)
+
+
 def test_second_call_does_not_retrace():
   arrays = _arrays()
   valid = np.flatnonzero(np.asarray(arrays.valid))
