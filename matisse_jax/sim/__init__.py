@@ -33,6 +33,7 @@ from matisse_jax.sim.render import NO_HIT
 from matisse_jax.sim.render import NOT_CAST
 from matisse_jax.sim.render import Observation
 from matisse_jax.sim.scene import SETTINGS
+from matisse_jax.sim.scene import SINGLE_OBJECT_DEV_SET
 from matisse_jax.sim.scene import TABLETOP_DEV_SPECS
 from matisse_jax.sim.scene import YCB_V_OBJECTS
 from matisse_jax.sim.scene import Scene
@@ -51,6 +52,7 @@ __all__ = (
     "Observation",
     "ReconstructionMetrics",
     "SETTINGS",
+    "SINGLE_OBJECT_DEV_SET",
     "Scene",
     "SceneArrays",
     "TABLETOP_DEV_SPECS",

@@ -51,6 +51,16 @@ DEFAULT_FOV_X_DEG = 60.0
 CUBE_MARGIN = 0.05
 """Relative padding of the canonical cubes (as in ``voxelize``)."""
 
+SINGLE_OBJECT_DEV_SET = (
+    "012_strawberry", "013_apple", "014_lemon", "015_peach", "016_pear", "017_orange",
+    "018_plum", "022_windex_bottle", "026_sponge", "028_skillet_lid", "029_plate", "030_fork",
+    "031_spoon", "033_spatula", "038_padlock", "042_adjustable_wrench",
+    "043_phillips_screwdriver", "048_hammer", "050_medium_clamp", "053_mini_soccer_ball",
+    "054_softball", "057_racquetball", "059_chain", "062_dice", "065-a_cups",
+    "070-a_colored_wood_blocks", "071_nine_hole_peg_test", "072-a_toy_airplane",
+    "073-a_lego_duplo", "077_rubiks_cube")
+"""The 30 single-object development meshes (DESIGN.md section 6)."""
+
 YCB_V_OBJECTS = (
     "002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can",
     "006_mustard_bottle", "007_tuna_fish_can", "008_pudding_box", "009_gelatin_box",
