@@ -1,7 +1,8 @@
 """Per-scene precomputation: every candidate's observation, reduced to arrays.
 
 The candidate set is fixed, so each candidate view is rendered once
-(:mod:`matisse_jax.sim.render`) and reduced to what an episode needs: its
+(:func:`matisse_jax.sim.live.observe`, which also renders arbitrary poses)
+and reduced to what an episode needs: its
 geometric evidence (:mod:`matisse_jax.sim.evidence`), the cells it proves
 empty (:mod:`matisse_jax.sim.carving`, packed to bits) and, for the Oracle
 and the coverage metric, which true surface samples it observes. Invalid
@@ -21,7 +22,7 @@ import numpy as np
 import trimesh
 
 from matisse_jax import _checks
-from matisse_jax.sim import carving, evidence as evidence_lib, render as render_lib
+from matisse_jax.sim import evidence as evidence_lib, live
 from matisse_jax.sim.arrays import SceneArrays
 from matisse_jax.sim.scene import Scene
 
@@ -84,34 +85,23 @@ def precompute(scene: Scene, *, num_samples: int = DEFAULT_NUM_SAMPLES,
   objects = scene.objects
   num_objects, num_views = scene.num_objects, scene.num_candidates
   grid, tokens = scene.grid_size, scene.token_grid
-  cell_size = np.array([obj.edge / grid for obj in objects], np.float32)
+  geometry = live.cube_geometry(scene)
   if static_margin is None:
-    static_margin = 2.0 * float(cell_size.max())
+    static_margin = 2.0 * float(geometry.cell_size.max())
   if not static_margin >= 0:
     raise ValueError(f"static_margin must be >= 0, got {static_margin}")
-  origin = np.stack([np.asarray(obj.center, np.float64) - obj.edge / 2 for obj in objects])
-  origin = origin.astype(np.float32)
-  token_size = np.array([obj.token_size for obj in objects], np.float32)
   samples = surface_samples(scene, num_samples=num_samples)
-  corners = scene.cube_corners()
 
   evidence = np.zeros((num_views, num_objects, tokens ** 3), np.float32)
   free_bits = np.zeros((num_views, num_objects, grid ** 3 // 8), np.uint8)
   observed = np.zeros((num_views, num_objects, num_samples), bool)
-  origin_j, cell_j, token_j = (jnp.asarray(a) for a in (origin, cell_size, token_size))
   views = np.flatnonzero(scene.valid)
   meter = _Progress(f"precompute {scene.setting}", len(views), progress)
   for done, view in enumerate(views):
-    camera = scene.camera(int(view))
-    window = render_lib.cube_window(camera, corners)
-    obs = scene.render(camera, window=window)
-    free_bits[view] = np.asarray(carving.view_free_cells(
-        camera, obs.depth, obs.object_id, origin_j, cell_j, float(static_margin),
-        grid_size=grid, num_objects=num_objects))
-    evidence[view] = np.asarray(evidence_lib.view_evidence(
-        camera, np.nan_to_num(obs.points), obs.object_id, obs.cos_incidence, origin_j, token_j,
-        token_grid=tokens, num_objects=num_objects, reference_distance=reference_distance))
-    observed[view] = evidence_lib.observed_samples(obs.points, obs.object_id, samples, cell_size)
+    row = live.observe(scene, scene.camera(int(view)), samples,
+                       reference_distance=reference_distance, static_margin=static_margin,
+                       geometry=geometry)
+    evidence[view], free_bits[view], observed[view] = row.evidence, row.free_bits, row.observed
     meter.update(done + 1)
   meter.close()
 
@@ -123,9 +113,9 @@ def precompute(scene: Scene, *, num_samples: int = DEFAULT_NUM_SAMPLES,
       evidence=jnp.asarray(evidence),
       free_bits=jnp.asarray(free_bits),
       token_centers=jnp.asarray(np.stack([obj.token_centers for obj in objects])),
-      token_size=jnp.asarray(token_size),
-      cube_origin=jnp.asarray(origin),
-      cell_size=jnp.asarray(cell_size),
+      token_size=jnp.asarray(geometry.token_size),
+      cube_origin=jnp.asarray(geometry.origin),
+      cell_size=jnp.asarray(geometry.cell_size),
       samples=jnp.asarray(samples),
       observed=jnp.asarray(observed),
       true_occupancy=jnp.asarray(true_occupancy),
