@@ -200,7 +200,8 @@ def _run_episode(arrays: SceneArrays, config: PlannerConfig, initial_view, key, 
   empty = memory_init(arrays.num_tokens, config.memory_depth)
   memory = jax.tree_util.tree_map(
       lambda x: jnp.broadcast_to(x, (num_objects,) + x.shape), empty)
-  everyone = jnp.ones(num_objects, bool)
+  # Padded objects are inactive from the start and never observed.
+  everyone = arrays.real_objects
   memory, carved = _observe(memory, initial_reconstruction(arrays), arrays, initial_view,
                             everyone)
   state = _State(
@@ -233,7 +234,9 @@ def run_episode(arrays: SceneArrays, config: PlannerConfig, *, initial_view, pla
     key: a PRNG key, required by ``"random"`` (ignored by the others).
     max_occupied: static bound on the occluding tokens of the depth buffer
       (see :func:`~matisse_jax.scene_gains`); default ``O * Q``, which never
-      drops a token. A smaller bound is faster but silently ignores the
+      drops a token (with a concrete ``arrays.object_mask``, the real
+      objects' ``O * Q``, so that a padded scene runs the same program as
+      the unpadded one). A smaller bound is faster but silently ignores the
       tokens past it.
     method: static search method of ``"matisse-rh"`` (see
       :func:`~matisse_jax.receding_horizon`).
@@ -257,7 +260,10 @@ def run_episode(arrays: SceneArrays, config: PlannerConfig, *, initial_view, pla
     if jnp.ndim(getattr(config, name)) != 0:
       raise ValueError(f"config.{name} must be a scalar (vmap over batched configurations), "
                        f"got shape {jnp.shape(getattr(config, name))}")
-  num_tokens = arrays.num_objects * arrays.num_tokens
+  num_objects = arrays.num_objects
+  if arrays.object_mask is not None and _checks.is_concrete(arrays.object_mask):
+    num_objects = max(1, int(jnp.sum(arrays.object_mask)))
+  num_tokens = num_objects * arrays.num_tokens
   max_occupied = num_tokens if max_occupied is None else max_occupied
   max_occupied = _checks.check_static_int("max_occupied", max_occupied, minimum=1)
   initial_view = jnp.asarray(initial_view)

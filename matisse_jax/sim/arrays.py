@@ -10,6 +10,12 @@ What a planner may read at step t: the candidate set (``positions``,
 ``evidence`` and ``free_bits`` of the views acquired so far. The remaining
 fields are ground truth, for metrics and the Oracle baseline only:
 ``true_occupancy``, ``samples`` and ``observed``.
+
+Padded objects: :func:`matisse_jax.sim.batch.stack_scenes` pads scenes with
+fewer objects so that they stack; ``object_mask`` marks the real ones (None
+means all are real). A padded object has no evidence, carves nothing, starts
+with an empty reconstruction (so it occludes nothing), is inactive from the
+start and gets NaN metrics.
 """
 
 from __future__ import annotations
@@ -57,6 +63,8 @@ class SceneArrays:
     metric: static pose distance, ``"euclidean"`` or ``"angular"``.
     grid_size: static G.
     token_grid: static T.
+    object_mask: [O] bool real (not padded) objects, or None when every
+      object is real (what :func:`~matisse_jax.sim.precompute` returns).
   """
 
   positions: jax.Array  # [N, 3]
@@ -77,6 +85,7 @@ class SceneArrays:
   metric: str = dataclasses.field(metadata=dict(static=True))
   grid_size: int = dataclasses.field(metadata=dict(static=True))
   token_grid: int = dataclasses.field(metadata=dict(static=True))
+  object_mask: jax.Array | None = None  # [O]
 
   @property
   def num_candidates(self) -> int:
@@ -93,6 +102,13 @@ class SceneArrays:
   @property
   def num_cells(self) -> int:
     return self.grid_size ** 3
+
+  @property
+  def real_objects(self) -> jax.Array:
+    """[O] bool, the real (not padded) objects."""
+    if self.object_mask is None:
+      return jnp.ones(self.num_objects, bool)
+    return jnp.asarray(self.object_mask)
 
   @property
   def num_samples(self) -> int:
@@ -115,8 +131,11 @@ class SceneArrays:
 
 
 def initial_reconstruction(arrays: SceneArrays) -> jax.Array:
-  """[O, G^3] bool: before any view, every cell is occupied (nothing seen)."""
-  return jnp.ones((arrays.num_objects, arrays.num_cells), bool)
+  """[O, G^3] bool: before any view, every cell is occupied (nothing seen).
+
+  Padded objects (``arrays.object_mask``) start empty, so they occlude nothing.
+  """
+  return jnp.broadcast_to(arrays.real_objects[:, None], (arrays.num_objects, arrays.num_cells))
 
 
 def carve_view(carved, arrays: SceneArrays, view) -> jax.Array:

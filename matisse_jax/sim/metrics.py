@@ -267,6 +267,8 @@ class ReconstructionMetrics:
     iou: [O] float32 IoU of the carved grid against the true voxelization.
     coverage: [O] float32 fraction of true surface samples within one cell of
       a point observed by an acquired view.
+
+  Padded objects (``SceneArrays.object_mask``) get NaN in every field.
   """
 
   chamfer_mm: jax.Array  # [O]
@@ -291,7 +293,8 @@ def reconstruction_metrics(arrays, carved, acquired, *, max_points: int = DEFAUL
     chunk: static block size of the pairwise distances.
 
   Returns:
-    A :class:`ReconstructionMetrics` of [O] arrays.
+    A :class:`ReconstructionMetrics` of [O] arrays, NaN for padded objects
+    (``arrays.object_mask``).
   """
   carved = jnp.asarray(carved)
   acquired = jnp.asarray(acquired)
@@ -320,4 +323,8 @@ def _reconstruction_metrics(arrays, carved, acquired, max_points, chunk):
   iou = occupancy_iou(carved, arrays.true_occupancy, batch_dims=1)
   seen = jnp.any(arrays.observed & acquired[:, None, None], axis=0)  # [O, S]
   coverage = jnp.mean(seen.astype(jnp.float32), axis=-1)
-  return ReconstructionMetrics(chamfer_mm=1000.0 * chamfer, iou=iou, coverage=coverage)
+  real = arrays.real_objects
+  nan = jnp.float32(jnp.nan)
+  return ReconstructionMetrics(chamfer_mm=jnp.where(real, 1000.0 * chamfer, nan),
+                               iou=jnp.where(real, iou, nan),
+                               coverage=jnp.where(real, coverage, nan))
