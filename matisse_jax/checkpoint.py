@@ -1,0 +1,147 @@
+"""Checkpoint and resume of a sweep with orbax-checkpoint.
+
+A sweep (:func:`matisse_jax.sweep.sweep`) saves its state after every
+chunk: the host arrays of all results so far (filled for the completed
+chunks) and a small JSON record. Layout of the (absolute) directory::
+
+  DIR/
+    <step>/             one orbax step per saved state; step = completed chunks
+      state/            the result arrays (orbax StandardSave, OCDBT)
+      meta/metadata     JSON: fingerprint, completed_chunks, total_chunks,
+                        description (grid, scenes, planners, seeds, chunk size),
+                        digest (SHA-256 of the saved arrays)
+    <step>.orbax-checkpoint-tmp-*   a save in progress (never loaded)
+
+Orbax writes each step into a temporary directory and renames it when the
+save is complete, so a process killed mid-save leaves only a temporary
+directory, which is ignored: the run resumes from the last complete step.
+Each save is waited for before the next chunk runs, and the last
+``max_to_keep`` steps are kept.
+
+Loading checks that the checkpoint belongs to the same sweep (the
+fingerprint of the configurations, scenes, planners, seeds and options) and
+that its arrays are intact (their digest); either failure raises a
+``ValueError`` and deletes nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_MAX_TO_KEEP = 2
+
+
+def array_digest(arrays: Mapping[str, np.ndarray]) -> str:
+  """SHA-256 (hex) of named arrays: names, dtypes, shapes and bytes, in name order."""
+  digest = hashlib.sha256()
+  for name in sorted(arrays):
+    value = np.ascontiguousarray(arrays[name])
+    digest.update(f"{name}:{value.dtype.str}:{value.shape};".encode())
+    digest.update(value.tobytes())
+  return digest.hexdigest()
+
+
+class SweepCheckpoint:
+  """The checkpoint directory of one sweep (an orbax ``CheckpointManager``).
+
+  Args:
+    directory: path of the checkpoint directory (made absolute; created).
+    fingerprint: identifies the sweep; a checkpoint with another one is
+      refused.
+    description: JSON-able summary of the sweep, stored with each step and
+      shown when a checkpoint is refused.
+    max_to_keep: number of most recent steps kept (>= 1).
+  """
+
+  def __init__(self, directory, *, fingerprint: str, description: Mapping,
+               max_to_keep: int = DEFAULT_MAX_TO_KEEP):
+    import orbax.checkpoint as ocp  # imported here: only sweeps with a checkpoint need it
+
+    if isinstance(max_to_keep, bool) or not isinstance(max_to_keep, int) or max_to_keep < 1:
+      raise ValueError(f"max_to_keep must be an int >= 1, got {max_to_keep!r}")
+    self.directory = Path(os.path.abspath(os.fspath(directory)))
+    if self.directory.exists() and not self.directory.is_dir():
+      raise ValueError(f"checkpoint directory {self.directory} is not a directory")
+    self.fingerprint = fingerprint
+    self.description = dict(description)
+    self._ocp = ocp
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                           enable_async_checkpointing=False)
+    self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+  def steps(self) -> list[int]:
+    """The complete saved steps, oldest first."""
+    return sorted(self._manager.all_steps())
+
+  def restore_latest(self, template: Mapping[str, np.ndarray]):
+    """The latest complete state, checked against this sweep.
+
+    Args:
+      template: name -> array of the expected shapes and dtypes.
+
+    Returns:
+      ``None`` when no step is saved, else ``(completed_chunks, arrays)``
+      with ``arrays`` a dict of numpy arrays like ``template``.
+
+    Raises:
+      ValueError: the checkpoint belongs to another sweep, or it cannot be
+        read, or its arrays do not match their digest.
+    """
+    ocp = self._ocp
+    step = self._manager.latest_step()
+    if step is None:
+      return None
+    where = self.directory / str(step)
+    try:
+      meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+      meta = dict(meta.meta)
+    except Exception as error:  # orbax and tensorstore raise many kinds
+      raise ValueError(f"checkpoint {where} is corrupt: its metadata cannot be read "
+                       f"({type(error).__name__}: {error})") from error
+    if meta.get("fingerprint") != self.fingerprint:
+      raise ValueError(
+          f"checkpoint {where} belongs to another sweep (different grid, scenes, planners, "
+          f"seeds or chunk size): saved {json.dumps(meta.get('description'))}, this sweep "
+          f"{json.dumps(self.description)}")
+    template = {name: np.zeros(value.shape, value.dtype) for name, value in template.items()}
+    try:
+      restored = self._manager.restore(
+          step, args=ocp.args.Composite(state=ocp.args.StandardRestore(template)))
+      arrays = {name: np.asarray(value) for name, value in dict(restored.state).items()}
+    except Exception as error:
+      raise ValueError(f"checkpoint {where} is corrupt: its arrays cannot be read "
+                       f"({type(error).__name__}: {error})") from error
+    for name, value in template.items():
+      if name not in arrays or arrays[name].shape != value.shape or \
+          arrays[name].dtype != value.dtype:
+        raise ValueError(f"checkpoint {where} is corrupt: array {name!r} is missing or has "
+                         f"the wrong shape or dtype")
+    if array_digest(arrays) != meta.get("digest"):
+      raise ValueError(f"checkpoint {where} is corrupt: its arrays do not match their digest")
+    completed = meta.get("completed_chunks")
+    if completed != step:
+      raise ValueError(f"checkpoint {where} is corrupt: it records {completed} completed "
+                       f"chunks at step {step}")
+    return step, arrays
+
+  def save(self, completed_chunks: int, arrays: Mapping[str, np.ndarray], *,
+           total_chunks: int) -> None:
+    """Saves the state after ``completed_chunks`` chunks and waits until it is written."""
+    ocp = self._ocp
+    arrays = {name: np.asarray(value) for name, value in arrays.items()}
+    meta = dict(fingerprint=self.fingerprint, completed_chunks=int(completed_chunks),
+                total_chunks=int(total_chunks), description=self.description,
+                digest=array_digest(arrays))
+    self._manager.save(int(completed_chunks), args=ocp.args.Composite(
+        state=ocp.args.StandardSave(arrays), meta=ocp.args.JsonSave(meta)), force=True)
+    self._manager.wait_until_finished()
+
+  def close(self) -> None:
+    self._manager.wait_until_finished()
+    self._manager.close()

@@ -1,0 +1,455 @@
+"""Batch planning and hyperparameter sweeps: scenes x configurations in one call.
+
+:func:`sweep` plays one episode (:func:`~matisse_jax.episode.run_episode`)
+for every planner, configuration, scene and seed, and returns the views and
+the reconstruction metrics as arrays. The episodes of one planner are
+flattened, in the order (configuration, scene, seed), into one batch axis
+that runs as one ``jit``-compiled, ``vmap``-ed program:
+
+* **Scenes** are stacked by :func:`~matisse_jax.sim.batch.stack_scenes`
+  (scenes with fewer objects are padded with inactive objects, which change
+  nothing for the real ones); each episode gathers its scene by index.
+* **Configurations**: a :class:`~matisse_jax.PlannerConfig` whose float
+  leaves (alpha, lam, ell, gamma, tau_occ) have one leading [C] axis, e.g.
+  the Cartesian product of :func:`config_grid`.
+* **Planners** are static strings of ``run_episode``: each planner is one
+  compiled program (compiled once, cached). A ``lax.switch`` over planners
+  under ``vmap`` would run every planner's branch for every episode (the
+  batched switch becomes a select), so one call per planner costs less.
+* **Seeds** pick the initial view (:func:`initial_view`) and the key of the
+  ``"random"`` planner (``jax.random.PRNGKey(seed)``).
+* **Sharding**: the batch axis is split over a ``jax.sharding.Mesh`` of all
+  devices (``shard_map``; the stacked scenes and configurations are
+  replicated); every device runs the same per-episode program, so the
+  results equal a single-device run. On several hosts, call
+  ``jax.distributed.initialize()`` in every process first: ``jax.devices()``
+  is then the global device list, the mesh spans all hosts and the results
+  are gathered to every process.
+* **Chunking**: the batch runs in chunks of ``chunk_size`` episodes (rounded
+  up to a multiple of the device count; the last chunk is padded with
+  repeats of episode 0, whose results are dropped). Memory grows with the
+  chunk size, not with the sweep. Every chunk has the same shape, so one
+  compilation serves all of them.
+* **Checkpoints**: with ``checkpoint_dir``, the state is saved after each
+  chunk (:mod:`matisse_jax.checkpoint`) and ``resume=True`` continues from
+  the last complete one; the resumed results equal an uninterrupted run.
+* **Compilation cache**: :func:`enable_compilation_cache` turns on JAX's
+  persistent compilation cache, so that a second process loads the compiled
+  sweep instead of compiling it again.
+
+Results come from the geometric stand-in generator (space carving and
+geometric evidence, :mod:`matisse_jax.sim`), not from a real generator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import itertools
+import json
+import os
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from matisse_jax import checkpoint as checkpoint_lib
+from matisse_jax.config import PlannerConfig
+from matisse_jax.episode import PLANNERS, run_episode
+from matisse_jax.memory import EvidenceMemory
+from matisse_jax.search import METHODS
+from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.sim.batch import scene_at, stack_scenes
+from matisse_jax.sim.metrics import DEFAULT_MAX_POINTS, ReconstructionMetrics
+from matisse_jax.sim.metrics import reconstruction_metrics
+
+SWEPT = ("alpha", "lam", "ell", "gamma", "tau_occ")  # the sweepable float leaves
+DEFAULT_CHUNK_SIZE = 256  # episodes per compiled call
+CACHE_ENV = "MATISSE_JAX_CACHE_DIR"
+DEFAULT_CACHE_DIR = Path("~/.cache/matisse_jax/jax_compilation_cache")
+BATCH_AXIS = "batch"
+_METRIC_NAMES = ("chamfer_mm", "iou", "coverage")
+
+
+def initial_view(arrays: SceneArrays, seed: int) -> int:
+  """The initial view of seed ``seed``: a seeded uniform draw among the valid candidates.
+
+  ``valid[np.random.default_rng(seed).integers(len(valid))]`` with ``valid``
+  the indices of the valid candidates in increasing order; every command
+  that takes a seed uses this rule.
+
+  Args:
+    arrays: one unbatched :class:`~matisse_jax.sim.SceneArrays`.
+    seed: a non-negative int.
+
+  Returns:
+    A candidate index (Python int).
+  """
+  if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+    raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+  valid = np.flatnonzero(np.asarray(arrays.valid))
+  if valid.size == 0:
+    raise ValueError("arrays has no valid candidate")
+  return int(valid[np.random.default_rng(seed).integers(len(valid))])
+
+
+def config_grid(base: PlannerConfig, **values) -> tuple[PlannerConfig, list[dict]]:
+  """The Cartesian product of swept values, as one batched configuration.
+
+  Args:
+    base: an unbatched :class:`~matisse_jax.PlannerConfig` giving the
+      static sizes and the values of the parameters not swept.
+    **values: for some of :data:`SWEPT`, a non-empty sequence of floats.
+      The first keyword varies slowest.
+
+  Returns:
+    ``(configs, points)``: a :class:`~matisse_jax.PlannerConfig` with [C]
+    float leaves and the C dicts of swept values (name -> float).
+  """
+  if not isinstance(base, PlannerConfig) or base.batch_shape != ():
+    raise ValueError("base must be an unbatched PlannerConfig")
+  for name, axis in values.items():
+    if name not in SWEPT:
+      raise ValueError(f"cannot sweep {name!r}: the sweepable parameters are {SWEPT}")
+    if isinstance(axis, (str, bytes)) or np.ndim(axis) != 1 or len(axis) == 0:
+      raise ValueError(f"{name} must be a non-empty sequence of numbers, got {axis!r}")
+    if not np.all(np.isfinite(np.asarray(axis, np.float64))):
+      raise ValueError(f"{name} must be finite, got {axis!r}")
+  names = list(values)
+  points = [dict(zip(names, (float(v) for v in combo)))
+            for combo in itertools.product(*(values[n] for n in names))]
+  leaves = {}
+  for name in SWEPT:
+    if name in values:
+      leaves[name] = jnp.asarray([p[name] for p in points], jnp.float32)
+    else:
+      leaves[name] = jnp.full(len(points), getattr(base, name), jnp.float32)
+  from matisse_jax.config import planner_config  # noqa: PLC0415 (checks the values)
+  statics = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)
+             if f.metadata.get("static")}
+  return planner_config(**leaves, **statics), points
+
+
+def enable_compilation_cache(directory=None) -> Path:
+  """Turns on JAX's persistent compilation cache (every program is cached).
+
+  Args:
+    directory: the cache directory; default ``$MATISSE_JAX_CACHE_DIR``, else
+      ``~/.cache/matisse_jax/jax_compilation_cache``.
+
+  Returns:
+    The absolute cache directory (created).
+  """
+  directory = directory or os.environ.get(CACHE_ENV) or DEFAULT_CACHE_DIR
+  path = Path(os.path.abspath(os.path.expanduser(os.fspath(directory))))
+  path.mkdir(parents=True, exist_ok=True)
+  jax.config.update("jax_compilation_cache_dir", str(path))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+  return path
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class SweepResult:
+  """Views and metrics of every episode of a sweep (numpy arrays).
+
+  P planners, C configurations, S scenes, K seeds, B = budget views, O
+  objects (after padding), Q tokens, D memory slots.
+
+  Attributes:
+    views: [P, C, S, K, B] int32 acquired candidates, initial view first,
+      -1 after the episode stopped.
+    num_views: [P, C, S, K] int32 views acquired.
+    initial_views: [S, K] int32 the initial view of each scene and seed.
+    object_metrics: :class:`~matisse_jax.sim.ReconstructionMetrics` of
+      [P, C, S, K, O] arrays, NaN for padded objects.
+    metrics: :class:`~matisse_jax.sim.ReconstructionMetrics` of
+      [P, C, S, K] arrays, the mean over each scene's real objects.
+    object_mask: [S, O] bool, the real objects.
+    memory: :class:`~matisse_jax.EvidenceMemory` of [P, C, S, K, O, Q, D]
+      final memories with ``keep_memory=True``, else None.
+    planners: static tuple of the P planners.
+    seeds: static tuple of the K seeds.
+  """
+
+  views: np.ndarray  # [P, C, S, K, B]
+  num_views: np.ndarray  # [P, C, S, K]
+  initial_views: np.ndarray  # [S, K]
+  object_metrics: ReconstructionMetrics  # [P, C, S, K, O]
+  metrics: ReconstructionMetrics  # [P, C, S, K]
+  object_mask: np.ndarray  # [S, O]
+  memory: EvidenceMemory | None  # [P, C, S, K, O, Q, D]
+  planners: tuple = dataclasses.field(metadata=dict(static=True))
+  seeds: tuple = dataclasses.field(metadata=dict(static=True))
+
+
+def _mesh(devices) -> Mesh:
+  devices = list(jax.devices() if devices is None else devices)
+  if not devices:
+    raise ValueError("devices must hold at least one device")
+  return Mesh(np.asarray(devices, dtype=object), (BATCH_AXIS,))
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled_chunk(mesh: Mesh, planner: str, max_occupied: int, method: str, max_points: int,
+                    keep_memory: bool):
+  """One jit-compiled, sharded program: a chunk of episodes of one planner."""
+
+  def one(stacked, configs, config_index, scene_index, view, key):
+    arrays = scene_at(stacked, scene_index)
+    config = jax.tree_util.tree_map(lambda leaf: leaf[config_index], configs)
+    result = run_episode(arrays, config, initial_view=view, planner=planner, key=key,
+                         max_occupied=max_occupied, method=method)
+    out = dict(views=result.views, num_views=result.num_views, carved=result.carved,
+               acquired=result.acquired)
+    if keep_memory:
+      out.update(memory_evidence=result.memory.evidence, memory_frames=result.memory.frames)
+    return out
+
+  def metrics(stacked, inputs):
+    scene_index, carved, acquired = inputs
+    values = reconstruction_metrics(scene_at(stacked, scene_index), carved, acquired,
+                                    max_points=max_points)
+    return dict(chamfer_mm=values.chamfer_mm, iou=values.iou, coverage=values.coverage)
+
+  def local(stacked, configs, config_index, scene_index, view, key):
+    out = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0))(
+        stacked, configs, config_index, scene_index, view, key)
+    # The metrics run one episode at a time (lax.map): their matmuls then do
+    # not depend on the batch size, so results are bit-identical for every
+    # chunk size and device count (a vmapped matmul may round differently).
+    carved, acquired = out.pop("carved"), out.pop("acquired")
+    out.update(jax.lax.map(functools.partial(metrics, stacked),
+                           (scene_index, carved, acquired)))
+    return out
+
+  batch, replicated = PartitionSpec(BATCH_AXIS), PartitionSpec()
+  sharded = jax.shard_map(local, mesh=mesh,
+                          in_specs=(replicated, replicated, batch, batch, batch, batch),
+                          out_specs=batch, check_vma=False)
+  return jax.jit(sharded)
+
+
+def _put(mesh: Mesh, value: np.ndarray, spec: PartitionSpec):
+  """A global array from host data every process holds in full (single or multi host)."""
+  sharding = NamedSharding(mesh, spec)
+  value = np.asarray(value)
+  return jax.make_array_from_callback(value.shape, sharding, lambda index: value[index])
+
+
+def _get(tree):
+  """Host numpy copies of (possibly multi-host) global arrays."""
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # noqa: PLC0415
+    return jax.tree_util.tree_map(np.asarray, multihost_utils.process_allgather(tree,
+                                                                              tiled=True))
+  return jax.tree_util.tree_map(np.asarray, jax.device_get(tree))
+
+
+def _fingerprint(stacked, configs, planners, seeds, options) -> str:
+  digest = hashlib.sha256()
+  for tree in (stacked, configs):
+    digest.update(str(jax.tree_util.tree_structure(tree)).encode())
+    for leaf in jax.tree_util.tree_leaves(tree):
+      value = np.ascontiguousarray(np.asarray(leaf))
+      digest.update(f"{value.dtype.str}{value.shape}".encode())
+      digest.update(value.tobytes())
+  digest.update(json.dumps([list(planners), list(seeds), options], sort_keys=True).encode())
+  return digest.hexdigest()
+
+
+def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse-g",),
+          seeds: Sequence[int] = (0,), chunk_size: int = DEFAULT_CHUNK_SIZE, devices=None,
+          checkpoint_dir=None, resume: bool = False,
+          max_to_keep: int = checkpoint_lib.DEFAULT_MAX_TO_KEEP, keep_memory: bool = False,
+          max_occupied: int | None = None, method: str = "auto",
+          max_points: int = DEFAULT_MAX_POINTS,
+          progress: Callable[[int], None] | None = None,
+          scene_names: Sequence[str] | None = None) -> SweepResult:
+  """Plays every (planner, configuration, scene, seed) episode; one compiled call per chunk.
+
+  Args:
+    scenes: a sequence of unbatched :class:`~matisse_jax.sim.SceneArrays`
+      (stacked and padded here) or the output of
+      :func:`~matisse_jax.sim.batch.stack_scenes`.
+    configs: a :class:`~matisse_jax.PlannerConfig` with [C] float leaves (see
+      :func:`config_grid`) or unbatched (C = 1); its ``grid_size``,
+      ``token_grid`` and ``metric`` must equal the scenes'.
+    planners: names from :data:`~matisse_jax.episode.PLANNERS`; one compiled
+      program each.
+    seeds: non-negative ints; seed k starts from :func:`initial_view` and
+      keys ``"random"`` with ``jax.random.PRNGKey(k)``.
+    chunk_size: episodes per compiled call (rounded up to a multiple of the
+      device count, capped at the sweep's size). Memory grows with it.
+    devices: the devices of the mesh; default ``jax.devices()``.
+    checkpoint_dir: directory saving the state after each chunk (see
+      :mod:`matisse_jax.checkpoint`); None saves nothing.
+    resume: continue from the last complete checkpoint in ``checkpoint_dir``
+      (a fresh start when it holds none). Without it, a directory that
+      already holds checkpoints is refused.
+    max_to_keep: checkpoints kept.
+    keep_memory: also return (and checkpoint) every final evidence memory.
+    max_occupied: static bound on the occluding tokens (see
+      :func:`~matisse_jax.episode.run_episode`); default the largest real
+      object count times Q, which never drops a token.
+    method: static search method of the receding-horizon planners.
+    max_points: static bound on the reconstruction points of the metrics.
+    progress: called with the number of episodes done after every chunk.
+    scene_names: optional names of the S scenes, stored in the checkpoint
+      description.
+
+  Returns:
+    A :class:`SweepResult`.
+  """
+  if isinstance(scenes, SceneArrays):
+    stacked = scenes
+    if np.ndim(stacked.valid) != 2:
+      raise ValueError("scenes must be a sequence of SceneArrays or a stacked SceneArrays "
+                       "(valid of shape [S, N])")
+  else:
+    stacked = stack_scenes(scenes)
+  if not isinstance(configs, PlannerConfig):
+    raise ValueError(f"configs must be a PlannerConfig, got {type(configs).__name__}")
+  if configs.batch_shape == ():
+    configs = jax.tree_util.tree_map(lambda leaf: jnp.reshape(leaf, (1,)), configs)
+  if len(configs.batch_shape) != 1:
+    raise ValueError(f"configs must have float leaves of shape [C], got {configs.batch_shape}")
+  for name in ("grid_size", "token_grid", "metric"):
+    if getattr(configs, name) != getattr(stacked, name):
+      raise ValueError(f"configs.{name} ({getattr(configs, name)!r}) must equal the scenes' "
+                       f"{name} ({getattr(stacked, name)!r})")
+  planners = tuple(planners)
+  if not planners or any(p not in PLANNERS for p in planners):
+    raise ValueError(f"planners must be a non-empty sequence of {PLANNERS}, got {planners!r}")
+  seeds = tuple(seeds)
+  if not seeds:
+    raise ValueError("seeds must be a non-empty sequence of non-negative ints")
+  if method not in METHODS:
+    raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+  if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
+      or chunk_size < 1:
+    raise ValueError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
+  if resume and checkpoint_dir is None:
+    raise ValueError("resume=True needs a checkpoint_dir")
+  mesh = _mesh(devices)
+  num_devices = mesh.devices.size
+
+  object_mask = np.asarray(stacked.real_objects)
+  num_configs, (num_scenes, num_objects) = configs.batch_shape[0], object_mask.shape
+  num_tokens = stacked.num_tokens
+  if max_occupied is None:
+    max_occupied = int(object_mask.sum(axis=1).max()) * num_tokens
+  starts = np.asarray([[initial_view(scene_at(stacked, s), seed) for seed in seeds]
+                       for s in range(num_scenes)], np.int32)  # [S, K]
+  keys = np.stack([np.asarray(jax.random.PRNGKey(seed)) for seed in seeds])  # [K, 2]
+
+  grid_c, grid_s, grid_k = np.meshgrid(np.arange(num_configs), np.arange(num_scenes),
+                                       np.arange(len(seeds)), indexing="ij")
+  config_index, scene_index, seed_index = (g.reshape(-1).astype(np.int32)
+                                           for g in (grid_c, grid_s, grid_k))
+  num_episodes = config_index.size
+  chunk = min(int(chunk_size), num_episodes)
+  chunk = -(-chunk // num_devices) * num_devices
+  chunks_per_planner = -(-num_episodes // chunk)
+  total_chunks = chunks_per_planner * len(planners)
+
+  budget, depth = configs.budget, configs.memory_depth
+  shapes = dict(views=((budget,), np.int32), num_views=((), np.int32),
+                chamfer_mm=((num_objects,), np.float32), iou=((num_objects,), np.float32),
+                coverage=((num_objects,), np.float32))
+  if keep_memory:
+    shapes.update(memory_evidence=((num_objects, num_tokens, depth), np.float32),
+                  memory_frames=((num_objects, num_tokens, depth), np.int32))
+  results = {name: np.zeros((len(planners), num_episodes) + shape, dtype)
+             for name, (shape, dtype) in shapes.items()}
+
+  options = dict(chunk=chunk, keep_memory=bool(keep_memory), max_occupied=max_occupied,
+                 method=method, max_points=max_points)
+  completed = 0
+  store = None
+  if checkpoint_dir is not None:
+    description = dict(planners=list(planners), seeds=list(seeds), configs=num_configs,
+                       scenes=list(scene_names) if scene_names is not None else num_scenes,
+                       chunk=chunk, episodes=num_episodes)
+    store = checkpoint_lib.SweepCheckpoint(
+        checkpoint_dir, fingerprint=_fingerprint(stacked, configs, planners, seeds, options),
+        description=description, max_to_keep=max_to_keep)
+    if store.steps() and not resume:
+      raise ValueError(f"checkpoint_dir {store.directory} already holds checkpoints "
+                       f"{store.steps()}: pass resume=True or choose an empty directory")
+    restored = store.restore_latest(results) if resume else None
+    if restored is not None:
+      completed, results = restored
+      if progress is not None:
+        progress(sum(min(chunk, num_episodes - (step % chunks_per_planner) * chunk)
+                     for step in range(completed)))
+
+  replicated = PartitionSpec()
+  stacked_on_mesh = jax.tree_util.tree_map(
+      lambda leaf: _put(mesh, np.asarray(leaf), replicated), stacked)
+  configs_on_mesh = jax.tree_util.tree_map(
+      lambda leaf: _put(mesh, np.asarray(leaf), replicated), configs)
+  batch = PartitionSpec(BATCH_AXIS)
+  try:
+    for step in range(completed, total_chunks):
+      p, j = divmod(step, chunks_per_planner)
+      begin = j * chunk
+      episodes = np.arange(begin, begin + chunk)
+      real = episodes < num_episodes
+      episodes = np.where(real, episodes, 0)
+      program = _compiled_chunk(mesh, planners[p], max_occupied, method, max_points,
+                                bool(keep_memory))
+      out = program(stacked_on_mesh, configs_on_mesh,
+                    _put(mesh, config_index[episodes], batch),
+                    _put(mesh, scene_index[episodes], batch),
+                    _put(mesh, starts[scene_index[episodes], seed_index[episodes]], batch),
+                    _put(mesh, keys[seed_index[episodes]], batch))
+      out = _get(out)
+      for name in results:
+        results[name][p, episodes[real]] = out[name][real]
+      if store is not None:
+        store.save(step + 1, results, total_chunks=total_chunks)
+      if progress is not None:
+        progress(int(real.sum()))
+  finally:
+    if store is not None:
+      store.close()
+  return _result(results, planners, seeds, starts, object_mask,
+                 (num_configs, num_scenes, len(seeds)))
+
+
+def _result(results, planners, seeds, starts, object_mask, grid) -> SweepResult:
+  shaped = {name: value.reshape((len(planners),) + grid + value.shape[2:])
+            for name, value in results.items()}
+  object_metrics = ReconstructionMetrics(**{name: shaped[name] for name in _METRIC_NAMES})
+  mask = object_mask[None, None, :, None, :]  # [1, 1, S, 1, O]
+  count = np.maximum(mask.sum(axis=-1), 1)
+
+  def mean(values):
+    return (np.where(mask, values, 0.0).sum(axis=-1) / count).astype(np.float32)
+
+  metrics = ReconstructionMetrics(**{name: mean(shaped[name]) for name in _METRIC_NAMES})
+  memory = None
+  if "memory_evidence" in shaped:
+    memory = EvidenceMemory(evidence=shaped["memory_evidence"], frames=shaped["memory_frames"])
+  return SweepResult(views=shaped["views"], num_views=shaped["num_views"], initial_views=starts,
+                     object_metrics=object_metrics, metrics=metrics, object_mask=object_mask,
+                     memory=memory, planners=tuple(planners), seeds=tuple(seeds))
+
+
+def summary(result: SweepResult) -> dict[str, np.ndarray]:
+  """Mean metrics of each planner and configuration over scenes and seeds.
+
+  Args:
+    result: a :class:`SweepResult`.
+
+  Returns:
+    name -> [P, C] float64 arrays for ``chamfer_mm``, ``iou``, ``coverage``.
+  """
+  return {name: np.asarray(getattr(result.metrics, name), np.float64).mean(axis=(2, 3))
+          for name in _METRIC_NAMES}
