@@ -1,0 +1,356 @@
+"""``matisse sweep``: a vectorized hyperparameter sweep in one compiled call per planner.
+
+Reproduces the layout of the paper's alpha-sensitivity table (Table 5: one
+row per alpha, columns Chamfer distance, IoU, coverage) on the development
+set::
+
+  matisse sweep --setting object --grid alpha=0.01,0.1,1,10 --json alpha.json
+
+Every planner, grid point (the Cartesian product of the ``--grid`` axes),
+scene and seed is one episode; :func:`matisse_jax.sweep.sweep` runs them as
+one sharded ``jit``/``vmap`` program per planner, in chunks of
+``--chunk-size`` episodes, with an optional orbax checkpoint after every
+chunk (``--checkpoint DIR``, ``--resume`` to continue). The seed picks the
+initial view (:func:`matisse_jax.sweep.initial_view`: a seeded uniform draw
+among the valid candidates) and the key of the random planner
+(``jax.random.PRNGKey(seed)``).
+
+Outputs: a table on the terminal, the JSON (``runs``: one entry per planner,
+configuration, scene and seed with ``config``, ``planner``, ``scene``,
+``seed``, ``views`` (initial view first) and ``metrics``; ``summary``: the
+mean metrics of each planner and configuration) and a PNG plot next to it
+(same name, ``.png``). Both are written atomically. The numbers come from
+the geometric stand-in generator (space carving and geometric evidence),
+not from SAM 3D.
+
+Bad arguments and unreadable or degenerate meshes exit with code 2 and one
+message, before anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from matisse_jax import sweep as sweep_lib
+from matisse_jax.episode import PLANNERS
+
+STAND_IN = "geometric stand-in generator (space carving + geometric evidence), not SAM 3D"
+SETTINGS = ("object", "tabletop")
+_METRICS = (("chamfer_mm", "CD (mm)"), ("iou", "IoU"), ("coverage", "coverage"))
+
+
+class UsageError(ValueError):
+  """A bad argument or input: exit code 2 with one message."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+  """Adds the options of ``matisse sweep`` to ``parser``."""
+  parser.add_argument("--setting", choices=SETTINGS, default="object",
+                      help="object: one mesh per scene; tabletop: each --mesh is a "
+                           "comma-separated group of YCB names (default: the 12 development "
+                           "scenes)")
+  parser.add_argument("--mesh", action="append", default=None, metavar="NAME_OR_PATH",
+                      help="a YCB name or mesh path (repeat; default: the 30 single-object "
+                           "development objects)")
+  parser.add_argument("--grid", action="append", default=None, metavar="NAME=V1,V2,...",
+                      help=f"values of one swept parameter, one of {', '.join(sweep_lib.SWEPT)} "
+                           "(repeat for a Cartesian product)")
+  parser.add_argument("--planners", default="matisse-g",
+                      help=f"comma-separated planners from {', '.join(PLANNERS)}")
+  parser.add_argument("--seeds", default="0", help="comma-separated non-negative seeds")
+  parser.add_argument("--json", required=True, metavar="OUT", help="output JSON (PNG beside it)")
+  parser.add_argument("--checkpoint", default=None, metavar="DIR",
+                      help="save the sweep state after every chunk (orbax)")
+  parser.add_argument("--resume", action="store_true",
+                      help="continue from the last complete checkpoint in --checkpoint")
+  parser.add_argument("--keep", type=int, default=2, help="checkpoints kept")
+  parser.add_argument("--chunk-size", type=int, default=sweep_lib.DEFAULT_CHUNK_SIZE,
+                      help="episodes per compiled call")
+  parser.add_argument("--compile-cache", default=None, metavar="DIR",
+                      help=f"persistent compilation cache (default ${sweep_lib.CACHE_ENV} or "
+                           f"{sweep_lib.DEFAULT_CACHE_DIR})")
+  parser.add_argument("--no-compile-cache", action="store_true",
+                      help="do not use the persistent compilation cache")
+  parser.add_argument("--budget", type=int, default=5, help="views per episode")
+  parser.add_argument("--horizon", type=int, default=4, help="receding-horizon depth L")
+  parser.add_argument("--resolution", type=int, default=None,
+                      help="image width (height = width, 3/4 of it on the tabletop); "
+                           "default 256 (object) or 640 (tabletop)")
+  parser.add_argument("--grid-size", type=int, default=64, help="occupancy grid G")
+  parser.add_argument("--token-grid", type=int, default=16, help="token grid T (Q = T^3)")
+  parser.add_argument("--samples", type=int, default=4096, help="true surface samples")
+  parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _parse_grid(items) -> dict[str, list[float]]:
+  grid = {}
+  for item in items or ():
+    name, sep, text = item.partition("=")
+    name = name.strip()
+    if not sep or not text.strip():
+      raise UsageError(f"--grid must look like NAME=V1,V2,..., got {item!r}")
+    if name not in sweep_lib.SWEPT:
+      raise UsageError(f"--grid: cannot sweep {name!r}; choose from {', '.join(sweep_lib.SWEPT)}")
+    if name in grid:
+      raise UsageError(f"--grid: {name} is given twice")
+    try:
+      values = [float(v) for v in text.split(",")]
+    except ValueError:
+      raise UsageError(f"--grid {name}: values must be numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+      raise UsageError(f"--grid {name}: values must be finite, got {text!r}")
+    grid[name] = values
+  if not grid:
+    raise UsageError("give at least one --grid NAME=V1,V2,...")
+  return grid
+
+
+def _parse_list(option: str, text: str, parse, allowed=None) -> list:
+  items = [t.strip() for t in text.split(",") if t.strip()]
+  if not items:
+    raise UsageError(f"{option} must not be empty")
+  try:
+    values = [parse(t) for t in items]
+  except ValueError:
+    raise UsageError(f"{option}: cannot parse {text!r}") from None
+  if allowed is not None:
+    for value in values:
+      if value not in allowed:
+        raise UsageError(f"{option}: {value!r} is not one of {', '.join(allowed)}")
+  if len(set(values)) != len(values):
+    raise UsageError(f"{option}: {text!r} repeats a value")
+  return values
+
+
+def _check_args(args):
+  grid = _parse_grid(args.grid)
+  planners = _parse_list("--planners", args.planners, str, PLANNERS)
+  seeds = _parse_list("--seeds", args.seeds, int)
+  if any(seed < 0 for seed in seeds):
+    raise UsageError(f"--seeds must be non-negative, got {args.seeds!r}")
+  for option, value, minimum in (("--budget", args.budget, 1), ("--horizon", args.horizon, 1),
+                                 ("--chunk-size", args.chunk_size, 1), ("--keep", args.keep, 1),
+                                 ("--grid-size", args.grid_size, 1),
+                                 ("--token-grid", args.token_grid, 1),
+                                 ("--samples", args.samples, 1)):
+    if value < minimum:
+      raise UsageError(f"{option} must be >= {minimum}, got {value}")
+  if args.resolution is not None and args.resolution < 8:
+    raise UsageError(f"--resolution must be >= 8, got {args.resolution}")
+  if args.grid_size % args.token_grid:
+    raise UsageError(f"--grid-size ({args.grid_size}) must be a multiple of --token-grid "
+                     f"({args.token_grid})")
+  if args.resume and not args.checkpoint:
+    raise UsageError("--resume needs --checkpoint DIR")
+  out = Path(args.json)
+  if out.is_dir() or not out.parent.is_dir():
+    raise UsageError(f"--json {args.json!r}: must be a file in an existing directory")
+  return grid, planners, seeds
+
+
+def _build_scenes(args, progress):
+  """(names, SceneArrays list); a bad mesh raises UsageError."""
+  from matisse_jax import sim  # noqa: PLC0415 (heavy: trimesh, embree)
+
+  options = dict(grid_size=args.grid_size, token_grid=args.token_grid)
+  if args.setting == "object":
+    meshes = args.mesh or list(sim.SINGLE_OBJECT_DEV_SET)
+    width = args.resolution or 256
+    specs = [(Path(m).stem if os.sep in m or "." in m else m,
+              lambda m=m: sim.object_scene(m, width=width, height=width, **options))
+             for m in meshes]
+  else:
+    width = args.resolution or 640
+    height = max(8, width * 3 // 4)
+    if args.mesh:
+      groups = [tuple(n.strip() for n in m.split(",") if n.strip()) for m in args.mesh]
+      layout = [(g, i) for i, g in enumerate(groups)]
+    else:
+      layout = list(sim.TABLETOP_DEV_SPECS)
+    specs = [("+".join(Path(n).stem for n in names) + f"@{seed}",
+              lambda names=names, seed=seed: sim.tabletop_scene(
+                  names, seed=seed, width=width, height=height, **options))
+             for names, seed in layout]
+  names, arrays = [], []
+  for name, build in progress(specs, desc="precompute scenes"):
+    try:
+      scene = build()
+      arrays.append(sim.precompute(scene, num_samples=args.samples, progress=False))
+    except (ValueError, OSError) as error:
+      raise UsageError(f"scene {name!r}: {error}") from None
+    if not np.any(np.asarray(arrays[-1].valid)):
+      raise UsageError(f"scene {name!r}: no valid camera position (degenerate mesh?)")
+    names.append(name)
+  if len(set(names)) != len(names):
+    raise UsageError("--mesh: the same scene is given twice")
+  return names, arrays
+
+
+def _finite(value):
+  value = float(value)
+  return value if math.isfinite(value) else None
+
+
+def _payload(args, names, points, grid, result):
+  runs, summary = [], []
+  metrics = {name: np.asarray(getattr(result.metrics, name)) for name, _ in _METRICS}
+  for p, planner in enumerate(result.planners):
+    for c, point in enumerate(points):
+      for s, scene in enumerate(names):
+        for k, seed in enumerate(result.seeds):
+          count = int(result.num_views[p, c, s, k])
+          runs.append(dict(config=point, planner=planner, scene=scene, seed=int(seed),
+                           views=[int(v) for v in result.views[p, c, s, k, :count]],
+                           metrics={m: _finite(metrics[m][p, c, s, k]) for m, _ in _METRICS}))
+      means = {m: _finite(np.mean(metrics[m][p, c])) for m, _ in _METRICS}
+      summary.append(dict(config=point, planner=planner, episodes=len(names) * len(result.seeds),
+                          **means))
+  return dict(command="sweep", setting=args.setting, grid=grid, planners=list(result.planners),
+              seeds=list(result.seeds), scenes=names, budget=args.budget,
+              generator=STAND_IN, runs=runs, summary=summary)
+
+
+def format_table(payload) -> str:
+  """The summary as a text table: one row per planner and configuration."""
+  swept = list(payload["grid"])
+  header = ["planner"] + swept + [label for _, label in _METRICS]
+  rows = [[entry["planner"]] + [f"{entry['config'][n]:g}" for n in swept]
+          + ["n/a" if entry[m] is None else f"{entry[m]:.4g}" for m, _ in _METRICS]
+          for entry in payload["summary"]]
+  widths = [max(len(str(x)) for x in column) for column in zip(header, *rows)]
+  lines = ["  ".join(str(x).rjust(w) for x, w in zip(row, widths)) for row in [header] + rows]
+  lines.insert(1, "  ".join("-" * w for w in widths))
+  title = (f"{payload['setting']}: {len(payload['scenes'])} scenes x {len(payload['seeds'])} "
+           f"seeds, budget {payload['budget']}; {STAND_IN}")
+  return "\n".join([title] + lines)
+
+
+def _render_plot(payload, path: Path) -> None:
+  """Mean metrics against the configurations, one line per planner (matplotlib Agg)."""
+  from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
+  from matplotlib.figure import Figure  # noqa: PLC0415
+
+  swept = list(payload["grid"])
+  single = len(swept) == 1
+  figure = Figure(figsize=(13.5, 3.8), dpi=100)
+  FigureCanvasAgg(figure)
+  for index, (metric, label) in enumerate(_METRICS):
+    axes = figure.add_subplot(1, 3, index + 1)
+    for planner in payload["planners"]:
+      entries = [e for e in payload["summary"] if e["planner"] == planner]
+      y = [np.nan if e[metric] is None else e[metric] for e in entries]
+      if single:
+        x = [e["config"][swept[0]] for e in entries]
+        order = np.argsort(x)
+        axes.plot(np.asarray(x)[order], np.asarray(y)[order], "o-", label=planner)
+      else:
+        axes.plot(range(len(entries)), y, "o-", label=planner)
+    if single:
+      values = np.asarray(payload["grid"][swept[0]])
+      if np.all(values > 0) and values.max() >= 10 * values.min():
+        axes.set_xscale("log")
+      axes.set_xlabel(swept[0])
+    else:
+      axes.set_xlabel("configuration (" + ", ".join(swept) + ")")
+    axes.set_ylabel(f"mean {label}")
+    axes.grid(alpha=0.3, which="both")
+    if index == 0:
+      axes.legend(fontsize=8)
+  figure.suptitle(f"sweep on {payload['setting']} ({len(payload['scenes'])} scenes); "
+                  f"{STAND_IN}", fontsize=9)
+  figure.tight_layout(rect=(0, 0, 1, 0.93))
+  figure.savefig(path, format="png")
+
+
+def _write_outputs(payload, json_path: Path) -> Path:
+  """Writes the PNG and the JSON atomically; on any failure neither is left behind."""
+  png_path = json_path.with_suffix(".png")
+  directory = json_path.parent
+  temporaries = []
+  try:
+    handle, png_tmp = tempfile.mkstemp(prefix=f".{png_path.name}.", dir=directory)
+    os.close(handle)
+    temporaries.append(png_tmp)
+    _render_plot(payload, Path(png_tmp))
+    handle, json_tmp = tempfile.mkstemp(prefix=f".{json_path.name}.", dir=directory)
+    temporaries.append(json_tmp)
+    with os.fdopen(handle, "w") as stream:
+      stream.write(json.dumps(payload, indent=1, allow_nan=False) + "\n")
+    os.replace(png_tmp, png_path)
+    os.replace(json_tmp, json_path)
+  finally:
+    for temporary in temporaries:
+      if os.path.exists(temporary):
+        os.unlink(temporary)
+  return png_path
+
+
+def run(args) -> int:
+  """Runs ``matisse sweep`` from parsed arguments; returns the exit code (2: bad input)."""
+  try:
+    return _run(args)
+  except UsageError as error:
+    print(f"matisse sweep: error: {error}", file=sys.stderr)
+    return 2
+
+
+def _run(args) -> int:
+  grid, planners, seeds = _check_args(args)
+  from tqdm import tqdm  # noqa: PLC0415
+
+  from matisse_jax.config import planner_config  # noqa: PLC0415
+
+  def progress(items, desc):
+    return tqdm(items, desc=desc, disable=args.no_progress, file=sys.stderr)
+
+  if not args.no_compile_cache:
+    sweep_lib.enable_compilation_cache(args.compile_cache)
+  names, arrays = _build_scenes(args, progress)
+  first = arrays[0]
+  try:
+    base = planner_config(grid_size=args.grid_size, token_grid=args.token_grid,
+                          metric=first.metric, ell=float(first.ell), budget=args.budget,
+                          horizon=args.horizon)
+    configs, points = sweep_lib.config_grid(base, **grid)
+  except ValueError as error:
+    raise UsageError(f"--grid: {error}") from None
+  episodes = len(planners) * len(points) * len(names) * len(seeds)
+  bar = tqdm(total=episodes, desc="episodes", disable=args.no_progress, file=sys.stderr)
+  try:
+    result = sweep_lib.sweep(arrays, configs, planners=planners, seeds=seeds,
+                             chunk_size=args.chunk_size, checkpoint_dir=args.checkpoint,
+                             resume=args.resume, max_to_keep=args.keep, progress=bar.update,
+                             scene_names=names)
+  except ValueError as error:
+    raise UsageError(str(error)) from None
+  finally:
+    bar.close()
+  payload = _payload(args, names, points, grid, result)
+  json_path = Path(args.json)
+  png_path = _write_outputs(payload, json_path)
+  print(format_table(payload))
+  print(f"wrote {json_path} and {png_path}")
+  return 0
+
+
+def main(argv=None) -> int:
+  """``python -m matisse_jax.sweep_command ...`` (the same as ``matisse sweep ...``)."""
+  parser = argparse.ArgumentParser(prog="matisse sweep", description=__doc__.split("\n")[0])
+  add_arguments(parser)
+  try:
+    args = parser.parse_args(argv)
+  except SystemExit as exit_:
+    return int(exit_.code or 0)
+  return run(args)
+
+
+if __name__ == "__main__":
+  sys.exit(main())
