@@ -1,9 +1,18 @@
 """The ``matisse`` command.
 
-``matisse demo`` runs greedy planning on a voxelized YCB mesh with the
-geometric stand-in generator; ``matisse demo --generator torch-reference``
-runs the torch-in-the-loop planner of ``bridges`` with its reference torch
-generator (needs the ``torch`` extra; only that choice imports torch).
+* ``matisse demo``: every planner on one YCB object and one tabletop scene
+  with the geometric stand-in generator; a table per scene and PNG plots and
+  GLB scenes under ``./matisse-out/``. ``--generator torch-reference`` runs
+  the torch-in-the-loop planner of ``bridges`` instead (needs the ``torch``
+  extra; only that choice imports torch).
+* ``matisse evaluate``: planners x scenes x seeds -> a JSON of runs and a
+  per-planner summary.
+* ``matisse keyframes``: Matisse-G keyframe selection against Stream3D's
+  sequential memory on a spiral of posed frames.
+* ``matisse sweep``: a vectorized hyperparameter sweep (one compiled call).
+
+Bad arguments and unreadable or degenerate meshes exit with code 2 and one
+message; output files are written atomically, so a failed run leaves none.
 """
 
 from __future__ import annotations
@@ -11,23 +20,74 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from pathlib import Path
 
-from matisse_jax import demo as geometric_demo
+from matisse_jax import demo as demo_lib
+from matisse_jax import evaluation
 
 GENERATORS = ("geometric", "torch-reference")
+
+
+def _add_demo(commands) -> None:
+  demo = commands.add_parser("demo", help="every planner on one object and one tabletop scene")
+  demo.add_argument("--generator", choices=GENERATORS, default="geometric",
+                    help="where the evidence comes from (default: the geometric stand-in)")
+  demo_lib.add_arguments(demo)
+  demo.add_argument("--logits", action="store_true",
+                    help="torch-reference only: the generator returns raw attention logits "
+                         "and the evidence is computed in JAX")
+
+
+def _add_evaluate(commands) -> None:
+  evaluate = commands.add_parser("evaluate", help="planners x scenes x seeds to a JSON")
+  evaluate.add_argument("--setting", choices=evaluation.SETTINGS, default="object")
+  evaluate.add_argument("--mesh", action="append", default=None, metavar="NAME_OR_PATH",
+                        help="YCB name or mesh path (repeat; default: the setting's "
+                             "development set)")
+  evaluate.add_argument("--objects-per-scene", type=int, default=None, metavar="K",
+                        help="tabletop: meshes drawn per scene (default 3)")
+  evaluate.add_argument("--scenes", type=int, default=1, metavar="S",
+                        help="tabletop and room: scenes (layout seeds 0..S-1) drawn from --mesh")
+  evaluate.add_argument("--planners", default="all", help="comma-separated planners, or all")
+  evaluate.add_argument("--seeds", default="0", help="comma-separated seeds (initial view, "
+                                                     "random draws)")
+  evaluate.add_argument("--budget", type=int, default=5, help="views per episode")
+  evaluate.add_argument("--json", required=True, metavar="OUT", help="output JSON path")
+  evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _add_keyframes(commands) -> None:
+  keyframes = commands.add_parser("keyframes",
+                                  help="keyframe selection on a spiral of posed frames")
+  keyframes.add_argument("--mesh", required=True, metavar="NAME_OR_PATH")
+  keyframes.add_argument("--frames", type=int, default=96, metavar="N",
+                         help="frames of the spiral (default 96)")
+  keyframes.add_argument("--budget", type=int, default=None,
+                         help="most keyframes Matisse-G selects (default N / 2)")
+  keyframes.add_argument("--width", type=int, default=256, help="image width (default 256)")
+  keyframes.add_argument("--height", type=int, default=256, help="image height (default 256)")
+  keyframes.add_argument("--json", required=True, metavar="OUT", help="output JSON path")
+  keyframes.add_argument("--plot", default=None, metavar="PNG",
+                         help="the Chamfer-vs-views plot (default: OUT with .png)")
 
 
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog="matisse", description=__doc__.split("\n")[0])
   commands = parser.add_subparsers(dest="command", required=True)
-  demo = commands.add_parser("demo", help="plan a few views and print each step")
-  demo.add_argument("--generator", choices=GENERATORS, default="geometric",
-                    help="where the evidence comes from (default: the geometric stand-in)")
-  geometric_demo.add_arguments(demo)
-  demo.add_argument("--logits", action="store_true",
-                    help="torch-reference only: the generator returns raw attention logits "
-                         "and the evidence is computed in JAX")
+  _add_demo(commands)
+  _add_evaluate(commands)
+  _add_keyframes(commands)
+  sweep = _sweep_command()
+  if sweep is not None:
+    sweep.add_arguments(commands.add_parser("sweep", help="a vectorized hyperparameter sweep"))
   return parser
+
+
+def _sweep_command():
+  try:
+    return importlib.import_module("matisse_jax.sweep_command")
+  except ImportError:
+    return None
 
 
 def main(argv=None) -> int:
@@ -39,19 +99,89 @@ def main(argv=None) -> int:
     parser.exit(2, f"matisse: error: {error}\n")
 
 
+def _run_demo(args) -> int:
+  if args.generator == "geometric":
+    return demo_lib.run(args)
+  try:
+    torch_demo = importlib.import_module("bridges.demo")
+  except ImportError as error:
+    print(f"matisse: the torch-reference generator needs the torch extra "
+          f"(pip install 'matisse_jax[torch]'): {error}", file=sys.stderr)
+    return 2
+  torch_demo.run(args)
+  return 0
+
+
+def _run_evaluate(args) -> int:
+  planners = evaluation.parse_planners(args.planners)
+  seeds = evaluation.parse_seeds(args.seeds)
+  if args.budget < 1:
+    raise ValueError(f"--budget must be >= 1, got {args.budget}")
+  specs = evaluation.scene_specs(args.setting, args.mesh, objects_per_scene=args.objects_per_scene,
+                                 scenes=args.scenes)
+  payload = evaluation.evaluate(specs, planners, seeds, budget=args.budget,
+                                progress=not args.no_progress)
+  payload = dict(setting=args.setting, planners=planners, seeds=seeds, budget=args.budget,
+                 **payload)
+  path = evaluation.write_json(args.json, payload)
+  print(evaluation.format_table(payload["summary"], title=(
+      f"{args.setting}: {len(specs)} scenes x {len(seeds)} seeds, budget {args.budget}; "
+      f"{evaluation.STAND_IN}")))
+  print(f"wrote {path}")
+  return 0
+
+
+def _run_keyframes(args) -> int:
+  from matisse_jax import keyframes, plots, sim  # pylint: disable=import-outside-toplevel
+  from matisse_jax.sim.trajectory import trajectory_scene  # pylint: disable=import-outside-toplevel
+
+  if args.frames < 96:
+    raise ValueError(f"--frames must be >= 96 (the Stream3D protocol), got {args.frames}")
+  budget = args.frames // 2 if args.budget is None else args.budget
+  if not 2 <= budget <= args.frames:
+    raise ValueError(f"--budget must lie in [2, {args.frames}], got {budget}")
+  json_path = Path(args.json)
+  plot_path = Path(args.plot) if args.plot else json_path.with_suffix(".png")
+  if min(args.width, args.height) < 8:
+    raise ValueError(f"--width and --height must be >= 8, got {args.width}x{args.height}")
+  scene = trajectory_scene(args.mesh, num_frames=args.frames, width=args.width,
+                           height=args.height)
+  arrays = sim.precompute(scene)
+  config = evaluation.scene_config(arrays, budget=budget)
+  initial = int(next(i for i, ok in enumerate(scene.valid) if ok))
+  report = keyframes.keyframe_report(arrays, config, initial_frame=initial)
+  payload = dict(mesh=args.mesh, frames=args.frames, budget=budget, initial_frame=initial,
+                 generator=evaluation.STAND_IN, methods=report)
+  curves = {name: (list(range(1, len(r["chamfer_mm"]) + 1)), r["chamfer_mm"])
+            for name, r in report.items()}
+  fits = {name: (r["fit"]["initial"], r["fit"]["plateau"], r["fit"]["scale"])
+          for name, r in report.items()}
+  plateau = {name: r["fit"]["views_to_plateau"] for name, r in report.items()}
+  plots.plot_keyframe_curves(plot_path, curves, fits=fits, plateau_views=plateau,
+                             title=f"{Path(args.mesh).stem}: {args.frames}-frame spiral",
+                             note=evaluation.STAND_IN)
+  path = evaluation.write_json(json_path, payload)
+  print(f"{args.mesh}: {args.frames} spiral frames ({int(sum(scene.valid))} valid); "
+        f"{evaluation.STAND_IN}")
+  print(f"{'method':<12} {'views to plateau':>16} {'stability stop':>14} {'CD at stop':>10} "
+        f"{'CD plateau':>10} {'CD last':>8}")
+  for name, r in report.items():
+    stop = r["stop"]
+    print(f"{name:<12} {r['fit']['views_to_plateau']:16d} {stop:14d} "
+          f"{r['chamfer_mm'][stop - 1]:10.2f} {r['fit']['plateau']:10.2f} "
+          f"{r['chamfer_mm'][-1]:8.2f}")
+  print(f"wrote {path} and {plot_path}")
+  return 0
+
+
 def _run(args: argparse.Namespace) -> int:
   if args.command == "demo":
-    if args.generator == "geometric":
-      geometric_demo.run(args)
-    else:
-      try:
-        torch_demo = importlib.import_module("bridges.demo")
-      except ImportError as error:
-        print(f"matisse: the torch-reference generator needs the torch extra "
-              f"(pip install 'matisse_jax[torch]'): {error}", file=sys.stderr)
-        return 2
-      torch_demo.run(args)
-  return 0
+    return _run_demo(args)
+  if args.command == "evaluate":
+    return _run_evaluate(args)
+  if args.command == "keyframes":
+    return _run_keyframes(args)
+  return _sweep_command().run(args)
 
 
 if __name__ == "__main__":

@@ -32,14 +32,13 @@ import optax
 from matisse_jax import _checks
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import run_episode
+from matisse_jax.evaluation import frames_metrics
+from matisse_jax.evaluation import metrics_per_view
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.memory import memory_init
 from matisse_jax.memory import memory_update
 from matisse_jax.memory import memory_vote
 from matisse_jax.sim.arrays import SceneArrays
-from matisse_jax.sim.arrays import initial_reconstruction
-from matisse_jax.sim.carving import carve
-from matisse_jax.sim.metrics import reconstruction_metrics
 
 PLATEAU_TOLERANCE = 0.05
 """A curve is on its plateau once less than this share of its total drop is left."""
@@ -77,23 +76,6 @@ class KeyframeCurve:
   coverage: jax.Array
 
 
-def _carve_frames(arrays: SceneArrays, frames) -> tuple[jax.Array, jax.Array]:
-  """Carved grid [O, G^3] and acquired mask [N] of a set of frames [K] (-1 ignored)."""
-  def body(carved, frame):
-    return jnp.where(frame >= 0, carve(carved, arrays.free_bits[jnp.maximum(frame, 0)]),
-                     carved), None
-
-  carved, _ = jax.lax.scan(body, initial_reconstruction(arrays), frames)
-  acquired = jnp.zeros(arrays.num_candidates, bool).at[jnp.maximum(frames, 0)].max(frames >= 0)
-  return carved, acquired
-
-
-def _mean_metrics(arrays: SceneArrays, frames, max_points: int):
-  carved, acquired = _carve_frames(arrays, frames)
-  metrics = reconstruction_metrics(arrays, carved, acquired, max_points=max_points)
-  return tuple(jnp.mean(m) for m in (metrics.chamfer_mm, metrics.iou, metrics.coverage))
-
-
 @functools.partial(jax.jit, static_argnames=("memory_depth", "num_keyframes", "max_points"))
 def _sequential(arrays: SceneArrays, memory_depth: int, num_keyframes: int, max_points: int):
   num_frames, num_objects = arrays.num_candidates, arrays.num_objects
@@ -105,7 +87,7 @@ def _sequential(arrays: SceneArrays, memory_depth: int, num_keyframes: int, max_
   def step(memory: EvidenceMemory, frame):
     memory = memory_update(memory, evidence[frame], frame[None])
     selected = memory_vote(memory, num_keyframes, num_frames=num_frames)
-    return memory, (selected, _mean_metrics(arrays, selected, max_points))
+    return memory, (selected, frames_metrics(arrays, selected, max_points=max_points))
 
   frames = jnp.arange(num_frames, dtype=jnp.int32)
   _, (selected, (chamfer, iou, coverage)) = jax.lax.scan(
@@ -143,20 +125,6 @@ def sequential_keyframes(arrays: SceneArrays, *, memory_depth: int = 5, num_keyf
                        chamfer_mm=chamfer, iou=iou, coverage=coverage)
 
 
-@functools.partial(jax.jit, static_argnames=("max_points",))
-def _prefix_metrics(arrays: SceneArrays, views, max_points: int):
-  budget = views.shape[0]
-  steps = jnp.arange(budget)
-  # Row t holds the first t + 1 views (the rest -1).
-  prefixes = jnp.where(steps[None, :] <= steps[:, None], views[None, :], -1)
-  chamfer, iou, coverage = jax.lax.map(lambda f: _mean_metrics(arrays, f, max_points),
-                                       prefixes)
-  taken = views >= 0
-  nan = jnp.float32(jnp.nan)
-  return (prefixes, jnp.where(taken, chamfer, nan), jnp.where(taken, iou, nan),
-          jnp.where(taken, coverage, nan))
-
-
 def greedy_keyframes(arrays: SceneArrays, config: PlannerConfig, *, initial_frame: int = 0,
                      max_points: int = 4096) -> KeyframeCurve:
   """Matisse-G keyframe selection: frames chosen without replacement by score.
@@ -186,14 +154,14 @@ def greedy_keyframes(arrays: SceneArrays, config: PlannerConfig, *, initial_fram
   max_points = _checks.check_static_int("max_points", max_points, minimum=1)
   unstoppable = dataclasses.replace(config, tau_occ=jnp.zeros_like(config.tau_occ))
   result = run_episode(arrays, unstoppable, initial_view=initial_frame, planner="matisse-g")
-  selected, chamfer, iou, coverage = _prefix_metrics(arrays, result.views, max_points)
+  per_view = metrics_per_view(arrays, result.views, max_points=max_points)
   steps = jnp.arange(config.budget)
+  selected = jnp.where(steps[None, :] <= steps[:, None], result.views[None, :], -1)
   stable = (steps >= 1) & (steps < result.num_views) & jnp.all(
       result.deltas < config.tau_occ, axis=1)
   stop = jnp.where(jnp.any(stable), jnp.argmax(stable) + 1, result.num_views)
   return KeyframeCurve(views=result.views, num_views=result.num_views,
-                       stop=stop.astype(jnp.int32), selected=selected, chamfer_mm=chamfer,
-                       iou=iou, coverage=coverage)
+                       stop=stop.astype(jnp.int32), selected=selected, **per_view)
 
 
 def _check_arrays(arrays):
@@ -310,3 +278,35 @@ def fit_plateau(views, values, *, mask=None, steps: int = 3000, learning_rate: f
     raise ValueError("fit_plateau needs at least 3 finite points")
   return _fit_plateau(views, jnp.where(mask, values, 0.0), mask, steps, learning_rate,
                       tolerance)
+
+
+def _curve_record(curve: KeyframeCurve, fit: PlateauFit) -> dict:
+  count = int(curve.num_views)
+  return dict(
+      views=[int(v) for v in np.asarray(curve.views)[:count]],
+      stop=int(curve.stop),
+      **{name: [float(v) for v in np.asarray(getattr(curve, name))[:count]]
+         for name in ("chamfer_mm", "iou", "coverage")},
+      fit=dict(initial=float(fit.initial), plateau=float(fit.plateau), scale=float(fit.scale),
+               views_to_plateau=int(fit.views_to_plateau), rms_error=float(fit.rms_error)))
+
+
+def keyframe_report(arrays: SceneArrays, config: PlannerConfig, *, initial_frame: int = 0,
+                    memory_depth: int = 5, num_keyframes: int = 8) -> dict:
+  """Both methods on one frame sequence, with their Chamfer plateau fits (host side).
+
+  Returns:
+    ``{"matisse-g": record, "sequential": record}``; each record holds
+    ``views``, ``stop``, the per-view ``chamfer_mm``, ``iou`` and ``coverage``
+    lists (entry ``n - 1`` is after ``n`` views) and ``fit`` (the
+    :class:`PlateauFit` of the Chamfer curve as floats).
+  """
+  greedy = greedy_keyframes(arrays, config, initial_frame=initial_frame)
+  sequential = sequential_keyframes(arrays, memory_depth=memory_depth,
+                                    num_keyframes=num_keyframes)
+  report = {}
+  for name, curve in (("matisse-g", greedy), ("sequential", sequential)):
+    views = np.arange(1, int(curve.num_views) + 1)
+    fit = fit_plateau(views, np.asarray(curve.chamfer_mm)[:views.size])
+    report[name] = _curve_record(curve, fit)
+  return report

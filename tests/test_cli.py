@@ -1,10 +1,16 @@
 """The ``matisse`` command: both demo generators run and report; the core stays torch-free."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import trimesh
+
+from matisse_jax import cli, evaluation
+from matisse_jax.sim import object_scene, precompute
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -14,14 +20,26 @@ def _matisse(*args, timeout=300):
                         capture_output=True, text=True, timeout=timeout, check=False)
 
 
-def test_demo_with_the_geometric_stand_in_does_not_import_torch():
-  code = ("import sys, matisse_jax.cli as cli; cli.main(['demo', '--object', '030_fork', "
-          "'--budget', '2']); assert 'torch' not in sys.modules, 'torch was imported'")
+def test_demo_with_the_geometric_stand_in_writes_its_outputs(tmp_path):
+  out = tmp_path / "out"
+  argv = ["demo", "--object", "030_fork", "--tabletop", "-1", "--planners",
+          "matisse-g,oracle", "--out", str(out)]
+  code = (f"import sys, matisse_jax.cli as cli; rc = cli.main({argv!r}); "
+          "assert 'torch' not in sys.modules, 'torch was imported'; sys.exit(rc)")
   result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=300, check=False)
   assert result.returncode == 0, result.stderr
   assert "stand-in" in result.stdout
-  assert "views chosen: [" in result.stdout
+  names = {"object_views.png", "object_metrics.png", "object_uncertainty.png", "object.glb",
+           "results.json"}
+  assert {p.name for p in out.iterdir()} == names
+  runs = json.loads((out / "results.json").read_text())["runs"]
+  assert [run["planner"] for run in runs] == ["matisse-g", "oracle"]
+  assert runs[0]["views"][0] == runs[1]["views"][0]
+  for run in runs:
+    assert len(set(run["views"])) == len(run["views"]) >= 2
+    assert len(run["metrics_per_view"]["chamfer_mm"]) == len(run["views"])
+    assert run["metrics"]["chamfer_mm"] == run["metrics_per_view"]["chamfer_mm"][-1]
 
 
 def test_demo_with_the_torch_reference_generator():
@@ -51,3 +69,73 @@ def test_episode_example_runs_each_planner():
           if line.strip().startswith(("matisse-g", "oracle"))]
   assert [row[0] for row in rows] == ["matisse-g", "oracle"]
   assert "stand-in" in result.stdout
+
+
+def test_evaluate_writes_runs_and_summary(tmp_path):
+  out = tmp_path / "eval.json"
+  result = _matisse("evaluate", "--setting", "object", "--mesh", "030_fork", "--planners",
+                    "random,matisse-g", "--seeds", "0,1", "--json", str(out), "--no-progress")
+  assert result.returncode == 0, result.stderr
+  payload = json.loads(out.read_text())
+  runs = payload["runs"]
+  assert [(r["planner"], r["seed"]) for r in runs] == [
+      ("random", 0), ("random", 1), ("matisse-g", 0), ("matisse-g", 1)]
+  arrays = precompute(object_scene("030_fork"), progress=False)
+  for run in runs:
+    assert run["scene"] == "030_fork" and run["setting"] == "object"
+    assert run["views"][0] == evaluation.initial_view(arrays, run["seed"])
+    assert all(bool(arrays.valid[v]) for v in run["views"])
+    assert set(run["metrics"]) == {"chamfer_mm", "iou", "coverage"}
+  for planner in ("random", "matisse-g"):
+    mine = [r for r in runs if r["planner"] == planner]
+    for metric in ("chamfer_mm", "iou", "coverage"):
+      expected = np.mean([r["metrics"][metric] for r in mine])
+      assert payload["summary"][planner][metric] == pytest.approx(expected)
+  assert "matisse-g" in result.stdout and "stand-in" in result.stdout
+
+
+def _fails_with(argv, capsys, *needles):
+  with pytest.raises(SystemExit) as raised:
+    cli.main(argv)
+  assert raised.value.code == 2
+  err = capsys.readouterr().err
+  assert "matisse: error" in err or "error:" in err
+  for needle in needles:
+    assert needle in err, err
+  assert "Traceback" not in err
+
+
+def test_evaluate_and_keyframes_reject_bad_input_and_leave_no_file(tmp_path, capsys):
+  out = tmp_path / "out.json"
+  flat = tmp_path / "flat.stl"
+  trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]],
+                  faces=[[0, 1, 2], [1, 3, 2]]).export(flat)
+  unreadable = tmp_path / "garbage.obj"
+  unreadable.write_text("this is not a mesh\n")
+  base = ["evaluate", "--json", str(out), "--no-progress"]
+  _fails_with(base + ["--mesh", "no_such_object"], capsys, "no_such_object")
+  _fails_with(base + ["--mesh", str(flat)], capsys, "flat.stl")
+  _fails_with(base + ["--mesh", str(unreadable)], capsys, "garbage.obj")
+  _fails_with(base + ["--mesh", "030_fork", "--planners", "greedy"], capsys, "greedy")
+  _fails_with(base + ["--mesh", "030_fork", "--seeds", "x"], capsys, "--seeds")
+  _fails_with(base + ["--setting", "kitchen"], capsys, "kitchen")
+  _fails_with(["keyframes", "--mesh", "030_fork", "--frames", "20", "--json", str(out)],
+              capsys, "--frames")
+  _fails_with(["keyframes", "--mesh", str(flat), "--json", str(out)], capsys, "flat.stl")
+  assert list(tmp_path.iterdir()) == [flat, unreadable] or set(tmp_path.iterdir()) == {
+      flat, unreadable}
+
+
+def test_keyframes_writes_both_curves_and_a_plot(tmp_path, capsys):
+  out = tmp_path / "kf.json"
+  assert cli.main(["keyframes", "--mesh", "030_fork", "--frames", "96", "--budget", "6",
+                   "--width", "64", "--height", "64", "--json", str(out)]) == 0
+  payload = json.loads(out.read_text())
+  assert (tmp_path / "kf.png").is_file()
+  greedy, sequential = payload["methods"]["matisse-g"], payload["methods"]["sequential"]
+  assert sequential["views"] == list(range(96)) and len(sequential["chamfer_mm"]) == 96
+  assert len(greedy["views"]) == 6 == len(set(greedy["views"]))
+  assert greedy["views"][0] == payload["initial_frame"]
+  for method in (greedy, sequential):
+    assert 1 <= method["fit"]["views_to_plateau"] and 1 <= method["stop"] <= len(method["views"])
+  assert "views to plateau" in capsys.readouterr().out

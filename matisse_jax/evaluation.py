@@ -1,0 +1,370 @@
+"""Evaluating planners on simulated scenes: the work behind ``matisse evaluate``.
+
+For every scene, every planner runs one compiled episode per seed (one
+``vmap`` over the seeds' initial views and keys), and the reconstruction
+metrics are computed after every acquired view. The seed picks the initial
+view (:func:`initial_view`) and the ``random`` planner's key
+(``jax.random.PRNGKey(seed)``), so every planner of a scene starts from the
+same view for the same seed.
+
+Timing: ``plan_time_s`` is the steady-state wall time of the compiled
+episode batch (planning, observing, memory and carving updates) divided by
+its planning steps; compilation is measured separately (``compile_s``) and
+never included.
+
+The generator is the geometric stand-in of :mod:`matisse_jax.sim` (space
+carving and geometric evidence); the numbers compare planners on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from matisse_jax import _checks
+from matisse_jax.config import PlannerConfig
+from matisse_jax.config import planner_config
+from matisse_jax.episode import PLANNERS
+from matisse_jax.episode import run_episode
+from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.sim.arrays import initial_reconstruction
+from matisse_jax.sim.carving import carve
+from matisse_jax.sim.metrics import reconstruction_metrics
+from matisse_jax.sim.precompute import precompute
+from matisse_jax.sim.scene import SETTINGS
+from matisse_jax.sim.scene import SINGLE_OBJECT_DEV_SET
+from matisse_jax.sim.scene import TABLETOP_DEV_SPECS
+from matisse_jax.sim.scene import Scene
+from matisse_jax.sim.scene import object_scene
+from matisse_jax.sim.scene import room_scene
+from matisse_jax.sim.scene import tabletop_scene
+from matisse_jax.sim.voxelize import load_mesh
+
+METRIC_NAMES = ("chamfer_mm", "iou", "coverage")
+STAND_IN = "geometric stand-in generator (space carving + geometric evidence), not SAM 3D Objects"
+DEFAULT_MAX_POINTS = 4096
+
+
+def initial_view(arrays: SceneArrays, seed: int) -> int:
+  """The initial view of ``seed``: a seeded uniform draw among the valid candidates."""
+  seed = _checks.check_static_int("seed", seed, minimum=0)
+  valid = np.flatnonzero(np.asarray(arrays.valid))
+  if valid.size == 0:
+    raise ValueError("the scene has no valid candidate")
+  return int(valid[np.random.default_rng(seed).integers(valid.size)])
+
+
+def scene_config(arrays: SceneArrays, **overrides) -> PlannerConfig:
+  """The paper's configuration for a scene (its grid sizes, metric and ell)."""
+  options = dict(grid_size=arrays.grid_size, token_grid=arrays.token_grid,
+                 metric=arrays.metric, ell=float(arrays.ell))
+  options.update(overrides)
+  return planner_config(**options)
+
+
+def frames_metrics(arrays: SceneArrays, frames, *, max_points: int = DEFAULT_MAX_POINTS):
+  """Object-mean metrics of the reconstruction carved by a set of views (jit-able).
+
+  Args:
+    arrays: the scene's :class:`~matisse_jax.sim.SceneArrays`.
+    frames: [K] int32 candidate indices; -1 entries are ignored.
+    max_points: static bound on reconstruction points per object.
+
+  Returns:
+    ``(chamfer_mm, iou, coverage)``, [] float32 each, means over the objects.
+  """
+  def body(carved, frame):
+    return jnp.where(frame >= 0, carve(carved, arrays.free_bits[jnp.maximum(frame, 0)]),
+                     carved), None
+
+  carved, _ = jax.lax.scan(body, initial_reconstruction(arrays), frames)
+  acquired = jnp.zeros(arrays.num_candidates, bool).at[jnp.maximum(frames, 0)].max(frames >= 0)
+  metrics = reconstruction_metrics(arrays, carved, acquired, max_points=max_points)
+  return tuple(jnp.mean(m) for m in (metrics.chamfer_mm, metrics.iou, metrics.coverage))
+
+
+@functools.partial(jax.jit, static_argnames=("max_points",))
+def _metrics_per_view(arrays: SceneArrays, views, max_points: int):
+  budget = views.shape[0]
+  steps = jnp.arange(budget)
+  # Row t holds the first t + 1 views (the rest -1).
+  prefixes = jnp.where(steps[None, :] <= steps[:, None], views[None, :], -1)
+  values = jax.lax.map(lambda f: frames_metrics(arrays, f, max_points=max_points), prefixes)
+  taken = views >= 0
+  return prefixes, tuple(jnp.where(taken, v, jnp.nan) for v in values)
+
+
+def metrics_per_view(arrays: SceneArrays, views, *,
+                     max_points: int = DEFAULT_MAX_POINTS) -> dict[str, jax.Array]:
+  """The object-mean metrics after each acquired view of an episode (jit-compiled).
+
+  Args:
+    arrays: the scene's :class:`~matisse_jax.sim.SceneArrays`.
+    views: [B] int acquired candidates in order, -1 after the episode stopped
+      (:attr:`~matisse_jax.episode.EpisodeResult.views`).
+    max_points: static bound on reconstruction points per object.
+
+  Returns:
+    ``{"chamfer_mm", "iou", "coverage"}`` -> [B] float32: entry ``t`` is the
+    metric of the reconstruction carved by ``views[:t + 1]``, NaN where
+    ``views[t] == -1``.
+  """
+  views = jnp.asarray(views)
+  _checks.check_integer("views", views)
+  _checks.check_shape("views", views, (None,))
+  max_points = _checks.check_static_int("max_points", max_points, minimum=1)
+  _, values = _metrics_per_view(arrays, views.astype(jnp.int32), max_points)
+  return dict(zip(METRIC_NAMES, values))
+
+
+@functools.lru_cache(maxsize=None)
+def _batched_episode(planner: str) -> Callable:
+  """A jitted episode vmapped over (initial view, key), one per planner."""
+  def episode(arrays, config, start, key):
+    return run_episode(arrays, config, initial_view=start, planner=planner, key=key)
+
+  return jax.jit(jax.vmap(episode, in_axes=(None, None, 0, 0)))
+
+
+def _timed_call(fn, *args) -> tuple[object, float, float]:
+  """(result, compile seconds, steady seconds): a compiling call is timed again."""
+  before = fn._cache_size()
+  start = time.perf_counter()
+  result = jax.block_until_ready(fn(*args))
+  first = time.perf_counter() - start
+  if fn._cache_size() == before:
+    return result, 0.0, first
+  start = time.perf_counter()
+  result = jax.block_until_ready(fn(*args))
+  steady = time.perf_counter() - start
+  return result, max(first - steady, 0.0), steady
+
+
+def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
+                config: PlannerConfig | None = None,
+                max_points: int = DEFAULT_MAX_POINTS) -> list[dict]:
+  """Runs one planner on one scene for every seed (one compiled, vmapped call).
+
+  Args:
+    arrays: the scene's :class:`~matisse_jax.sim.SceneArrays`.
+    planner: one of :data:`~matisse_jax.episode.PLANNERS`.
+    seeds: non-negative ints; each picks the initial view and the key.
+    config: the :class:`~matisse_jax.PlannerConfig` (default
+      :func:`scene_config`).
+    max_points: reconstruction points per object for the metrics.
+
+  Returns:
+    One dict per seed: ``planner``, ``seed``, ``views`` (candidate indices,
+    the initial view first), ``metrics`` (final object-mean ``chamfer_mm``,
+    ``iou``, ``coverage``), ``metrics_per_view`` (lists per metric, one
+    entry per acquired view), ``plan_time_s`` (steady seconds per planning
+    step) and ``compile_s`` (seconds spent compiling in this call, 0 when
+    the program was cached).
+  """
+  if planner not in PLANNERS:
+    raise ValueError(f"planner must be one of {PLANNERS}, got {planner!r}")
+  seeds = [_checks.check_static_int("seeds", s, minimum=0) for s in seeds]
+  if not seeds:
+    raise ValueError("seeds must not be empty")
+  config = scene_config(arrays) if config is None else config
+  starts = jnp.asarray([initial_view(arrays, s) for s in seeds], jnp.int32)
+  keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+  fn = _batched_episode(planner)
+  result, compile_s, steady = _timed_call(fn, arrays, config, starts, keys)
+  steps = max(len(seeds) * (config.budget - 1), 1)
+  runs = []
+  for i, seed in enumerate(seeds):
+    views = np.asarray(result.views[i])
+    per_view = metrics_per_view(arrays, views, max_points=max_points)
+    count = int(result.num_views[i])
+    per_view = {name: [float(v) for v in np.asarray(values)[:count]]
+                for name, values in per_view.items()}
+    runs.append(dict(planner=planner, seed=seed, views=[int(v) for v in views[:count]],
+                     metrics={name: values[-1] for name, values in per_view.items()},
+                     metrics_per_view=per_view, plan_time_s=steady / steps,
+                     compile_s=compile_s if i == 0 else 0.0))
+  return runs
+
+
+def summarize(runs: Sequence[dict], *, key: str = "planner") -> dict[str, dict[str, float]]:
+  """Per ``key`` value (in first-seen order), the mean of each metric and of ``plan_time_s``."""
+  groups: dict[str, list[dict]] = {}
+  for run in runs:
+    groups.setdefault(run[key], []).append(run)
+  summary = {}
+  for name, members in groups.items():
+    row = {metric: float(np.mean([m["metrics"][metric] for m in members]))
+           for metric in METRIC_NAMES}
+    row["plan_time_s"] = float(np.mean([m["plan_time_s"] for m in members]))
+    row["runs"] = len(members)
+    summary[name] = row
+  return summary
+
+
+def format_table(summary: dict[str, dict[str, float]], *, title: str = "") -> str:
+  """A plain-text table: rows are planners, columns CD (mm), IoU, coverage, time per step."""
+  lines = [title] if title else []
+  lines.append(f"{'planner':<16} {'CD mm':>8} {'IoU':>7} {'coverage':>9} {'ms/step':>9} "
+               f"{'runs':>5}")
+  for name, row in summary.items():
+    lines.append(f"{name:<16} {row['chamfer_mm']:8.2f} {row['iou']:7.3f} "
+                 f"{row['coverage']:9.3f} {1000 * row['plan_time_s']:9.2f} {row['runs']:5d}")
+  return "\n".join(lines)
+
+
+def parse_planners(text: str) -> list[str]:
+  """Planner names from a comma-separated list (``"all"``: every planner)."""
+  if text.strip() == "all":
+    return list(PLANNERS)
+  names = [name.strip() for name in text.split(",") if name.strip()]
+  if not names:
+    raise ValueError("--planners must name at least one planner")
+  for name in names:
+    if name not in PLANNERS:
+      raise ValueError(f"--planners: unknown planner {name!r} (choose from "
+                       f"{', '.join(PLANNERS)})")
+  if len(set(names)) != len(names):
+    raise ValueError(f"--planners names a planner twice: {text!r}")
+  return names
+
+
+def parse_seeds(text: str) -> list[int]:
+  """Non-negative integer seeds from a comma-separated list."""
+  try:
+    seeds = [int(seed) for seed in text.split(",") if seed.strip()]
+  except ValueError:
+    raise ValueError(f"--seeds must be comma-separated integers, got {text!r}") from None
+  if not seeds or min(seeds) < 0:
+    raise ValueError(f"--seeds must be non-negative integers, got {text!r}")
+  if len(set(seeds)) != len(seeds):
+    raise ValueError(f"--seeds names a seed twice: {text!r}")
+  return seeds
+
+
+def write_json(path, payload) -> Path:
+  """Writes ``payload`` as JSON atomically (a temporary file, then a rename)."""
+  path = Path(path)
+  if path.is_dir():
+    raise ValueError(f"the JSON output {str(path)!r} is a directory")
+  path.parent.mkdir(parents=True, exist_ok=True)
+  text = json.dumps(payload, indent=1, allow_nan=True)
+  handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+  try:
+    with os.fdopen(handle, "w") as stream:
+      stream.write(text + "\n")
+    os.replace(temporary, path)
+  except BaseException:
+    os.unlink(temporary)
+    raise
+  return path
+
+
+ROOM_DEV_SCENES = (("006_mustard_bottle", 0), ("025_mug", 1), ("035_power_drill", 2),
+                   ("003_cracker_box", 3))
+"""The room development scenes: (YCB object, layout seed)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneSpec:
+  """A named scene to evaluate, built on demand (``build()`` returns a :class:`~matisse_jax.sim.Scene`)."""
+
+  label: str
+  build: Callable[[], Scene]
+
+
+def _stem(name) -> str:
+  return Path(str(name)).stem
+
+
+def scene_specs(setting: str, meshes: Sequence[str] | None = None, *,
+                objects_per_scene: int | None = None, scenes: int = 1) -> list[SceneSpec]:
+  """The scenes of ``matisse evaluate`` (meshes are loaded and checked here).
+
+  * ``object``: one scene per mesh (default: the 30 single-object
+    development meshes).
+  * ``tabletop``: without meshes, the 12 development scenes; with meshes,
+    ``scenes`` scenes, scene ``s`` drawing ``objects_per_scene`` distinct
+    meshes with ``numpy.random.default_rng(s)`` and layout seed ``s``.
+  * ``room``: without meshes, :data:`ROOM_DEV_SCENES`; with meshes, each mesh
+    in ``scenes`` rooms (layout seeds ``0 .. scenes - 1``).
+
+  Raises:
+    ValueError: for an unknown setting, a bad count, or a mesh that cannot
+      be read or is degenerate.
+  """
+  if setting not in SETTINGS:
+    raise ValueError(f"--setting must be one of {SETTINGS}, got {setting!r}")
+  scenes = _checks.check_static_int("scenes", scenes, minimum=1)
+  meshes = list(meshes) if meshes else None
+  for mesh in meshes or ():
+    load_mesh(mesh)  # fails early, before any work, on a bad mesh
+  if setting == "object":
+    return [SceneSpec(_stem(m), functools.partial(object_scene, m))
+            for m in (meshes or SINGLE_OBJECT_DEV_SET)]
+  if setting == "room":
+    pairs = ROOM_DEV_SCENES if meshes is None else [(m, s) for m in meshes for s in range(scenes)]
+    return [SceneSpec(f"room{s}:{_stem(m)}", functools.partial(room_scene, m, seed=s))
+            for m, s in pairs]
+  if meshes is None:
+    return [SceneSpec(f"tabletop{s}:" + "+".join(names),
+                      functools.partial(tabletop_scene, names, seed=s))
+            for names, s in TABLETOP_DEV_SPECS]
+  count = min(3, len(meshes)) if objects_per_scene is None else objects_per_scene
+  count = _checks.check_static_int("objects_per_scene", count, minimum=1)
+  if count > len(meshes):
+    raise ValueError(f"--objects-per-scene ({count}) exceeds the {len(meshes)} meshes given")
+  specs = []
+  for s in range(scenes):
+    chosen = sorted(np.random.default_rng(s).choice(len(meshes), count, replace=False))
+    names = tuple(meshes[i] for i in chosen)
+    specs.append(SceneSpec(f"tabletop{s}:" + "+".join(_stem(n) for n in names),
+                           functools.partial(tabletop_scene, names, seed=s)))
+  return specs
+
+
+def evaluate(specs: Sequence[SceneSpec], planners: Sequence[str], seeds: Sequence[int], *,
+             budget: int = 5, progress: bool = True,
+             max_points: int = DEFAULT_MAX_POINTS) -> dict:
+  """Runs every planner on every scene for every seed.
+
+  Args:
+    specs: scenes (:func:`scene_specs`).
+    planners: names from :data:`~matisse_jax.episode.PLANNERS`.
+    seeds: non-negative ints.
+    budget: views per episode, the initial one included.
+    progress: show a progress bar on stderr.
+    max_points: reconstruction points per object for the metrics.
+
+  Returns:
+    ``{"generator", "runs", "summary"}``: ``runs`` as from
+    :func:`run_planner` plus ``scene`` and ``setting``; ``summary`` per
+    planner (:func:`summarize`).
+  """
+  from tqdm import tqdm  # pylint: disable=import-outside-toplevel
+
+  runs = []
+  with tqdm(total=len(specs) * (len(planners) + 1), disable=not progress, unit="step",
+            file=sys.stderr, dynamic_ncols=True) as bar:
+    for spec in specs:
+      bar.set_description(f"{spec.label}: precompute")
+      scene = spec.build()
+      arrays = precompute(scene, progress=False)
+      config = scene_config(arrays, budget=budget)
+      bar.update(1)
+      for planner in planners:
+        bar.set_description(f"{spec.label}: {planner}")
+        for run in run_planner(arrays, planner, seeds, config=config, max_points=max_points):
+          runs.append(dict(scene=spec.label, setting=scene.setting, **run))
+        bar.update(1)
+  return dict(generator=STAND_IN, runs=runs, summary=summarize(runs))

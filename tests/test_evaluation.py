@@ -1,0 +1,127 @@
+"""Evaluation: seeded initial views, per-view metrics against a carving replay,
+batched planner runs against single episodes, summaries, scene specs and
+atomic JSON."""
+
+import functools
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+
+import matisse_jax as mj
+from matisse_jax import evaluation
+from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
+                             reconstruction_metrics)
+
+
+@functools.lru_cache(maxsize=None)
+def _arrays():
+  scene = object_scene("030_fork", width=64, height=64, grid_size=32, token_grid=8)
+  return precompute(scene, num_samples=256, progress=False)
+
+
+def _config():
+  return evaluation.scene_config(_arrays(), budget=4, tau_occ=0.0)
+
+
+@given(st.integers(0, 10_000))
+def test_initial_view_is_a_seeded_valid_candidate(seed):
+  arrays = _arrays()
+  view = evaluation.initial_view(arrays, seed)
+  assert bool(arrays.valid[view]) and view == evaluation.initial_view(arrays, seed)
+
+
+def test_initial_views_spread_over_the_valid_candidates():
+  arrays = _arrays()
+  views = {evaluation.initial_view(arrays, seed) for seed in range(200)}
+  assert views == set(np.flatnonzero(np.asarray(arrays.valid)).tolist())
+
+
+def test_metrics_per_view_equal_a_carving_replay():
+  arrays = _arrays()
+  valid = np.flatnonzero(np.asarray(arrays.valid))
+  views = np.array([valid[3], valid[0], valid[7], -1])
+  got = evaluation.metrics_per_view(arrays, views)
+  carved, acquired = initial_reconstruction(arrays), np.zeros(arrays.num_candidates, bool)
+  for step, view in enumerate(views[:3]):
+    carved = carve_view(carved, arrays, int(view))
+    acquired[view] = True
+    expected = reconstruction_metrics(arrays, carved, jnp.asarray(acquired), max_points=4096)
+    for name in evaluation.METRIC_NAMES:
+      np.testing.assert_allclose(got[name][step], np.mean(getattr(expected, name)), rtol=1e-5)
+  assert all(np.isnan(got[name][3]) for name in evaluation.METRIC_NAMES)
+
+
+def test_run_planner_equals_single_episodes():
+  arrays, config = _arrays(), _config()
+  runs = evaluation.run_planner(arrays, "random", [0, 5], config=config)
+  for run in runs:
+    seed = run["seed"]
+    result = mj.run_episode(arrays, config, initial_view=evaluation.initial_view(arrays, seed),
+                            planner="random", key=jax.random.PRNGKey(seed))
+    count = int(result.num_views)
+    assert run["views"] == [int(v) for v in np.asarray(result.views)[:count]]
+    final = mj.episode_metrics(arrays, result, max_points=4096)
+    for name in evaluation.METRIC_NAMES:
+      np.testing.assert_allclose(run["metrics"][name], np.mean(getattr(final, name)), rtol=1e-5)
+      assert len(run["metrics_per_view"][name]) == count
+    assert run["plan_time_s"] > 0
+  assert runs[0]["views"] != runs[1]["views"] or runs[0]["views"][0] != runs[1]["views"][0]
+
+
+def test_summarize_and_table():
+  runs = [dict(planner=p, plan_time_s=t, metrics=dict(chamfer_mm=c, iou=i, coverage=v))
+          for p, t, c, i, v in [("a", 0.1, 2.0, 0.5, 0.4), ("b", 0.2, 4.0, 0.7, 0.6),
+                                ("a", 0.3, 6.0, 0.9, 0.8)]]
+  summary = evaluation.summarize(runs)
+  assert list(summary) == ["a", "b"]
+  assert summary["a"] == pytest.approx(dict(chamfer_mm=4.0, iou=0.7, coverage=0.6,
+                                            plan_time_s=0.2, runs=2))
+  table = evaluation.format_table(summary, title="t")
+  lines = table.splitlines()
+  assert lines[0] == "t" and lines[2].split()[:2] == ["a", "4.00"] and len(lines) == 4
+
+
+def test_parsers_reject_bad_lists():
+  assert evaluation.parse_planners("all") == list(mj.episode.PLANNERS)
+  assert evaluation.parse_planners("random, oracle") == ["random", "oracle"]
+  assert evaluation.parse_seeds("0,2") == [0, 2]
+  for bad in ("greedy", "random,random", " , "):
+    with pytest.raises(ValueError, match="--planners"):
+      evaluation.parse_planners(bad)
+  for bad in ("a", "-1", "1,1", ""):
+    with pytest.raises(ValueError, match="--seeds"):
+      evaluation.parse_seeds(bad)
+
+
+def test_scene_specs_per_setting():
+  assert len(evaluation.scene_specs("object")) == 30
+  assert len(evaluation.scene_specs("tabletop")) == 12
+  assert len(evaluation.scene_specs("room")) == len(evaluation.ROOM_DEV_SCENES)
+  meshes = ["025_mug", "011_banana", "030_fork", "024_bowl"]
+  specs = evaluation.scene_specs("tabletop", meshes, objects_per_scene=2, scenes=3)
+  drawn = [spec.label.split(":")[1].split("+") for spec in specs]
+  assert len(specs) == 3 and all(len(d) == 2 and set(d) <= set(meshes) for d in drawn)
+  again = evaluation.scene_specs("tabletop", meshes, objects_per_scene=2, scenes=3)
+  assert [s.label for s in specs] == [s.label for s in again]
+  assert [s.label for s in evaluation.scene_specs("room", ["025_mug"], scenes=2)] == [
+      "room0:025_mug", "room1:025_mug"]
+  with pytest.raises(ValueError, match="objects-per-scene"):
+    evaluation.scene_specs("tabletop", meshes[:2], objects_per_scene=3)
+  with pytest.raises(ValueError, match="no_such"):
+    evaluation.scene_specs("object", ["no_such_mesh"])
+  with pytest.raises(ValueError, match="setting"):
+    evaluation.scene_specs("kitchen")
+
+
+def test_write_json_is_atomic(tmp_path):
+  path = evaluation.write_json(tmp_path / "sub" / "out.json", dict(a=[1.5, float("nan")]))
+  assert json.loads(path.read_text().replace("NaN", "null")) == dict(a=[1.5, None])
+  with pytest.raises(TypeError):
+    evaluation.write_json(tmp_path / "bad.json", dict(a=object()))
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["sub"]
+  with pytest.raises(ValueError, match="directory"):
+    evaluation.write_json(tmp_path, {})
