@@ -1,0 +1,665 @@
+"""Continuous view refinement: gradient ascent on a smooth surrogate of the view gain.
+
+The discrete planners choose among a fixed candidate set. :func:`refine_view`
+starts from the chosen candidate's position and moves the camera centre
+continuously (the camera always looks at the scene target) to increase the
+one-step score ``IG_scene(c) * w(c; S)`` (DESIGN.md section 2), then keeps
+the refined pose only when its *true* score is higher.
+
+Surrogate (:func:`surrogate_gain`). The true gain uses the hard footprint
+z-buffer of :mod:`matisse_jax.visibility`, whose visibility is piecewise
+constant in the pose (zero gradient almost everywhere). The surrogate keeps
+the same z-buffer but softens its two tests:
+
+* depth test: token ``q`` with distance ``d_q`` from the camera centre,
+  and buffer value ``z_k`` (the nearest covering token's distance) at each
+  of its footprint cells ``k``, is visible with weight
+  ``max_k sigmoid((z_k - d_q + delta) / t_d)``; ``delta`` (``depth_offset``)
+  and ``t_d`` (``depth_temperature``) are given in token edges. A token that
+  wins its cell (``z_k = d_q``) gets ``sigmoid(delta / t_d)`` (0.88 with the
+  defaults 0.5 and 0.25), a token one token edge behind the front surface
+  0.12. The gradient flows through ``d_q`` and, by the scatter-min, through
+  the winner's distance ``z_k``: at silhouettes, where visibility changes, it
+  says how the depth gaps move with the pose.
+* frustum: ``sigmoid((u + h_u) / t_px) * sigmoid((W - u + h_u) / t_px)`` and
+  the same along ``v``, for the projected centre ``(u, v)`` and footprint
+  half-extents ``(h_u, h_v)`` (``pixel_temperature`` ``t_px`` in pixels,
+  default 1): the footprint overlaps the image.
+
+The soft visibility is summed with the uncertainty ``U``, object-balanced as
+in :func:`~matisse_jax.scene_gains`, and multiplied by the exploration factor
+``w(c; S)`` (computed here with a safe norm, so that its gradient is defined
+where ``c`` coincides with an acquired pose). The cell layout of the buffer
+(which cells a footprint covers) is piecewise constant, so the surrogate is
+piecewise smooth. With sharp temperatures (``t_d, delta -> 0`` with
+``delta / t_d -> inf``, ``t_px -> 0``) its visibility becomes the hard one
+and the surrogate equals the hard scene gain (tested).
+
+Optimization. Adam (optax) on the camera centre for ``steps`` (default 40)
+steps of learning rate ``learning_rate * space.scale`` (default 0.01: a 1 cm
+step in the 1 m cube of the object setting), projected after every step
+onto the :class:`ActionSpace` (the axis-aligned cube of positions, or the
+spherical cap) and pushed out of the nearest obstacle box (occupied token
+cube or static box) to ``min_distance``, alternately for a few rounds. The
+true score (hard visibility through :func:`~matisse_jax.scene_gains`, times
+:func:`~matisse_jax.exploration_factor`) of every iterate is computed in one
+batched call; the best iterate that satisfies all constraints exactly is
+kept when its true score beats the start's, otherwise the discrete view is
+returned (a tie keeps the discrete view). Refinement therefore never lowers
+the true score.
+
+Everything is pure and jit-compiled; ``vmap`` :func:`refine_view` over
+starts, uncertainties or configurations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from matisse_jax import _checks
+from matisse_jax import visibility
+from matisse_jax.camera import Camera
+from matisse_jax.candidates import cameras_looking_at, valid_positions
+from matisse_jax.config import PlannerConfig
+from matisse_jax.scoring import exploration_factor, scene_gains
+from matisse_jax.sim.arrays import SceneArrays
+
+KINDS = ("cube", "cap")
+DEFAULT_STEPS = 40
+DEFAULT_LEARNING_RATE = 0.01
+DEFAULT_DEPTH_TEMPERATURE = 0.25
+DEFAULT_DEPTH_OFFSET = 0.5
+DEFAULT_PIXEL_TEMPERATURE = 1.0
+CLEARANCE_ROUNDS = 3
+"""Alternating rounds of action-space projection and obstacle push-out per step."""
+_TOLERANCE = 1e-5  # metres (and cosines): slack of the exact constraint checks
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class ActionSpace:
+  """Where a camera centre may be: a cube or a spherical cap, clear of obstacles.
+
+  K static boxes.
+
+  Attributes:
+    center: [3] float32 the point the cameras look at (and the cap's centre).
+    lower: [3] float32 minimum corner of the cube (``"cube"``).
+    upper: [3] float32 maximum corner of the cube (``"cube"``).
+    radius: [] float32 cap radius (``"cap"``).
+    axis: [3] float32 unit pole of the cap (``"cap"``).
+    cos_max: [] float32 cosine of the cap's polar half-angle (``"cap"``).
+    static_lower: [K, 3] float32 minimum corners of the static boxes.
+    static_upper: [K, 3] float32 maximum corners of the static boxes.
+    min_distance: [] float32 clearance from every obstacle (metres).
+    kind: static ``"cube"`` or ``"cap"``.
+  """
+
+  center: jax.Array  # [3]
+  lower: jax.Array  # [3]
+  upper: jax.Array  # [3]
+  radius: jax.Array  # []
+  axis: jax.Array  # [3]
+  cos_max: jax.Array  # []
+  static_lower: jax.Array  # [K, 3]
+  static_upper: jax.Array  # [K, 3]
+  min_distance: jax.Array  # []
+  kind: str = dataclasses.field(metadata=dict(static=True))
+
+  @property
+  def scale(self) -> jax.Array:
+    """[] the size of the space (cube: longest edge; cap: radius), the step unit."""
+    if self.kind == "cube":
+      return jnp.max(self.upper - self.lower)
+    return self.radius
+
+
+def action_space(scene) -> ActionSpace:
+  """The action space spanned by a scene's candidates (host side).
+
+  Object and room settings (Euclidean pose distance): the axis-aligned box
+  of the candidate positions (the paper's cube), intersected with the
+  scene's bounds shrunk by ``min_distance`` (rooms). Tabletop (angular):
+  the spherical cap around the vertical through the target, with the
+  candidates' radius and their widest polar angle. Static boxes and
+  ``min_distance`` are the scene's.
+
+  Args:
+    scene: a :class:`~matisse_jax.sim.Scene`.
+
+  Returns:
+    An :class:`ActionSpace`.
+  """
+  from matisse_jax.sim.scene import Scene  # pylint: disable=import-outside-toplevel
+  if not isinstance(scene, Scene):
+    raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+  positions = np.asarray(scene.positions, np.float64)
+  target = np.asarray(scene.target, np.float64)
+  lower, upper = positions.min(axis=0), positions.max(axis=0)
+  if scene.bounds is not None:
+    lower = np.maximum(lower, scene.bounds[0] + scene.min_distance)
+    upper = np.minimum(upper, scene.bounds[1] - scene.min_distance)
+  axis = np.array([0.0, 0.0, 1.0])
+  offsets = positions - target
+  distances = np.linalg.norm(offsets, axis=1)
+  radius = float(np.mean(distances))
+  cos_max = float(np.min(offsets @ axis / np.maximum(distances, 1e-12)))
+  boxes = np.asarray(scene.static_boxes, np.float64).reshape(-1, 2, 3)
+  return ActionSpace(
+      center=jnp.asarray(target, jnp.float32), lower=jnp.asarray(lower, jnp.float32),
+      upper=jnp.asarray(upper, jnp.float32), radius=jnp.float32(radius),
+      axis=jnp.asarray(axis, jnp.float32), cos_max=jnp.float32(cos_max),
+      static_lower=jnp.asarray(boxes[:, 0], jnp.float32),
+      static_upper=jnp.asarray(boxes[:, 1], jnp.float32),
+      min_distance=jnp.float32(scene.min_distance),
+      kind="cap" if scene.metric == "angular" else "cube")
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class Refinement:
+  """The outcome of :func:`refine_view` (a pytree; leading axes under ``vmap``).
+
+  Attributes:
+    position: [3] float32 the returned camera centre (the refined one when
+      ``kept``, else the start).
+    camera: unbatched :class:`~matisse_jax.Camera` at ``position`` looking
+      at the target.
+    discrete_gain: [] float32 true score ``IG_scene * w`` of the start.
+    refined_gain: [] float32 best true score among the refined iterates that
+      satisfy the constraints (``-inf`` when none does).
+    kept: [] bool whether the refined pose was kept (its true score beats
+      the start's).
+    iterate: [] int32 the Adam step of the returned pose (0: the start).
+  """
+
+  position: jax.Array  # [3]
+  camera: Camera  # []
+  discrete_gain: jax.Array  # []
+  refined_gain: jax.Array  # []
+  kept: jax.Array  # []
+  iterate: jax.Array  # []
+
+  @property
+  def gain(self) -> jax.Array:
+    """[] the true score of the returned pose, ``max(discrete, refined)``."""
+    return jnp.where(self.kept, self.refined_gain, self.discrete_gain)
+
+
+def _normalize(v):
+  norm = jnp.sqrt(jnp.maximum(jnp.sum(v * v, axis=-1, keepdims=True), 1e-30))
+  return v / norm
+
+
+def look_at_pose(eye, target, up=(0.0, 0.0, 1.0)) -> jax.Array:
+  """Camera-to-world pose [4, 4] like :func:`~matisse_jax.look_at`, in the dtype of ``eye``.
+
+  Differentiable (safe norms), so float64 gradients can be checked.
+
+  Args:
+    eye: [3] camera centre.
+    target: [3] point to look at.
+    up: [3] world up.
+
+  Returns:
+    [4, 4] rigid transform with OpenCV axes.
+  """
+  dtype = eye.dtype
+  target = jnp.asarray(target, dtype)
+  up = jnp.asarray(up, dtype)
+  forward = _normalize(target - eye)
+  right = jnp.cross(forward, up)
+  fallback = jnp.cross(forward, jnp.array([0.0, 1.0, 0.0], dtype))
+  fallback = jnp.where(jnp.sum(fallback * fallback) < 1e-12,
+                       jnp.cross(forward, jnp.array([1.0, 0.0, 0.0], dtype)), fallback)
+  right = _normalize(jnp.where(jnp.sum(right * right) < 1e-12, fallback, right))
+  down = jnp.cross(forward, right)
+  rotation = jnp.stack([right, down, forward], axis=-1)
+  top = jnp.concatenate([rotation, eye[:, None]], axis=-1)
+  return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]], dtype)], axis=0)
+
+
+def _token_weights(occupied, uncertainty, active):
+  """[O * Q] object-balanced weight ``U / (|Q_i| * #counted)`` of each token (as scene_gains)."""
+  counts = jnp.sum(occupied, axis=1)
+  counted = active & (counts > 0)
+  per_object = jnp.where(counted, 1.0 / jnp.maximum(counts, 1), 0.0)
+  per_object = per_object / jnp.maximum(jnp.sum(counted), 1)
+  return jnp.where(occupied, uncertainty * per_object[:, None], 0.0).reshape(-1)
+
+
+def _occluders(occupied, token_grid):
+  grid = occupied.reshape(-1, token_grid, token_grid, token_grid)
+  return visibility.exposed_tokens(grid).reshape(occupied.shape)
+
+
+def soft_visibility(camera: Camera, points, in_buffer, half_size, *, depth_temperature,
+                    depth_offset, pixel_temperature, buffer_size: int, splats: int,
+                    footprint_scale: float) -> jax.Array:
+  """Soft visibility [M] of M tokens from one camera (see the module docstring).
+
+  Unbatched (one camera); no checks. Temperatures and the offset are in
+  token edges (depth) and pixels (frustum).
+
+  Args:
+    camera: unbatched camera.
+    points: [M, 3] token centres.
+    in_buffer: [M] bool tokens that enter the depth buffer (the others get 0).
+    half_size: [M] half token edges.
+    depth_temperature: scalar ``t_d`` in token edges.
+    depth_offset: scalar ``delta`` in token edges.
+    pixel_temperature: scalar ``t_px`` in pixels.
+    buffer_size: static depth-buffer cells per axis.
+    splats: static cells per footprint axis.
+    footprint_scale: static footprint scale.
+
+  Returns:
+    [M] soft visibility in [0, 1].
+  """
+  row, col, distance = visibility._footprint_cells(  # pylint: disable=protected-access
+      camera, points, in_buffer, half_size, buffer_size=buffer_size, splats=splats,
+      footprint_scale=footprint_scale)
+  num_cells = buffer_size * buffer_size
+  offset = jnp.arange(splats, dtype=jnp.int32)
+  row_first, row_begin, row_end = (a[:, None, None] for a in row)
+  col_first, col_begin, col_end = (a[:, None, None] for a in col)
+  j_row, j_col = offset[:, None], offset[None, :]
+  covered = ((j_row >= row_begin) & (j_row < row_end) & (j_col >= col_begin)
+             & (j_col < col_end))  # [M, S, S]
+  flat = jnp.where(covered, (row_first + j_row) * buffer_size + col_first + j_col, num_cells)
+  key = jnp.broadcast_to(distance[:, None, None], flat.shape)
+  zbuffer = jnp.full((num_cells + 1,), jnp.inf, distance.dtype)
+  zbuffer = zbuffer.at[flat.reshape(-1)].min(key.reshape(-1), mode="promise_in_bounds")
+  front = jnp.where(covered, zbuffer[flat], key)
+  edge = 2.0 * half_size[:, None, None]
+  margin = (front - key + depth_offset * edge) / (depth_temperature * edge)
+  depth_test = jnp.max(jnp.where(covered, jax.nn.sigmoid(margin), 0.0), axis=(1, 2))
+
+  # The frustum factor, from the same projection as the buffer's footprints.
+  pose = camera.world_from_camera
+  local = [sum((points[:, i] - pose[i, 3]) * pose[i, j] for i in range(3)) for j in range(3)]
+  depth = local[2]
+  inverse_depth = 1.0 / jnp.where(depth > 0, depth, 1.0)
+  k = camera.intrinsics
+  u = k[0, 0] * local[0] * inverse_depth + k[0, 2]
+  v = k[1, 1] * local[1] * inverse_depth + k[1, 2]
+  reach_x = jnp.sum(jnp.abs(pose[:3, 0]))
+  reach_y = jnp.sum(jnp.abs(pose[:3, 1]))
+  half_u = footprint_scale * k[0, 0] * reach_x * half_size * inverse_depth
+  half_v = footprint_scale * k[1, 1] * reach_y * half_size * inverse_depth
+
+  def inside(center, half, extent):
+    return (jax.nn.sigmoid((center + half) / pixel_temperature)
+            * jax.nn.sigmoid((extent - center + half) / pixel_temperature))
+
+  frustum = inside(u, half_u, float(camera.width)) * inside(v, half_v, float(camera.height))
+  return jnp.where(in_buffer, depth_test * frustum, 0.0)
+
+
+def _soft_exploration(position, acquired, acquired_mask, lam, ell, metric, center):
+  """``w(c; S)`` of one position, with a safe norm in the angle (defined gradient)."""
+  if metric == "euclidean":
+    diff = position[None, :] - acquired
+    squared = jnp.sum(diff * diff, axis=-1)
+  else:
+    u = position - center
+    v = acquired - center
+    cross = jnp.cross(jnp.broadcast_to(u, v.shape), v)
+    sine = jnp.sqrt(jnp.sum(cross * cross, axis=-1) + 1e-20)
+    angle = jnp.arctan2(sine, v @ u)
+    squared = angle * angle
+  squared = jnp.where(acquired_mask, squared, jnp.inf)
+  nearest = jnp.min(squared, initial=jnp.inf)
+  exponent = jnp.where(jnp.isfinite(nearest), nearest / (2.0 * ell * ell), jnp.inf)
+  return 1.0 - lam * jnp.exp(-exponent)
+
+
+def _surrogate(position, intrinsics, target, token_centers, token_size, occupied, occluders,
+               uncertainty, active, *, width, height, depth_temperature, depth_offset,
+               pixel_temperature, max_occupied, buffer_size, splats, footprint_scale):
+  dtype = position.dtype
+  camera = Camera(intrinsics=intrinsics.astype(dtype),
+                  world_from_camera=look_at_pose(position, target), width=width, height=height)
+  num_objects, num_tokens = occupied.shape
+  points = token_centers.reshape(-1, 3).astype(dtype)
+  in_buffer = (occluders & occupied).reshape(-1)
+  half = 0.5 * jnp.broadcast_to(jnp.reshape(token_size, (-1, 1)).astype(dtype),
+                                (num_objects, num_tokens)).reshape(-1)
+  index, mask = visibility._compact(in_buffer, max_occupied)  # pylint: disable=protected-access
+  gather = jnp.minimum(index, points.shape[0] - 1)
+  visible = soft_visibility(camera, points[gather], mask, half[gather],
+                            depth_temperature=depth_temperature, depth_offset=depth_offset,
+                            pixel_temperature=pixel_temperature, buffer_size=buffer_size,
+                            splats=splats, footprint_scale=footprint_scale)
+  weight = _token_weights(occupied, uncertainty.astype(dtype), active)
+  weight = jnp.concatenate([weight, jnp.zeros(1, weight.dtype)])[index]
+  return visible @ weight
+
+
+_STATIC = ("width", "height", "max_occupied", "buffer_size", "splats", "footprint_scale",
+           "metric")
+
+
+def surrogate_gain(position, arrays: SceneArrays, occupied, uncertainty, active, *,
+                   acquired=None, acquired_mask=None, lam=0.0, ell=1.0,
+                   depth_temperature=DEFAULT_DEPTH_TEMPERATURE,
+                   depth_offset=DEFAULT_DEPTH_OFFSET,
+                   pixel_temperature=DEFAULT_PIXEL_TEMPERATURE,
+                   max_occupied: int | None = None,
+                   buffer_size: int = visibility.DEFAULT_BUFFER_SIZE,
+                   splats: int = visibility.DEFAULT_SPLATS,
+                   footprint_scale: float = visibility.DEFAULT_FOOTPRINT_SCALE) -> jax.Array:
+  """Smooth surrogate of ``IG_scene(c) * w(c; S)`` at a continuous camera centre.
+
+  The camera at ``position`` looks at ``arrays.target`` with the candidates'
+  intrinsics. Differentiable in ``position`` (``jax.grad``); float64 inputs
+  under ``jax.experimental.enable_x64`` give a float64 result.
+
+  Args:
+    position: [3] camera centre.
+    arrays: the scene's :class:`~matisse_jax.sim.SceneArrays` (candidate
+      intrinsics, image size, target, tokens).
+    occupied: [O, Q] bool token occupancy of the current reconstruction.
+    uncertainty: [O, Q] evidential uncertainty ``U``.
+    active: [O] bool objects still reconstructed.
+    acquired: optional [S, 3] acquired poses (no exploration factor if None).
+    acquired_mask: [S] bool real rows of ``acquired``.
+    lam: exploration strength.
+    ell: exploration length scale (the scene's metric).
+    depth_temperature: ``t_d`` in token edges (> 0).
+    depth_offset: ``delta`` in token edges (>= 0).
+    pixel_temperature: ``t_px`` in pixels (> 0).
+    max_occupied: static bound on the buffer's tokens (default ``O * Q``).
+    buffer_size: static depth-buffer cells per axis.
+    splats: static cells per footprint axis.
+    footprint_scale: static footprint scale.
+
+  Returns:
+    [] the surrogate score (dtype of ``position``).
+  """
+  position = jnp.asarray(position)
+  _checks.check_floating("position", position)
+  _checks.check_shape("position", position, (3,))
+  _checks.check_finite("position", position)
+  occupied, uncertainty, active = _check_state(arrays, occupied, uncertainty, active)
+  if acquired is None:
+    acquired = jnp.zeros((1, 3), position.dtype)
+    acquired_mask = jnp.zeros(1, bool)
+  acquired, acquired_mask = _check_acquired(acquired, acquired_mask)
+  for name, value in (("depth_temperature", depth_temperature),
+                      ("pixel_temperature", pixel_temperature)):
+    _checks.check_positive(name, _checks.check_real_scalar(name, value))
+  _checks.check_nonnegative("depth_offset", _checks.check_real_scalar("depth_offset", depth_offset))
+  max_occupied = _max_occupied(arrays, max_occupied)
+  return _surrogate_score(position, arrays, occupied, uncertainty, active, acquired,
+                          acquired_mask, jnp.asarray(lam, position.dtype),
+                          jnp.asarray(ell, position.dtype), depth_temperature, depth_offset,
+                          pixel_temperature, max_occupied=max_occupied,
+                          buffer_size=buffer_size, splats=splats,
+                          footprint_scale=footprint_scale)
+
+
+@functools.partial(jax.jit, static_argnames=("max_occupied", "buffer_size", "splats",
+                                             "footprint_scale"))
+def _surrogate_score(position, arrays, occupied, uncertainty, active, acquired, acquired_mask,
+                     lam, ell, depth_temperature, depth_offset, pixel_temperature, *,
+                     max_occupied, buffer_size, splats, footprint_scale):
+  occluders = _occluders(occupied, arrays.token_grid)
+  gain = _surrogate(position, arrays.cameras.intrinsics[0], arrays.target, arrays.token_centers,
+                    arrays.token_size, occupied, occluders, uncertainty, active,
+                    width=arrays.cameras.width, height=arrays.cameras.height,
+                    depth_temperature=depth_temperature, depth_offset=depth_offset,
+                    pixel_temperature=pixel_temperature, max_occupied=max_occupied,
+                    buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)
+  factor = _soft_exploration(position, acquired.astype(position.dtype), acquired_mask, lam, ell,
+                             arrays.metric, arrays.target.astype(position.dtype))
+  return gain * factor
+
+
+def project_to_space(space: ActionSpace, position) -> jax.Array:
+  """[3] the nearest point of the cube, or the nearest point of the cap (no obstacles)."""
+  if space.kind == "cube":
+    return jnp.clip(position, space.lower, space.upper)
+  offset = position - space.center
+  direction = _normalize(offset)
+  cosine = direction @ space.axis
+  across = direction - cosine * space.axis
+  helper = jnp.where(jnp.abs(space.axis[0]) < 0.9, jnp.array([1.0, 0.0, 0.0]),
+                     jnp.array([0.0, 1.0, 0.0]))
+  across = jnp.where(jnp.sum(across * across) < 1e-12, jnp.cross(space.axis, helper), across)
+  sine_max = jnp.sqrt(jnp.maximum(1.0 - space.cos_max ** 2, 0.0))
+  boundary = space.cos_max * space.axis + sine_max * _normalize(across)
+  direction = jnp.where(cosine < space.cos_max, boundary, direction)
+  return space.center + space.radius * direction
+
+
+def _obstacle_boxes(space: ActionSpace, token_centers, token_size, obstacles):
+  """[P + K, 3] lower and upper corners of every obstacle box and [P + K] mask."""
+  num_objects, num_tokens = obstacles.shape
+  half = 0.5 * jnp.broadcast_to(jnp.reshape(token_size, (-1, 1)), (num_objects, num_tokens))
+  centers = token_centers.reshape(-1, 3)
+  half = half.reshape(-1, 1)
+  lower = jnp.concatenate([centers - half, space.static_lower])
+  upper = jnp.concatenate([centers + half, space.static_upper])
+  mask = jnp.concatenate([obstacles.reshape(-1), jnp.ones(space.static_lower.shape[0], bool)])
+  return lower, upper, mask
+
+
+def _push_clear(position, lower, upper, mask, min_distance):
+  """Moves ``position`` to ``min_distance`` from its nearest obstacle box when nearer."""
+  closest = jnp.clip(position, lower, upper)  # [P, 3]
+  gap = position - closest
+  squared = jnp.where(mask, jnp.sum(gap * gap, axis=-1), jnp.inf)
+  nearest = jnp.argmin(squared)
+  distance = jnp.sqrt(squared[nearest])
+  # Inside a box (distance 0): leave through the nearest face.
+  to_lower = position - lower[nearest]
+  to_upper = upper[nearest] - position
+  depth = jnp.minimum(to_lower, to_upper)
+  face = jnp.argmin(depth)
+  sign = jnp.where(to_lower[face] < to_upper[face], -1.0, 1.0)
+  exit_point = position.at[face].set(
+      jnp.where(sign < 0, lower[nearest, face], upper[nearest, face]))
+  outward = jnp.where(distance > 0, gap[nearest] / jnp.maximum(distance, 1e-30),
+                      jnp.zeros(3).at[face].set(sign))
+  base = jnp.where(distance > 0, closest[nearest], exit_point)
+  pushed = base + (min_distance * (1.0 + 1e-3)) * outward
+  return jnp.where(distance < min_distance, pushed, position)
+
+
+def feasible(space: ActionSpace, positions, token_centers, token_size, obstacles) -> jax.Array:
+  """[N] bool: positions in the action space and clear of every obstacle (exact).
+
+  Args:
+    space: the :class:`ActionSpace`.
+    positions: [N, 3] camera centres.
+    token_centers: [O, Q, 3] token centres.
+    token_size: [O] token edges.
+    obstacles: [O, Q] bool occupied tokens to keep clear of.
+
+  Returns:
+    [N] bool.
+  """
+  if space.kind == "cube":
+    inside = jnp.all((positions >= space.lower - _TOLERANCE)
+                     & (positions <= space.upper + _TOLERANCE), axis=-1)
+  else:
+    offset = positions - space.center
+    radius = jnp.linalg.norm(offset, axis=-1)
+    cosine = (offset @ space.axis) / jnp.maximum(radius, 1e-30)
+    inside = ((jnp.abs(radius - space.radius) <= _TOLERANCE * jnp.maximum(space.radius, 1.0))
+              & (cosine >= space.cos_max - _TOLERANCE))
+  num_objects, num_tokens = obstacles.shape
+  sizes = jnp.broadcast_to(jnp.reshape(token_size, (-1, 1)), (num_objects, num_tokens))
+  clear = valid_positions(positions, token_centers.reshape(-1, 3), obstacles.reshape(-1),
+                          token_size=sizes.reshape(-1), min_distance=space.min_distance)
+  closest = jnp.clip(positions[:, None, :], space.static_lower[None], space.static_upper[None])
+  static = jnp.sum((positions[:, None, :] - closest) ** 2, axis=-1)  # [N, K]
+  static = jnp.min(static, axis=-1, initial=jnp.inf)
+  return inside & clear & (static > 0) & (static >= space.min_distance ** 2)
+
+
+def _check_state(arrays, occupied, uncertainty, active):
+  if not isinstance(arrays, SceneArrays):
+    raise ValueError(f"arrays must be a SceneArrays, got {type(arrays).__name__}")
+  occupied = jnp.asarray(occupied)
+  uncertainty = jnp.asarray(uncertainty)
+  active = jnp.asarray(active)
+  shape = (arrays.num_objects, arrays.num_tokens)
+  _checks.check_bool("occupied", occupied)
+  _checks.check_shape("occupied", occupied, shape)
+  _checks.check_floating("uncertainty", uncertainty)
+  _checks.check_shape("uncertainty", uncertainty, shape)
+  _checks.check_finite("uncertainty", uncertainty)
+  _checks.check_bool("active", active)
+  _checks.check_shape("active", active, (arrays.num_objects,))
+  return occupied, uncertainty, active
+
+
+def _check_acquired(acquired, acquired_mask):
+  acquired = jnp.asarray(acquired)
+  acquired_mask = jnp.asarray(acquired_mask)
+  _checks.check_floating("acquired", acquired)
+  _checks.check_shape("acquired", acquired, (None, 3))
+  _checks.check_bool("acquired_mask", acquired_mask)
+  _checks.check_shape("acquired_mask", acquired_mask, (acquired.shape[0],))
+  return acquired, acquired_mask
+
+
+def _max_occupied(arrays, max_occupied):
+  total = arrays.num_objects * arrays.num_tokens
+  max_occupied = total if max_occupied is None else max_occupied
+  return _checks.check_static_int("max_occupied", max_occupied, minimum=1)
+
+
+def refine_view(arrays: SceneArrays, occupied, uncertainty, active, acquired, acquired_mask,
+                start, *, config: PlannerConfig, space: ActionSpace, obstacles=None,
+                steps: int = DEFAULT_STEPS, learning_rate=DEFAULT_LEARNING_RATE,
+                depth_temperature=DEFAULT_DEPTH_TEMPERATURE, depth_offset=DEFAULT_DEPTH_OFFSET,
+                pixel_temperature=DEFAULT_PIXEL_TEMPERATURE,
+                max_occupied: int | None = None) -> Refinement:
+  """Refines a camera centre by projected Adam on the surrogate score (jit-compiled).
+
+  See the module docstring. The start (usually the best discrete candidate,
+  greedy or receding horizon) must satisfy the constraints; it is returned
+  unless a refined iterate has a strictly higher true score.
+
+  Args:
+    arrays: the scene's :class:`~matisse_jax.sim.SceneArrays`.
+    occupied: [O, Q] bool token occupancy of the current reconstruction.
+    uncertainty: [O, Q] evidential uncertainty ``U`` of the current memory.
+    active: [O] bool objects still reconstructed.
+    acquired: [S, 3] poses acquired so far (rows with a False mask ignored).
+    acquired_mask: [S] bool.
+    start: [3] camera centre to start from.
+    config: :class:`~matisse_jax.PlannerConfig` (``lam``, ``ell``; scalar
+      leaves, ``vmap`` over batched ones).
+    space: the :class:`ActionSpace` (:func:`action_space` of the scene).
+    obstacles: [O, Q] bool tokens to keep ``space.min_distance`` from;
+      defaults to ``occupied`` (the reconstruction, which reads no ground
+      truth).
+    steps: static number of Adam steps (>= 1).
+    learning_rate: Adam learning rate as a fraction of ``space.scale``.
+    depth_temperature: surrogate ``t_d`` in token edges.
+    depth_offset: surrogate ``delta`` in token edges.
+    pixel_temperature: surrogate ``t_px`` in pixels.
+    max_occupied: static bound on the buffer's tokens (default ``O * Q``).
+
+  Returns:
+    A :class:`Refinement`.
+  """
+  occupied, uncertainty, active = _check_state(arrays, occupied, uncertainty, active)
+  acquired, acquired_mask = _check_acquired(acquired, acquired_mask)
+  if not isinstance(config, PlannerConfig):
+    raise ValueError(f"config must be a PlannerConfig, got {type(config).__name__}")
+  if not isinstance(space, ActionSpace):
+    raise ValueError(f"space must be an ActionSpace, got {type(space).__name__}")
+  if space.kind not in KINDS:
+    raise ValueError(f"space.kind must be one of {KINDS}, got {space.kind!r}")
+  if (space.kind == "cap") != (arrays.metric == "angular"):
+    raise ValueError(f"space.kind {space.kind!r} does not fit the scene's metric "
+                     f"{arrays.metric!r} (cap: angular, cube: euclidean)")
+  start = jnp.asarray(start)
+  _checks.check_floating("start", start)
+  _checks.check_shape("start", start, (3,))
+  _checks.check_finite("start", start)
+  obstacles = occupied if obstacles is None else jnp.asarray(obstacles)
+  _checks.check_bool("obstacles", obstacles)
+  _checks.check_shape("obstacles", obstacles, occupied.shape)
+  steps = _checks.check_static_int("steps", steps, minimum=1)
+  learning_rate = _checks.check_real_scalar("learning_rate", learning_rate)
+  _checks.check_positive("learning_rate", learning_rate)
+  for name, value in (("depth_temperature", depth_temperature),
+                      ("pixel_temperature", pixel_temperature)):
+    _checks.check_positive(name, _checks.check_real_scalar(name, value))
+  _checks.check_nonnegative("depth_offset", _checks.check_real_scalar("depth_offset", depth_offset))
+  max_occupied = _max_occupied(arrays, max_occupied)
+  return _refine_view(arrays, occupied, uncertainty, active, acquired, acquired_mask,
+                      start.astype(jnp.float32), config, space, obstacles, learning_rate,
+                      depth_temperature, depth_offset, pixel_temperature, steps=steps,
+                      max_occupied=max_occupied)
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "max_occupied"))
+def _refine_view(arrays, occupied, uncertainty, active, acquired, acquired_mask, start, config,
+                 space, obstacles, learning_rate, depth_temperature, depth_offset,
+                 pixel_temperature, *, steps, max_occupied):
+  acquired = acquired.astype(jnp.float32)
+  occluders = _occluders(occupied, arrays.token_grid)
+  intrinsics = arrays.cameras.intrinsics[0]
+  width, height = arrays.cameras.width, arrays.cameras.height
+
+  def objective(position):
+    gain = _surrogate(position, intrinsics, arrays.target, arrays.token_centers,
+                      arrays.token_size, occupied, occluders, uncertainty, active, width=width,
+                      height=height, depth_temperature=depth_temperature,
+                      depth_offset=depth_offset, pixel_temperature=pixel_temperature,
+                      max_occupied=max_occupied, buffer_size=visibility.DEFAULT_BUFFER_SIZE,
+                      splats=visibility.DEFAULT_SPLATS,
+                      footprint_scale=visibility.DEFAULT_FOOTPRINT_SCALE)
+    factor = _soft_exploration(position, acquired, acquired_mask, config.lam, config.ell,
+                               arrays.metric, arrays.target)
+    return gain * factor
+
+  lower, upper, mask = _obstacle_boxes(space, arrays.token_centers, arrays.token_size, obstacles)
+
+  def constrain(position):
+    for _ in range(CLEARANCE_ROUNDS):
+      position = project_to_space(space, position)
+      position = _push_clear(position, lower, upper, mask, space.min_distance)
+    return position
+
+  optimizer = optax.adam(learning_rate * space.scale)
+
+  def step(carry, _):
+    position, state = carry
+    gradient = jax.grad(objective)(position)
+    # Ascent: optax minimizes, so feed it the negated gradient.
+    updates, state = optimizer.update(-gradient, state, position)
+    position = constrain(optax.apply_updates(position, updates))
+    return (position, state), position
+
+  _, path = jax.lax.scan(step, (start, optimizer.init(start)), None, length=steps)
+  trajectory = jnp.concatenate([start[None], path])  # [steps + 1, 3]
+  cameras = cameras_looking_at(trajectory, arrays.target, intrinsics=intrinsics, width=width,
+                               height=height)
+  gains = scene_gains(cameras, arrays.token_centers, occupied, uncertainty, active,
+                      token_size=arrays.token_size, occluders=occluders,
+                      max_occupied=max_occupied)
+  factors = exploration_factor(trajectory, acquired, acquired_mask, lam=config.lam,
+                               ell=config.ell, metric=arrays.metric, center=arrays.target)
+  scores = gains * factors  # [steps + 1]
+  ok = feasible(space, trajectory, arrays.token_centers, arrays.token_size, obstacles)
+  refined = jnp.where(ok[1:], scores[1:], -jnp.inf)
+  best = jnp.argmax(refined)
+  kept = refined[best] > scores[0]
+  iterate = jnp.where(kept, best + 1, 0).astype(jnp.int32)
+  camera = jax.tree_util.tree_map(lambda leaf: leaf[iterate], cameras)
+  return Refinement(position=trajectory[iterate], camera=camera, discrete_gain=scores[0],
+                    refined_gain=refined[best], kept=kept, iterate=iterate)

@@ -1,0 +1,334 @@
+"""View refinement: the surrogate's gradient against finite differences
+(float64), its sharp limit against the hard scene gain, its soft visibility
+against a NumPy loop, the constraints after refinement (cube and cap),
+refinement never lowering the true score, vmap over starts, bad input."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings, strategies as st
+
+
+import matisse_jax as mj
+from matisse_jax import refine, visibility
+from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
+                             reconstruction_tokens, tabletop_scene)
+
+STEPS = 8  # few Adam steps keep the tests fast; the constraints hold after any number
+
+
+@functools.lru_cache(maxsize=None)
+def _object():
+  scene = object_scene("030_fork", width=64, height=64, grid_size=32, token_grid=8)
+  return scene, precompute(scene, num_samples=256, progress=False)
+
+
+@functools.lru_cache(maxsize=None)
+def _tabletop():
+  scene = tabletop_scene(("025_mug", "011_banana"), seed=2, count=10, width=64, height=48,
+                         grid_size=32, token_grid=8)
+  return scene, precompute(scene, num_samples=128, progress=False)
+
+
+def _config(arrays, lam=0.5):
+  return mj.planner_config(grid_size=32, token_grid=8, metric=arrays.metric,
+                           ell=float(arrays.ell), lam=lam)
+
+
+def _state(arrays, first, uncertainty_seed=None):
+  """Occupied tokens [O, Q] and U [O, Q] after acquiring candidate ``first``."""
+  memory = mj.memory_init(arrays.num_tokens, 5)
+  memory = jax.vmap(lambda e: mj.memory_update(memory, e[None], jnp.array([first])))(
+      arrays.evidence[first])
+  occupied = reconstruction_tokens(carve_view(initial_reconstruction(arrays), arrays, first),
+                                   arrays)
+  uncertainty = mj.evidential_uncertainty(mj.total_evidence(memory), 1.0)
+  if uncertainty_seed is not None:
+    rng = np.random.default_rng(uncertainty_seed)
+    uncertainty = jnp.asarray(rng.uniform(0.05, 1.0, uncertainty.shape), jnp.float32)
+  return occupied, uncertainty
+
+
+def _valid(arrays):
+  return np.flatnonzero(np.asarray(arrays.valid))
+
+
+def _camera(arrays, view):
+  return jax.tree_util.tree_map(lambda leaf: leaf[view:view + 1], arrays.cameras)
+
+
+def _hard_gain(arrays, cameras, occupied, uncertainty, active):
+  t = arrays.token_grid
+  occluders = mj.exposed_tokens(occupied.reshape(-1, t, t, t)).reshape(occupied.shape)
+  return mj.scene_gains(cameras, arrays.token_centers, occupied, uncertainty, active,
+                        token_size=arrays.token_size, occluders=occluders)
+
+
+@settings(max_examples=3)
+@given(view_index=st.integers(1, 20), offset=st.tuples(*[st.floats(-0.05, 0.05)] * 3))
+def test_surrogate_gradient_matches_finite_differences(view_index, offset):
+  _, arrays = _object()
+  valid = _valid(arrays)
+  occupied, uncertainty = _state(arrays, int(valid[0]))
+  active = jnp.ones(1, bool)
+  acquired = np.asarray(arrays.positions)[valid[:1]].astype(np.float64)
+  with jax.enable_x64(True):
+    position = jnp.asarray(np.asarray(arrays.positions[valid[view_index % len(valid)]],
+                                      np.float64) + np.asarray(offset))
+
+    def score(p):
+      return refine.surrogate_gain(p, arrays, occupied, uncertainty, active,
+                                   acquired=jnp.asarray(acquired), acquired_mask=jnp.ones(1, bool),
+                                   lam=0.5, ell=0.5)
+
+    gradient = np.asarray(jax.grad(score)(position))
+    assert gradient.dtype == np.float64
+    steps = np.array([1e-6, 2.5e-7])
+    shifts = (steps[:, None, None, None] * np.array([1.0, -1.0])[None, :, None, None]
+              * np.eye(3)[None, None])  # [h, sign, axis, 3]
+    values = np.asarray(jax.vmap(score)(position + jnp.asarray(shifts.reshape(-1, 3))))
+    values = values.reshape(2, 2, 3)
+    estimates = (values[:, 0] - values[:, 1]) / (2 * steps[:, None])  # [h, axis]
+  # The buffer's cell layout is piecewise constant, so the surrogate is
+  # piecewise smooth: a difference that straddles a jump shows as a
+  # disagreement of the two step sizes and is no test of the gradient.
+  assume(np.all(np.abs(estimates[0] - estimates[1]) <= 1e-6 + 1e-4 * np.abs(estimates[0])))
+  # float64 central differences at h = 1e-6 are accurate to ~1e-9 here.
+  np.testing.assert_allclose(gradient, estimates[0], rtol=1e-4, atol=1e-7)
+  assert np.any(np.abs(gradient) > 1e-5)  # not a trivially flat point
+
+
+@settings(max_examples=2)
+@given(seed=st.integers(0, 2 ** 16))
+def test_sharp_surrogate_equals_the_hard_gain(seed):
+  for case in (_object, _tabletop):
+    _, arrays = case()
+    valid = _valid(arrays)
+    occupied, uncertainty = _state(arrays, int(valid[0]), uncertainty_seed=seed)
+    active = jnp.ones(arrays.num_objects, bool)
+    hard = np.asarray(_hard_gain(arrays, arrays.cameras, occupied, uncertainty, active))
+
+    def surrogate(position, **temperatures):
+      return refine.surrogate_gain(position, arrays, occupied, uncertainty, active,
+                                   **temperatures)
+
+    sharp = np.asarray(jax.vmap(functools.partial(
+        surrogate, depth_temperature=1e-4, depth_offset=1e-3, pixel_temperature=1e-3))(
+            arrays.positions[valid]))
+    np.testing.assert_allclose(sharp, hard[valid], rtol=1e-3, atol=1e-5)
+    # At the default temperatures it is a different (smooth) function.
+    soft = float(surrogate(arrays.positions[valid[1]]))
+    assert abs(soft - hard[valid[1]]) > 1e-4
+
+
+def _sigmoid(x):
+  return 1.0 / (1.0 + np.exp(-x))
+
+
+def test_soft_visibility_matches_a_numpy_loop():
+  _, arrays = _object()
+  valid = _valid(arrays)
+  occupied, uncertainty = _state(arrays, int(valid[0]), uncertainty_seed=3)
+  active = jnp.ones(1, bool)
+  view = int(valid[5])
+  temperature, offset, pixel = 0.3, 0.4, 2.0
+  surrogate = float(refine.surrogate_gain(arrays.positions[view], arrays, occupied, uncertainty,
+                                          active, depth_temperature=temperature,
+                                          depth_offset=offset, pixel_temperature=pixel))
+  camera = jax.tree_util.tree_map(lambda leaf: leaf[view], arrays.cameras)
+  occluders = np.asarray(mj.exposed_tokens(occupied.reshape(1, 8, 8, 8)).reshape(1, -1))
+  slots = np.flatnonzero(np.asarray(occupied)[0] & occluders[0])
+  points = np.asarray(arrays.token_centers)[0, slots]
+  half = 0.5 * float(arrays.token_size[0])
+  # The integer cell layout is the hard buffer's; everything else is redone here.
+  row, col, _ = visibility._footprint_cells(  # pylint: disable=protected-access
+      camera, jnp.asarray(points), jnp.ones(len(slots), bool), jnp.full(len(slots), half),
+      buffer_size=64, splats=3, footprint_scale=1.0)
+  row = [np.asarray(a) for a in row]
+  col = [np.asarray(a) for a in col]
+  pose = np.asarray(camera.world_from_camera, np.float64)
+  k = np.asarray(camera.intrinsics, np.float64)
+  distance = np.linalg.norm(points - pose[:3, 3], axis=1)
+  cells = []
+  zbuffer = {}
+  for m in range(len(slots)):
+    mine = [(row[0][m] + i) * 64 + col[0][m] + j for i in range(row[1][m], row[2][m])
+            for j in range(col[1][m], col[2][m])]
+    cells.append(mine)
+    for cell in mine:
+      zbuffer[cell] = min(zbuffer.get(cell, np.inf), distance[m])
+  edge = 2 * half
+  local = (points - pose[:3, 3]) @ pose[:3, :3]
+  u = k[0, 0] * local[:, 0] / local[:, 2] + k[0, 2]
+  v = k[1, 1] * local[:, 1] / local[:, 2] + k[1, 2]
+  half_u = k[0, 0] * np.abs(pose[:3, 0]).sum() * half / local[:, 2]
+  half_v = k[1, 1] * np.abs(pose[:3, 1]).sum() * half / local[:, 2]
+  frustum = (_sigmoid((u + half_u) / pixel) * _sigmoid((64 - u + half_u) / pixel)
+             * _sigmoid((v + half_v) / pixel) * _sigmoid((64 - v + half_v) / pixel))
+  soft = np.array([max([_sigmoid((zbuffer[c] - distance[m] + offset * edge)
+                                 / (temperature * edge)) for c in cells[m]], default=0.0)
+                   for m in range(len(slots))]) * frustum
+  weight = np.asarray(uncertainty)[0, slots] / np.asarray(occupied)[0].sum()
+  np.testing.assert_allclose(surrogate, float(soft @ weight), rtol=1e-4)
+
+
+def _feasible_numpy(space, position, arrays, obstacles):
+  """Exact constraint check in float64: in the space, clear of every occupied cube."""
+  position = np.asarray(position, np.float64)
+  center = np.asarray(space.center, np.float64)
+  if space.kind == "cube":
+    inside = np.all(position >= np.asarray(space.lower) - 1e-5) and np.all(
+        position <= np.asarray(space.upper) + 1e-5)
+  else:
+    offset = position - center
+    radius = np.linalg.norm(offset)
+    inside = (abs(radius - float(space.radius)) < 1e-4
+              and offset[2] / radius >= float(space.cos_max) - 1e-5)
+  half = 0.5 * np.asarray(arrays.token_size, np.float64)[:, None, None]
+  centers = np.asarray(arrays.token_centers, np.float64)
+  excess = np.maximum(np.abs(position - centers) - half, 0.0)
+  distance = np.linalg.norm(excess, axis=-1)[np.asarray(obstacles)]
+  lower, upper = np.asarray(space.static_lower), np.asarray(space.static_upper)
+  static = np.linalg.norm(np.maximum(np.maximum(lower - position, position - upper), 0.0), axis=-1)
+  clearance = float(space.min_distance) * (1 - 1e-4)
+  return inside and np.all(distance >= clearance) and np.all(static >= clearance)
+
+
+def _random_start(scene, rng):
+  space = refine.action_space(scene)
+  for _ in range(1000):
+    if space.kind == "cube":
+      start = rng.uniform(np.asarray(space.lower), np.asarray(space.upper))
+    else:
+      cos = rng.uniform(float(space.cos_max), 1.0)
+      azimuth = rng.uniform(0, 2 * np.pi)
+      sin = np.sqrt(1 - cos * cos)
+      start = (np.asarray(space.center)
+               + float(space.radius) * np.array([sin * np.cos(azimuth), sin * np.sin(azimuth),
+                                                 cos]))
+    yield start.astype(np.float32)
+
+
+@settings(max_examples=4)
+@given(case=st.sampled_from(["object", "tabletop"]), seed=st.integers(0, 2 ** 16),
+       lam=st.floats(0.0, 1.0))
+def test_refinement_keeps_the_constraints_and_never_lowers_the_true_score(case, seed, lam):
+  scene, arrays = _object() if case == "object" else _tabletop()
+  rng = np.random.default_rng(seed)
+  space = refine.action_space(scene)
+  valid = _valid(arrays)
+  first = int(rng.choice(valid))
+  occupied, uncertainty = _state(arrays, first, uncertainty_seed=seed)
+  active = jnp.asarray(rng.uniform(size=arrays.num_objects) < 0.8).at[0].set(True)
+  start = next(s for s in _random_start(scene, rng) if _feasible_numpy(space, s, arrays, occupied))
+  acquired = jnp.asarray(np.asarray(arrays.positions)[[first]])
+  config = _config(arrays, lam)
+  result = refine.refine_view(arrays, occupied, uncertainty, active, acquired, jnp.ones(1, bool),
+                              start, config=config, space=space, steps=STEPS)
+  position = np.asarray(result.position)
+  assert _feasible_numpy(space, position, arrays, occupied)
+  # The camera sits at the position and looks at the target.
+  pose = np.asarray(result.camera.world_from_camera)
+  np.testing.assert_allclose(pose[:3, 3], position, atol=1e-6)
+  toward = np.asarray(arrays.target) - position
+  np.testing.assert_allclose(pose[:3, 2], toward / np.linalg.norm(toward), atol=1e-5)
+  # True scores, recomputed with the public API.
+  def true_score(camera, where):
+    batched = jax.tree_util.tree_map(lambda leaf: leaf[None], camera)
+    gain = _hard_gain(arrays, batched, occupied, uncertainty, active)[0]
+    factor = mj.exploration_factor(jnp.asarray(where)[None], acquired, jnp.ones(1, bool),
+                                   lam=lam, ell=config.ell, metric=arrays.metric,
+                                   center=arrays.target)[0]
+    return float(gain * factor)
+  start_camera = mj.cameras_looking_at(jnp.asarray(start)[None], arrays.target,
+                                       intrinsics=arrays.cameras.intrinsics[0], width=scene.width,
+                                       height=scene.height)
+  start_camera = jax.tree_util.tree_map(lambda leaf: leaf[0], start_camera)
+  np.testing.assert_allclose(float(result.discrete_gain), true_score(start_camera, start),
+                             rtol=1e-5, atol=1e-7)
+  np.testing.assert_allclose(float(result.gain), true_score(result.camera, position),
+                             rtol=1e-5, atol=1e-7)
+  assert float(result.gain) >= float(result.discrete_gain)
+  if bool(result.kept):
+    assert float(result.refined_gain) > float(result.discrete_gain)
+    assert int(result.iterate) >= 1
+  else:
+    np.testing.assert_array_equal(position, start)
+    assert int(result.iterate) == 0
+
+
+def test_refinement_improves_some_views_of_a_simple_scene():
+  # Not a property (refinement may find nothing better), but on this scene
+  # the surrogate's ascent beats the candidate grid from most starts.
+  scene, arrays = _object()
+  valid = _valid(arrays)
+  occupied, uncertainty = _state(arrays, int(valid[0]))
+  acquired = jnp.asarray(np.asarray(arrays.positions)[valid[:1]])
+  kept = [bool(refine.refine_view(arrays, occupied, uncertainty, jnp.ones(1, bool), acquired,
+                                  jnp.ones(1, bool), arrays.positions[v], config=_config(arrays),
+                                  space=refine.action_space(scene), steps=STEPS).kept)
+          for v in valid[1:6]]
+  assert any(kept)
+
+
+def test_vmap_over_starts_equals_a_loop():
+  scene, arrays = _object()
+  valid = _valid(arrays)
+  occupied, uncertainty = _state(arrays, int(valid[0]))
+  acquired = jnp.asarray(np.asarray(arrays.positions)[valid[:1]])
+  space, config = refine.action_space(scene), _config(arrays)
+  starts = arrays.positions[valid[1:4]]
+  run = functools.partial(refine.refine_view, arrays, occupied, uncertainty, jnp.ones(1, bool),
+                          acquired, jnp.ones(1, bool), config=config, space=space, steps=STEPS)
+  batched = jax.vmap(run)(starts)
+  for i in range(3):
+    single = run(starts[i])
+    np.testing.assert_allclose(batched.position[i], single.position, atol=1e-5)
+    np.testing.assert_array_equal(batched.kept[i], single.kept)
+    np.testing.assert_allclose(batched.gain[i], single.gain, rtol=1e-5)
+
+
+def test_action_spaces_of_the_settings():
+  scene, arrays = _object()
+  space = refine.action_space(scene)
+  assert space.kind == "cube"
+  np.testing.assert_allclose(np.asarray(space.upper) - np.asarray(space.lower), 1.0, atol=1e-6)
+  scene, arrays = _tabletop()
+  space = refine.action_space(scene)
+  assert space.kind == "cap" and space.static_lower.shape == (1, 3)
+  offsets = np.asarray(arrays.positions) - np.asarray(arrays.target)
+  np.testing.assert_allclose(np.linalg.norm(offsets, axis=1), float(space.radius), rtol=1e-5)
+  # Projection onto the cap lands on the sphere inside the cap.
+  far = np.asarray(space.center) + np.array([3.0, 0.0, -1.0])
+  projected = np.asarray(refine.project_to_space(space, jnp.asarray(far, jnp.float32)))
+  offset = projected - np.asarray(space.center)
+  np.testing.assert_allclose(np.linalg.norm(offset), float(space.radius), rtol=1e-5)
+  np.testing.assert_allclose(offset[2] / np.linalg.norm(offset), float(space.cos_max), atol=1e-5)
+
+
+def test_bad_arguments_raise():
+  scene, arrays = _object()
+  valid = _valid(arrays)
+  occupied, uncertainty = _state(arrays, int(valid[0]))
+  active = jnp.ones(1, bool)
+  space, config = refine.action_space(scene), _config(arrays)
+  args = (arrays, occupied, uncertainty, active, jnp.zeros((1, 3)), jnp.zeros(1, bool))
+  with pytest.raises(ValueError, match="start"):
+    refine.refine_view(*args, jnp.zeros(2), config=config, space=space)
+  with pytest.raises(ValueError, match="steps"):
+    refine.refine_view(*args, arrays.positions[1], config=config, space=space, steps=0)
+  with pytest.raises(ValueError, match="space"):
+    refine.refine_view(*args, arrays.positions[1], config=config,
+                       space=refine.action_space(_tabletop()[0]))
+  with pytest.raises(ValueError, match="occupied"):
+    refine.refine_view(arrays, occupied[0], uncertainty, active, jnp.zeros((1, 3)),
+                       jnp.zeros(1, bool), arrays.positions[1], config=config, space=space)
+  with pytest.raises(ValueError, match="depth_temperature"):
+    refine.surrogate_gain(arrays.positions[1], arrays, occupied, uncertainty, active,
+                          depth_temperature=0.0)
+  with pytest.raises(ValueError, match="learning_rate"):
+    refine.refine_view(*args, arrays.positions[1], config=config, space=space,
+                       learning_rate=-1.0)
