@@ -11,6 +11,7 @@ from hypothesis import given, settings, strategies as st
 from scipy import ndimage
 
 import matisse_jax as mj
+from matisse_jax import refine as refine_lib
 from matisse_jax.camera import make_camera, look_at
 from matisse_jax.episode import episode_metrics, run_episode
 from matisse_jax.sim import carving, object_scene, precompute
@@ -82,3 +83,64 @@ def test_observe_rejects_bad_inputs():
                       width=32, height=32)
   with pytest.raises(ValueError, match="camera"):
     live.observe(scene, small, samples)
+
+
+def _config(**overrides):
+  options = dict(grid_size=32, token_grid=8, tau_occ=0.0, horizon=2, budget=BUDGET)
+  options.update(overrides)
+  return mj.planner_config(**options)
+
+
+def test_without_refinement_the_live_episode_replays_run_episode():
+  scene, arrays = _scene()
+  first = int(np.flatnonzero(scene.valid)[0])
+  # tau_occ = 0.05 lets objects freeze, so the termination path is compared too.
+  for config in (_config(), _config(tau_occ=0.05, budget=5)):
+    reference = run_episode(arrays, config, initial_view=first, planner="matisse-g")
+    expected = episode_metrics(arrays, reference)
+    result = live.run_refined_episode(scene, arrays, config, initial_view=first, refine=False)
+    np.testing.assert_array_equal(result.views, np.asarray(reference.views))
+    assert result.num_views == int(reference.num_views)
+    np.testing.assert_array_equal(result.carved, np.asarray(reference.carved))
+    np.testing.assert_array_equal(result.active, np.asarray(reference.active))
+    np.testing.assert_allclose(result.deltas, np.asarray(reference.deltas), rtol=1e-6)
+    for name in ("chamfer_mm", "iou", "coverage"):
+      np.testing.assert_allclose(getattr(result.metrics, name), getattr(expected, name),
+                                 rtol=1e-6)
+    count = result.num_views
+    np.testing.assert_array_equal(result.positions[:count],
+                                  np.asarray(arrays.positions)[result.views[:count]])
+    assert not result.kept.any()
+    np.testing.assert_array_equal(result.true_gains[1:count], result.discrete_gains[1:count])
+
+
+def test_refined_episode_takes_feasible_poses_and_never_lowers_the_planned_score():
+  scene, arrays = _scene()
+  first = int(np.flatnonzero(scene.valid)[0])
+  space = refine_lib.action_space(scene)
+  result = live.run_refined_episode(scene, arrays, _config(), initial_view=first, steps=10)
+  count = result.num_views
+  views = result.views[:count]
+  assert count == BUDGET and len(set(views.tolist())) == count
+  assert np.all(np.asarray(arrays.valid)[views]) and views[0] == first
+  candidates = np.asarray(arrays.positions)[views]
+  np.testing.assert_array_equal(result.positions[~result.kept], candidates[~result.kept[:count]])
+  assert np.all(np.any(result.positions[result.kept] != candidates[result.kept[:count]], axis=1))
+  assert np.all(result.true_gains[1:] >= result.discrete_gains[1:])
+  true_tokens = carving.token_occupancy(arrays.true_occupancy, grid_size=32, token_grid=8)
+  ok = refine_lib.feasible(space, jnp.asarray(result.positions[:count]), arrays.token_centers,
+                           arrays.token_size, true_tokens)
+  assert bool(jnp.all(ok))  # clear of the true geometry too
+  assert np.all(np.isfinite(result.plan_seconds[1:])) and np.isnan(result.plan_seconds[0])
+  assert 0.0 < float(result.metrics.coverage[0]) <= 1.0
+
+
+def test_run_refined_episode_rejects_bad_inputs():
+  scene, arrays = _scene()
+  with pytest.raises(ValueError, match="initial_view"):
+    live.run_refined_episode(scene, arrays, _config(), initial_view=int(np.flatnonzero(
+        ~scene.valid)[0]))
+  with pytest.raises(ValueError, match="planner"):
+    live.run_refined_episode(scene, arrays, _config(), initial_view=0, planner="random")
+  with pytest.raises(ValueError, match="grid_size"):
+    live.run_refined_episode(scene, arrays, _config(grid_size=64), initial_view=0)

@@ -10,20 +10,44 @@ samples [O, S]. :func:`~matisse_jax.sim.precompute` calls :func:`observe` for
 every valid candidate, so the live observation of a candidate equals its
 precomputed row bit for bit.
 
+:func:`run_refined_episode` plays a host-driven episode with continuous
+poses: each step plans on the candidates with the jit-compiled scoring
+(greedy ``matisse-g`` or receding horizon ``matisse-rh``), refines the chosen
+view with :func:`~matisse_jax.refine.refine_view`, renders the pose taken
+live, and updates memory, carving and occupancy-stability termination as
+:func:`~matisse_jax.run_episode` does.
+
 What is a stand-in: the evidence is the geometric model of
-:mod:`matisse_jax.sim.evidence`, not a generator's cross-attention.
+:mod:`matisse_jax.sim.evidence` and the reconstruction is space carving, not
+a generator's cross-attention and decoding.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from matisse_jax import _checks
+from matisse_jax import refine as refine_lib
 from matisse_jax.camera import Camera
-from matisse_jax.sim import carving, evidence as evidence_lib, render as render_lib
+from matisse_jax.config import PlannerConfig
+from matisse_jax.memory import memory_init, memory_update, total_evidence
+from matisse_jax.scoring import exploration_factor, greedy_select, scene_gains
+from matisse_jax.search import receding_horizon
+from matisse_jax.sim import carving, evidence as evidence_lib, metrics as metrics_lib
+from matisse_jax.sim import render as render_lib
+from matisse_jax.sim.arrays import SceneArrays, initial_reconstruction, reconstruction_tokens
 from matisse_jax.sim.scene import Scene
+from matisse_jax.termination import occupancy_change
+from matisse_jax.uncertainty import evidential_uncertainty
+from matisse_jax.visibility import exposed_tokens
+
+REFINED_PLANNERS = ("matisse-g", "matisse-rh")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -137,3 +161,217 @@ def observe(scene: Scene, camera: Camera, samples, *,
   observed = evidence_lib.observed_samples(obs.points, obs.object_id, samples,
                                            geometry.cell_size)
   return ViewObservation(evidence=evidence, free_bits=free_bits, observed=observed)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RefinedEpisode:
+  """The outcome of :func:`run_refined_episode` (NumPy arrays, host side).
+
+  B = ``config.budget`` steps, O objects, G^3 cells. Rows after the stop
+  hold -1 (``views``), NaN (``positions``, gains, times) or False (``kept``).
+
+  Attributes:
+    views: [B] int32 the candidate each step started from (``views[0]`` is
+      the initial view).
+    positions: [B, 3] float32 the camera centres actually taken.
+    kept: [B] bool whether the step took the refined pose (False at step 0).
+    true_gains: [B] float32 true score ``IG_scene * w`` (hard visibility)
+      of the pose taken, at planning time (NaN at step 0: not planned).
+    discrete_gains: [B] float32 true score of the discrete candidate.
+    num_views: number of acquired views (the initial one included).
+    deltas: [B, O] float32 occupancy change per step (0 at step 0 and for
+      frozen objects).
+    active: [O] bool objects not frozen at the end.
+    carved: [O, G^3] bool final reconstruction.
+    metrics: :class:`~matisse_jax.sim.ReconstructionMetrics` of [O] arrays
+      (Chamfer in mm and IoU of ``carved``; coverage from the live
+      observations of the poses taken).
+    plan_seconds: [B] float64 wall time of planning (scoring the
+      candidates and refining) per step (NaN at step 0).
+  """
+
+  views: np.ndarray  # [B]
+  positions: np.ndarray  # [B, 3]
+  kept: np.ndarray  # [B]
+  true_gains: np.ndarray  # [B]
+  discrete_gains: np.ndarray  # [B]
+  num_views: int
+  deltas: np.ndarray  # [B, O]
+  active: np.ndarray  # [O]
+  carved: np.ndarray  # [O, G^3]
+  metrics: metrics_lib.ReconstructionMetrics
+  plan_seconds: np.ndarray  # [B]
+
+
+@functools.partial(jax.jit, static_argnames=("planner", "max_occupied"))
+def _plan(arrays, memory, carved, active, acquired, taken, taken_mask, config, *, planner,
+          max_occupied):
+  """The discrete choice [] (-1: none left), its true score, occupancy and U of the state."""
+  occupied = reconstruction_tokens(carved, arrays)
+  uncertainty = evidential_uncertainty(total_evidence(memory), config.alpha)
+  grid = arrays.token_grid
+  occluders = exposed_tokens(occupied.reshape(-1, grid, grid, grid)).reshape(occupied.shape)
+  gains = scene_gains(arrays.cameras, arrays.token_centers, occupied, uncertainty, active,
+                      token_size=arrays.token_size, occluders=occluders,
+                      max_occupied=max_occupied)
+  factor = exploration_factor(arrays.positions, taken, taken_mask, lam=config.lam,
+                              ell=config.ell, metric=arrays.metric, center=arrays.target)
+  allowed = arrays.valid & ~acquired
+  if planner == "matisse-rh":
+    choice = receding_horizon(gains, arrays.positions, taken, taken_mask, allowed,
+                              horizon=config.horizon, gamma=config.gamma, lam=config.lam,
+                              ell=config.ell, metric=arrays.metric,
+                              center=arrays.target).first.astype(jnp.int32)
+  else:
+    choice = greedy_select(gains * factor, allowed)
+  score = (gains * factor)[jnp.maximum(choice, 0)]
+  return choice, score, occupied, uncertainty
+
+
+@jax.jit
+def _acquire(memory, carved, active, evidence, free_bits, frame, tau_occ):
+  """Memory, carving, Delta [O] and active objects after one view, as run_episode does."""
+  frames = jnp.reshape(frame, (1,)).astype(jnp.int32)
+  new_memory = jax.vmap(memory_update, in_axes=(0, 0, None))(memory, evidence[:, None, :],
+                                                              frames)
+  new_carved = carving.carve(carved, free_bits)
+  memory = jax.tree_util.tree_map(
+      lambda new, old: jnp.where(active.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+      new_memory, memory)
+  carved_next = jnp.where(active[:, None], new_carved, carved)
+  delta = jnp.where(active, occupancy_change(carved, carved_next, batch_dims=1), 0.0)
+  return memory, carved_next, delta, active & ~(active & (delta < tau_occ))
+
+
+def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig, *,
+                        initial_view: int, refine: bool = True, planner: str = "matisse-g",
+                        space: refine_lib.ActionSpace | None = None, key=None,
+                        steps: int = refine_lib.DEFAULT_STEPS,
+                        learning_rate: float = refine_lib.DEFAULT_LEARNING_RATE,
+                        max_occupied: int | None = None) -> RefinedEpisode:
+  """Plays one episode with continuous view refinement (host-driven loop).
+
+  Step 0 acquires ``initial_view``. Each later step: choose a candidate
+  with ``planner`` on the acquired evidence (the exploration factor counts
+  the poses actually taken), refine it with
+  :func:`~matisse_jax.refine.refine_view` (when ``refine``), render the pose
+  taken with :func:`observe`, update memory (frame id: the candidate index)
+  and carving of the active objects, and freeze the objects whose
+  occupancy change is below ``config.tau_occ``. The candidate a step started
+  from counts as acquired. The episode stops at the budget, when every
+  object is frozen or when no valid candidate is left. With
+  ``refine=False`` it takes the same views as
+  ``run_episode(arrays, config, initial_view=..., planner=planner)``.
+
+  Args:
+    scene: the :class:`~matisse_jax.sim.Scene` (rendered live).
+    arrays: its :class:`~matisse_jax.sim.SceneArrays` (``precompute(scene)``).
+    config: scalar :class:`~matisse_jax.PlannerConfig` of the scene's sizes
+      and metric.
+    initial_view: index of a valid candidate.
+    refine: refine each chosen view (False: the discrete planner, rendered live).
+    planner: ``"matisse-g"`` (greedy) or ``"matisse-rh"`` (receding horizon).
+    space: the :class:`~matisse_jax.refine.ActionSpace`; defaults to
+      :func:`~matisse_jax.refine.action_space` of ``scene``.
+    key: ignored (both planners are deterministic); accepted so that the
+      call matches :func:`~matisse_jax.run_episode`'s.
+    steps: Adam steps of the refinement.
+    learning_rate: Adam learning rate as a fraction of ``space.scale``.
+    max_occupied: static bound on the buffer's tokens (default ``O * Q``).
+
+  Returns:
+    A :class:`RefinedEpisode`.
+  """
+  del key
+  if not isinstance(scene, Scene):
+    raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+  if not isinstance(arrays, SceneArrays):
+    raise ValueError(f"arrays must be a SceneArrays, got {type(arrays).__name__}")
+  if not isinstance(config, PlannerConfig):
+    raise ValueError(f"config must be a PlannerConfig, got {type(config).__name__}")
+  if planner not in REFINED_PLANNERS:
+    raise ValueError(f"planner must be one of {REFINED_PLANNERS}, got {planner!r}")
+  if arrays.num_candidates != scene.num_candidates or arrays.num_objects != scene.num_objects:
+    raise ValueError("arrays must be the precomputed arrays of scene")
+  for name in ("grid_size", "token_grid", "metric"):
+    if getattr(config, name) != getattr(arrays, name):
+      raise ValueError(f"config.{name} ({getattr(config, name)!r}) must equal the scene's "
+                       f"arrays.{name} ({getattr(arrays, name)!r})")
+  for name in ("alpha", "lam", "ell", "gamma", "tau_occ"):
+    if jnp.ndim(getattr(config, name)) != 0:
+      raise ValueError(f"config.{name} must be a scalar, got shape "
+                       f"{jnp.shape(getattr(config, name))}")
+  initial_view = _checks.check_static_int("initial_view", initial_view, minimum=0)
+  if initial_view >= arrays.num_candidates or not bool(arrays.valid[initial_view]):
+    raise ValueError(f"initial_view must be the index of a valid candidate in "
+                     f"[0, {arrays.num_candidates}), got {initial_view}")
+  space = refine_lib.action_space(scene) if space is None else space
+  total = arrays.num_objects * arrays.num_tokens
+  max_occupied = _checks.check_static_int(
+      "max_occupied", total if max_occupied is None else max_occupied, minimum=1)
+
+  budget, num_objects = config.budget, arrays.num_objects
+  geometry = cube_geometry(scene)
+  samples = np.asarray(arrays.samples)
+  views = np.full(budget, -1, np.int32)
+  positions = np.full((budget, 3), np.nan, np.float32)
+  kept = np.zeros(budget, bool)
+  true_gains = np.full(budget, np.nan, np.float32)
+  discrete_gains = np.full(budget, np.nan, np.float32)
+  deltas = np.zeros((budget, num_objects), np.float32)
+  plan_seconds = np.full(budget, np.nan)
+  observed = np.zeros((budget,) + tuple(arrays.observed.shape[1:]), bool)
+
+  empty = memory_init(arrays.num_tokens, config.memory_depth)
+  memory = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (num_objects,) + x.shape), empty)
+  carved = initial_reconstruction(arrays)
+  active = jnp.ones(num_objects, bool)
+  acquired = np.zeros(arrays.num_candidates, bool)
+  taken_mask = np.zeros(budget, bool)
+
+  def take(step, view, camera, position):
+    nonlocal memory, carved, active
+    row = observe(scene, camera, samples, geometry=geometry)
+    memory, carved, delta, next_active = _acquire(
+        memory, carved, active, jnp.asarray(row.evidence), jnp.asarray(row.free_bits),
+        jnp.int32(view), config.tau_occ)
+    if step > 0:  # the initial view has no previous reconstruction to compare with
+      deltas[step] = np.asarray(delta)
+      active = next_active
+    views[step], positions[step], observed[step] = view, position, row.observed
+    acquired[view] = taken_mask[step] = True
+
+  take(0, initial_view, scene.camera(initial_view), np.asarray(arrays.positions[initial_view]))
+  step = 1
+  while step < budget and bool(jnp.any(active)):
+    start = time.perf_counter()
+    choice, score, occupied, uncertainty = _plan(
+        arrays, memory, carved, active, jnp.asarray(acquired), jnp.asarray(np.nan_to_num(positions)),
+        jnp.asarray(taken_mask), config, planner=planner, max_occupied=max_occupied)
+    choice = int(choice)
+    if choice < 0:
+      break
+    camera, position, gain = scene.camera(choice), np.asarray(arrays.positions[choice]), score
+    if refine:
+      result = refine_lib.refine_view(
+          arrays, occupied, uncertainty, active, jnp.asarray(np.nan_to_num(positions)),
+          jnp.asarray(taken_mask), arrays.positions[choice], config=config, space=space,
+          steps=steps, learning_rate=learning_rate, max_occupied=max_occupied)
+      kept[step] = bool(result.kept)
+      if kept[step]:
+        camera, position, gain = result.camera, np.asarray(result.position), result.gain
+    plan_seconds[step] = time.perf_counter() - start
+    true_gains[step], discrete_gains[step] = float(gain), float(score)
+    take(step, choice, camera, position)
+    step += 1
+
+  num_views = step
+  partial = metrics_lib.reconstruction_metrics(arrays, carved,
+                                               jnp.zeros(arrays.num_candidates, bool))
+  coverage = np.mean(np.any(observed[:num_views], axis=0), axis=-1).astype(np.float32)
+  metrics = metrics_lib.ReconstructionMetrics(
+      chamfer_mm=np.asarray(partial.chamfer_mm), iou=np.asarray(partial.iou), coverage=coverage)
+  return RefinedEpisode(views=views, positions=positions, kept=kept, true_gains=true_gains,
+                        discrete_gains=discrete_gains, num_views=num_views, deltas=deltas,
+                        active=np.asarray(active), carved=np.asarray(carved), metrics=metrics,
+                        plan_seconds=plan_seconds)
