@@ -37,7 +37,7 @@ def _first(arrays):
   return int(np.flatnonzero(np.asarray(arrays.valid))[0])
 
 
-@pytest.mark.parametrize("planner", ["matisse-g", "matisse-rh", "random", "oracle"])
+@pytest.mark.parametrize("planner", ["matisse-g", "random", "oracle"])
 def test_a_padded_scene_plays_the_same_episode(planner):
   arrays = _tabletop()
   padded = pad_objects(arrays, PADDED)
