@@ -10,7 +10,10 @@ same view for the same seed.
 Timing: ``plan_time_s`` is the steady-state wall time of the compiled
 episode batch (planning, observing, memory and carving updates) divided by
 its planning steps; compilation is measured separately (``compile_s``) and
-never included.
+never included. For ``matisse-g+refine`` (a host loop) it is the mean wall
+time of planning and refining per step, as measured by
+:func:`~matisse_jax.sim.live.run_refined_episode` (its first episode on a
+scene size includes compilation).
 
 The generator is the geometric stand-in of :mod:`matisse_jax.sim` (space
 carving and geometric evidence); the numbers compare planners on it.
@@ -50,19 +53,17 @@ from matisse_jax.sim.scene import object_scene
 from matisse_jax.sim.scene import room_scene
 from matisse_jax.sim.scene import tabletop_scene
 from matisse_jax.sim.voxelize import load_mesh
+from matisse_jax.sweep import initial_view
 
+REFINED_PLANNER = "matisse-g+refine"
+EVALUATION_PLANNERS = PLANNERS + (REFINED_PLANNER,)
+"""The planners of ``matisse evaluate``: the compiled episodes of
+:data:`~matisse_jax.episode.PLANNERS` and Matisse-G with continuous view
+refinement (:func:`~matisse_jax.sim.live.run_refined_episode`, a host-driven
+loop that renders each refined pose live)."""
 METRIC_NAMES = ("chamfer_mm", "iou", "coverage")
 STAND_IN = "geometric stand-in generator (space carving + geometric evidence), not SAM 3D Objects"
 DEFAULT_MAX_POINTS = 4096
-
-
-def initial_view(arrays: SceneArrays, seed: int) -> int:
-  """The initial view of ``seed``: a seeded uniform draw among the valid candidates."""
-  seed = _checks.check_static_int("seed", seed, minimum=0)
-  valid = np.flatnonzero(np.asarray(arrays.valid))
-  if valid.size == 0:
-    raise ValueError("the scene has no valid candidate")
-  return int(valid[np.random.default_rng(seed).integers(valid.size)])
 
 
 def scene_config(arrays: SceneArrays, **overrides) -> PlannerConfig:
@@ -152,16 +153,18 @@ def _timed_call(fn, *args) -> tuple[object, float, float]:
 
 
 def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
-                config: PlannerConfig | None = None,
+                config: PlannerConfig | None = None, scene: Scene | None = None,
                 max_points: int = DEFAULT_MAX_POINTS) -> list[dict]:
   """Runs one planner on one scene for every seed (one compiled, vmapped call).
 
   Args:
     arrays: the scene's :class:`~matisse_jax.sim.SceneArrays`.
-    planner: one of :data:`~matisse_jax.episode.PLANNERS`.
+    planner: one of :data:`EVALUATION_PLANNERS`.
     seeds: non-negative ints; each picks the initial view and the key.
     config: the :class:`~matisse_jax.PlannerConfig` (default
       :func:`scene_config`).
+    scene: the :class:`~matisse_jax.sim.Scene` of ``arrays``, needed by
+      ``"matisse-g+refine"`` (it renders the refined poses live).
     max_points: reconstruction points per object for the metrics.
 
   Returns:
@@ -172,12 +175,16 @@ def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
     step) and ``compile_s`` (seconds spent compiling in this call, 0 when
     the program was cached).
   """
-  if planner not in PLANNERS:
-    raise ValueError(f"planner must be one of {PLANNERS}, got {planner!r}")
+  if planner not in EVALUATION_PLANNERS:
+    raise ValueError(f"planner must be one of {EVALUATION_PLANNERS}, got {planner!r}")
   seeds = [_checks.check_static_int("seeds", s, minimum=0) for s in seeds]
   if not seeds:
     raise ValueError("seeds must not be empty")
   config = scene_config(arrays) if config is None else config
+  if planner == REFINED_PLANNER:
+    if scene is None:
+      raise ValueError(f"planner {REFINED_PLANNER!r} needs the scene (it renders live)")
+    return [_refined_run(scene, arrays, config, seed, max_points) for seed in seeds]
   starts = jnp.asarray([initial_view(arrays, s) for s in seeds], jnp.int32)
   keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
   fn = _batched_episode(planner)
@@ -195,6 +202,27 @@ def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
                      metrics_per_view=per_view, plan_time_s=steady / steps,
                      compile_s=compile_s if i == 0 else 0.0))
   return runs
+
+
+def _refined_run(scene, arrays, config, seed, max_points) -> dict:
+  """One ``matisse-g+refine`` episode as a run record (metrics only at the end)."""
+  from matisse_jax.sim import live  # pylint: disable=import-outside-toplevel
+
+  start = time.perf_counter()
+  episode = live.run_refined_episode(scene, arrays, config, initial_view=initial_view(arrays, seed))
+  total = time.perf_counter() - start
+  count = int(episode.num_views)
+  final = {name: float(np.mean(getattr(episode.metrics, name))) for name in METRIC_NAMES}
+  # Only the final reconstruction is measured; earlier views are NaN.
+  per_view = {name: [float("nan")] * (count - 1) + [value] for name, value in final.items()}
+  plan = np.asarray(episode.plan_seconds)[1:count]
+  return dict(planner=REFINED_PLANNER, seed=seed,
+              views=[int(v) for v in np.asarray(episode.views)[:count]],
+              positions=np.asarray(episode.positions)[:count].round(5).tolist(),
+              kept=[bool(k) for k in np.asarray(episode.kept)[:count]],
+              metrics=final, metrics_per_view=per_view,
+              plan_time_s=float(np.mean(plan)) if plan.size else 0.0,
+              episode_s=total, compile_s=0.0)
 
 
 def summarize(runs: Sequence[dict], *, key: str = "planner") -> dict[str, dict[str, float]]:
@@ -226,14 +254,14 @@ def format_table(summary: dict[str, dict[str, float]], *, title: str = "") -> st
 def parse_planners(text: str) -> list[str]:
   """Planner names from a comma-separated list (``"all"``: every planner)."""
   if text.strip() == "all":
-    return list(PLANNERS)
+    return list(EVALUATION_PLANNERS)
   names = [name.strip() for name in text.split(",") if name.strip()]
   if not names:
     raise ValueError("--planners must name at least one planner")
   for name in names:
-    if name not in PLANNERS:
+    if name not in EVALUATION_PLANNERS:
       raise ValueError(f"--planners: unknown planner {name!r} (choose from "
-                       f"{', '.join(PLANNERS)})")
+                       f"{', '.join(EVALUATION_PLANNERS)})")
   if len(set(names)) != len(names):
     raise ValueError(f"--planners names a planner twice: {text!r}")
   return names
@@ -340,7 +368,7 @@ def evaluate(specs: Sequence[SceneSpec], planners: Sequence[str], seeds: Sequenc
 
   Args:
     specs: scenes (:func:`scene_specs`).
-    planners: names from :data:`~matisse_jax.episode.PLANNERS`.
+    planners: names from :data:`EVALUATION_PLANNERS`.
     seeds: non-negative ints.
     budget: views per episode, the initial one included.
     progress: show a progress bar on stderr.
@@ -364,7 +392,8 @@ def evaluate(specs: Sequence[SceneSpec], planners: Sequence[str], seeds: Sequenc
       bar.update(1)
       for planner in planners:
         bar.set_description(f"{spec.label}: {planner}")
-        for run in run_planner(arrays, planner, seeds, config=config, max_points=max_points):
+        for run in run_planner(arrays, planner, seeds, config=config, scene=scene,
+                               max_points=max_points):
           runs.append(dict(scene=spec.label, setting=scene.setting, **run))
         bar.update(1)
   return dict(generator=STAND_IN, runs=runs, summary=summarize(runs))

@@ -139,3 +139,15 @@ def test_keyframes_writes_both_curves_and_a_plot(tmp_path, capsys):
   for method in (greedy, sequential):
     assert 1 <= method["fit"]["views_to_plateau"] and 1 <= method["stop"] <= len(method["views"])
   assert "views to plateau" in capsys.readouterr().out
+
+
+def test_greedy_demo_example_prints_each_step():
+  result = subprocess.run([sys.executable, "-m", "examples.greedy_demo", "--object", "030_fork",
+                           "--budget", "3"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300, check=False)
+  assert result.returncode == 0, result.stderr
+  steps = [line.split() for line in result.stdout.splitlines()
+           if line.strip()[:1].isdigit()]
+  assert [int(row[0]) for row in steps] == [0, 1, 2]
+  chosen = [int(row[1]) for row in steps]
+  assert len(set(chosen)) == 3 and f"views chosen: {sorted(chosen)}" in result.stdout

@@ -86,7 +86,7 @@ def test_summarize_and_table():
 
 
 def test_parsers_reject_bad_lists():
-  assert evaluation.parse_planners("all") == list(mj.episode.PLANNERS)
+  assert evaluation.parse_planners("all") == list(evaluation.EVALUATION_PLANNERS)
   assert evaluation.parse_planners("random, oracle") == ["random", "oracle"]
   assert evaluation.parse_seeds("0,2") == [0, 2]
   for bad in ("greedy", "random,random", " , "):
@@ -125,3 +125,19 @@ def test_write_json_is_atomic(tmp_path):
   assert sorted(p.name for p in tmp_path.iterdir()) == ["sub"]
   with pytest.raises(ValueError, match="directory"):
     evaluation.write_json(tmp_path, {})
+
+
+def test_refined_planner_runs_from_the_seeded_view():
+  arrays, config = _arrays(), _config()
+  scene = object_scene("030_fork", width=64, height=64, grid_size=32, token_grid=8)
+  with pytest.raises(ValueError, match="scene"):
+    evaluation.run_planner(arrays, evaluation.REFINED_PLANNER, [0], config=config)
+  (run,) = evaluation.run_planner(arrays, evaluation.REFINED_PLANNER, [2], config=config,
+                                  scene=scene)
+  assert run["views"][0] == evaluation.initial_view(arrays, 2)
+  assert len(run["positions"]) == len(run["views"]) == len(run["kept"])
+  np.testing.assert_allclose(run["positions"][0], np.asarray(arrays.positions)[run["views"][0]],
+                             atol=1e-5)
+  for name in evaluation.METRIC_NAMES:
+    assert np.isfinite(run["metrics"][name])
+    assert run["metrics_per_view"][name][-1] == run["metrics"][name]
