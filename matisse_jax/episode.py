@@ -193,9 +193,8 @@ def _step(state: _State, arrays: SceneArrays, config: PlannerConfig, key, **opti
                 done=done, views=views, deltas=deltas)
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))
-def _run_episode(arrays: SceneArrays, config: PlannerConfig, initial_view, key, *,
-                 planner: str, max_occupied: int, method: str) -> EpisodeResult:
+def _initial_state(arrays: SceneArrays, config: PlannerConfig, initial_view) -> _State:
+  """The state after acquiring the initial view (step 1)."""
   budget, num_objects = config.budget, arrays.num_objects
   empty = memory_init(arrays.num_tokens, config.memory_depth)
   memory = jax.tree_util.tree_map(
@@ -204,18 +203,29 @@ def _run_episode(arrays: SceneArrays, config: PlannerConfig, initial_view, key, 
   everyone = arrays.real_objects
   memory, carved = _observe(memory, initial_reconstruction(arrays), arrays, initial_view,
                             everyone)
-  state = _State(
+  return _State(
       memory=memory, carved=carved,
       acquired=jnp.zeros(arrays.num_candidates, bool).at[initial_view].set(True),
       active=everyone, step=jnp.int32(1), done=jnp.asarray(budget <= 1),
       views=jnp.full(budget, -1, jnp.int32).at[0].set(initial_view),
       deltas=jnp.zeros((budget, num_objects), jnp.float32))
-  body = functools.partial(_step, arrays=arrays, config=config, key=key, planner=planner,
-                           max_occupied=max_occupied, method=method)
-  state, _ = jax.lax.scan(lambda s, _: (body(s), None), state, None, length=budget - 1)
+
+
+def _result(state: _State) -> EpisodeResult:
   return EpisodeResult(views=state.views, num_views=state.step, deltas=state.deltas,
                        active=state.active, acquired=state.acquired, carved=state.carved,
                        memory=state.memory)
+
+
+@functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))
+def _run_episode(arrays: SceneArrays, config: PlannerConfig, initial_view, key, *,
+                 planner: str, max_occupied: int, method: str) -> EpisodeResult:
+  state = _initial_state(arrays, config, initial_view)
+  body = functools.partial(_step, arrays=arrays, config=config, key=key, planner=planner,
+                           max_occupied=max_occupied, method=method)
+  state, _ = jax.lax.scan(lambda s, _: (body(s), None), state, None,
+                          length=config.budget - 1)
+  return _result(state)
 
 
 def run_episode(arrays: SceneArrays, config: PlannerConfig, *, initial_view, planner: str,

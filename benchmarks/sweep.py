@@ -1,0 +1,324 @@
+"""Sweeps: one sharded jit/vmap call against two Python-driven ways of doing the same work.
+
+The work: 64 configurations (8 alpha x 8 lambda) x the 30 single-object
+development objects x 1 seed, Matisse-G, 5 views per episode (1920
+episodes), with the metrics of every episode. Three ways:
+
+(a) :func:`matisse_jax.sweep.sweep`: one call, sharded over the available
+    devices, in chunks of 320 episodes (6 runs of one compiled program; all
+    1920 episodes in one chunk would need ~29 GB at Q = 4096);
+(b) a Python loop over configurations and scenes calling
+    :func:`~matisse_jax.episode.run_episode` and
+    :func:`~matisse_jax.episode.episode_metrics` (each jit-compiled once and
+    cached), one episode per call;
+(c) a Python-driven step loop, the way an eager torch implementation runs:
+    one jit-compiled planning step (choose, observe, test stability) per
+    call, with a host round trip (``jax.device_get`` of the whole state)
+    after every step; then the metrics.
+
+(b) and (c) are timed on a subset of the episodes (``--loop-episodes``,
+``--step-episodes``: the first configurations, all scenes) and extrapolated
+linearly to the 1920 episodes; the JSON says so. Compile time (first call
+chunk minus a steady chunk) is reported apart from the steady state, and
+the first-call time of a fresh process with a cold and then a warm
+persistent compilation cache is measured on a small sweep in subprocesses.
+
+Scaling: the steady-state time per episode of (a) against the number of
+candidates N (cube grid 2^3, 3^3, 4^3), tokens Q (8^3, 16^3, with
+G = 4 T), the horizon L of Matisse-RH (1 to 4) and the number of objects O
+(tabletop scenes of 1 to 4 objects), each on a small batch.
+
+All numbers come from the geometric stand-in generator on this machine's
+CPU. Run: ``python -m benchmarks.sweep`` (writes
+``benchmarks/results/sweep.json`` and ``sweep.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks._common import RESULTS_DIR, block, report, write_results
+from matisse_jax import episode as episode_lib
+from matisse_jax import planner_config
+from matisse_jax import sim
+from matisse_jax import sweep as sweep_lib
+from matisse_jax.episode import episode_metrics, run_episode
+
+ALPHAS = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
+LAMS = (0.0, 0.15, 0.3, 0.45, 0.6, 0.75, 0.9, 1.0)
+
+
+def _object_arrays(names, *, resolution, grid_size, token_grid, per_axis=3):
+  return [sim.precompute(sim.object_scene(name, width=resolution, height=resolution,
+                                          grid_size=grid_size, token_grid=token_grid,
+                                          per_axis=per_axis), progress=False)
+          for name in names]
+
+
+def _configs(base, count):
+  configs, points = sweep_lib.config_grid(base, alpha=ALPHAS, lam=LAMS)
+  return jax.tree_util.tree_map(lambda x: x[:count], configs), points[:count]
+
+
+def _time_sweep(scenes, configs, **options):
+  """(first call s, steady s, result) of one sweep."""
+  start = time.perf_counter()
+  sweep_lib.sweep(scenes, configs, **options)
+  first = time.perf_counter() - start
+  start = time.perf_counter()
+  result = sweep_lib.sweep(scenes, configs, **options)
+  return first, time.perf_counter() - start, result
+
+
+def _time_chunks(scenes, configs, chunk_size):
+  """Seconds of every chunk of one sweep call (the first includes the compilation)."""
+  stamps = [time.perf_counter()]
+  result = sweep_lib.sweep(scenes, configs, chunk_size=chunk_size,
+                           progress=lambda count: stamps.append(time.perf_counter()))
+  return np.diff(stamps), result
+
+
+def _loop(scenes, base, points, seed=0):
+  """(b): run_episode + episode_metrics per episode; returns the views [C, S, B]."""
+  views = []
+  for point in points:
+    config = planner_config(**{**_statics(base), **point})
+    row = []
+    for arrays in scenes:
+      result = run_episode(arrays, config, initial_view=sweep_lib.initial_view(arrays, seed),
+                           planner="matisse-g")
+      block(episode_metrics(arrays, result))
+      row.append(np.asarray(result.views))
+    views.append(row)
+  return np.asarray(views)
+
+
+def _statics(config):
+  return dict(grid_size=config.grid_size, token_grid=config.token_grid, budget=config.budget,
+              horizon=config.horizon, metric=config.metric)
+
+
+@functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))
+def _STEP(state, arrays, config, key, *, planner, max_occupied, method):
+  return episode_lib._step(state, arrays, config, key, planner=planner,
+                           max_occupied=max_occupied, method=method)
+
+
+
+_INIT = jax.jit(episode_lib._initial_state)
+
+
+def _step_loop(scenes, base, points, seed=0):
+  """(c): one jitted planning step per call, a host round trip after every step."""
+  key = jax.random.PRNGKey(seed)
+  views = []
+  for point in points:
+    config = planner_config(**{**_statics(base), **point})
+    row = []
+    for arrays in scenes:
+      state = jax.device_get(_INIT(arrays, config, sweep_lib.initial_view(arrays, seed)))
+      for _ in range(config.budget - 1):
+        state = jax.device_get(_STEP(state, arrays, config, key, planner="matisse-g",
+                                     max_occupied=arrays.num_objects * arrays.num_tokens,
+                                     method="auto"))
+      result = episode_lib._result(jax.tree_util.tree_map(jnp.asarray, state))
+      block(episode_metrics(arrays, result))
+      row.append(np.asarray(result.views))
+    views.append(row)
+  return np.asarray(views)
+
+
+def _time_loop(fn, scenes, base, points):
+  """(first call s, steady s per episode, views) of a Python-driven loop."""
+  start = time.perf_counter()
+  fn(scenes[:1], base, points[:1])
+  first = time.perf_counter() - start
+  start = time.perf_counter()
+  views = fn(scenes, base, points)
+  return first, (time.perf_counter() - start) / (len(points) * len(scenes)), views
+
+
+_SECOND_PROCESS = """
+import json, pickle, sys, time
+t0 = time.perf_counter()
+from matisse_jax import sweep as sweep_lib
+sweep_lib.enable_compilation_cache(sys.argv[1])
+with open(sys.argv[2], "rb") as stream:
+  scenes, configs, chunk = pickle.load(stream)
+start = time.perf_counter()
+sweep_lib.sweep(scenes, configs, chunk_size=chunk)
+print(json.dumps(dict(first_call_s=time.perf_counter() - start)))
+"""
+
+
+def _second_process(scenes, configs, chunk):
+  """First-call seconds of the sweep in a fresh process, cold and then with a warm cache."""
+  import pickle  # noqa: PLC0415
+
+  with tempfile.TemporaryDirectory() as tmp:
+    data = os.path.join(tmp, "inputs.pkl")
+    with open(data, "wb") as stream:
+      pickle.dump((jax.device_get(scenes), jax.device_get(configs), chunk), stream)
+    cache = os.path.join(tmp, "cache")
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    times = []
+    for _ in range(2):  # the first fills the cache, the second reads it
+      done = subprocess.run([sys.executable, "-c", _SECOND_PROCESS, cache, data], env=env,
+                            capture_output=True, text=True, check=True)
+      times.append(json.loads(done.stdout.strip().splitlines()[-1])["first_call_s"])
+  return times
+
+
+def _scaling(args):
+  """Steady seconds per episode of (a) against N, Q, L and O (small batches)."""
+  series = {}
+  names = sim.SINGLE_OBJECT_DEV_SET[:2]
+  batch = args.scaling_configs
+
+  def per_episode(scenes, base, planner="matisse-g"):
+    configs, _ = _configs(base, batch)
+    _, steady, _ = _time_sweep(scenes, configs, planners=(planner,), chunk_size=10**6)
+    return steady / (batch * len(scenes))
+
+  base_sizes = dict(grid_size=args.grid_size, token_grid=args.token_grid)
+  points = []
+  for per_axis in (2, 3, 4):
+    scenes = _object_arrays(names, resolution=args.scaling_resolution, per_axis=per_axis,
+                            **base_sizes)
+    points.append((per_axis ** 3, per_episode(scenes, planner_config(**base_sizes))))
+  series["N candidates"] = points
+  points = []
+  for token_grid in (8, 16):
+    sizes = dict(grid_size=4 * token_grid, token_grid=token_grid)
+    scenes = _object_arrays(names, resolution=args.scaling_resolution, **sizes)
+    points.append((token_grid ** 3, per_episode(scenes, planner_config(**sizes))))
+  series["Q tokens"] = points
+  scenes = _object_arrays(names, resolution=args.scaling_resolution, **base_sizes)
+  series["horizon L (matisse-rh)"] = [
+      (horizon, per_episode(scenes, planner_config(horizon=horizon, **base_sizes),
+                            planner="matisse-rh")) for horizon in (1, 2, 3, 4)]
+  points = []
+  objects = ("025_mug", "011_banana", "061_foam_brick", "005_tomato_soup_can")
+  for count in (1, 2, 3, 4):
+    scene = sim.tabletop_scene(objects[:count], seed=0, width=args.scaling_resolution,
+                               height=args.scaling_resolution * 3 // 4, **base_sizes)
+    arrays = sim.precompute(scene, progress=False)
+    base = planner_config(metric="angular", ell=float(arrays.ell), **base_sizes)
+    points.append((count, per_episode([arrays], base)))
+  series["O objects (tabletop)"] = points
+  return series
+
+
+def _plot(series, path):
+  from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
+  from matplotlib.figure import Figure  # noqa: PLC0415
+
+  figure = Figure(figsize=(14, 3.6), dpi=100)
+  FigureCanvasAgg(figure)
+  for index, (name, points) in enumerate(series.items()):
+    axes = figure.add_subplot(1, len(series), index + 1)
+    x, y = zip(*points)
+    axes.plot(x, np.asarray(y) * 1e3, "o-")
+    axes.set_xlabel(name)
+    axes.set_ylabel("ms per episode (steady, vmapped)")
+    axes.grid(alpha=0.3)
+  figure.suptitle("sweep cost scaling on this CPU; geometric stand-in generator", fontsize=9)
+  figure.tight_layout(rect=(0, 0, 1, 0.92))
+  tmp = path.with_suffix(".png.tmp")
+  figure.savefig(tmp, format="png")
+  os.replace(tmp, path)
+  print(f"wrote {path}")
+
+
+def main(argv=None):
+  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser.add_argument("--resolution", type=int, default=128, help="image width and height")
+  parser.add_argument("--grid-size", type=int, default=64)
+  parser.add_argument("--token-grid", type=int, default=16)
+  parser.add_argument("--configs", type=int, default=64)
+  parser.add_argument("--chunk-size", type=int, default=320,
+                      help="episodes per compiled call in (a) (~15 MB each at Q = 4096)")
+  parser.add_argument("--loop-configs", type=int, default=8,
+                      help="configurations timed in (b), extrapolated")
+  parser.add_argument("--step-configs", type=int, default=2,
+                      help="configurations timed in (c), extrapolated")
+  parser.add_argument("--scaling-configs", type=int, default=8)
+  parser.add_argument("--scaling-resolution", type=int, default=64)
+  parser.add_argument("--no-scaling", action="store_true")
+  args = parser.parse_args(argv)
+
+  records = []
+  start = time.perf_counter()
+  scenes = _object_arrays(sim.SINGLE_OBJECT_DEV_SET, resolution=args.resolution,
+                          grid_size=args.grid_size, token_grid=args.token_grid)
+  records.append(report("precompute/30 objects", time.perf_counter() - start, "s",
+                        resolution=args.resolution))
+  base = planner_config(grid_size=args.grid_size, token_grid=args.token_grid, budget=5)
+  configs, points = _configs(base, args.configs)
+  episodes = len(points) * len(scenes)
+
+  durations, result = _time_chunks(scenes, configs, args.chunk_size)
+  rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+  # Every chunk runs the same program on the same shapes: the steady state of the
+  # whole call is the number of chunks times a steady chunk.
+  steady_chunk = float(np.median(durations[1:])) if len(durations) > 1 else float(durations[0])
+  steady = steady_chunk * len(durations)
+  rate_a = episodes / steady
+  records.append(report("a/sweep one call", steady, "s (steady)", episodes=episodes,
+                        episodes_per_s=round(rate_a, 2), first_call_s=round(durations.sum(), 2),
+                        compile_s=round(durations[0] - steady_chunk, 2),
+                        chunks=len(durations), chunk_size=args.chunk_size,
+                        devices=len(jax.devices()), peak_rss_gb=round(rss_gb, 2)))
+  small, _ = _configs(base, 2)
+  cold, warm = _second_process(scenes[:2], small, 4)
+  records.append(report("compile/first call, fresh process, cold cache", cold, "s",
+                        episodes=4))
+  records.append(report("compile/first call, second process, warm cache", warm, "s",
+                        episodes=4, saved_s=round(cold - warm, 2)))
+
+  loop_points = points[:args.loop_configs]
+  first_b, per_b, views_b = _time_loop(_loop, scenes, base, loop_points)
+  np.testing.assert_array_equal(views_b, result.views[0, :len(loop_points), :, 0])
+  rate_b = 1.0 / per_b
+  records.append(report("b/loop over run_episode", per_b * episodes, "s (extrapolated)",
+                        timed_episodes=len(loop_points) * len(scenes),
+                        episodes_per_s=round(rate_b, 2), first_call_s=round(first_b, 2)))
+  step_points = points[:args.step_configs]
+  first_c, per_c, views_c = _time_loop(_step_loop, scenes, base, step_points)
+  np.testing.assert_array_equal(views_c, result.views[0, :len(step_points), :, 0])
+  rate_c = 1.0 / per_c
+  records.append(report("c/step loop with host round trips", per_c * episodes,
+                        "s (extrapolated)", timed_episodes=len(step_points) * len(scenes),
+                        episodes_per_s=round(rate_c, 2), first_call_s=round(first_c, 2)))
+  records.append(report("ratio a/b (episodes per s)", rate_a / rate_b, "x"))
+  records.append(report("ratio a/c (episodes per s)", rate_a / rate_c, "x"))
+
+  scaling = {}
+  if not args.no_scaling:
+    scaling = _scaling(args)
+    for name, values in scaling.items():
+      for x, seconds in values:
+        records.append(report(f"scaling/{name}", seconds, "s per episode", x=x))
+    _plot(scaling, RESULTS_DIR / "sweep.png")
+  write_results("sweep", records, resolution=args.resolution, grid_size=args.grid_size,
+                token_grid=args.token_grid, configs=len(points), scenes=len(scenes),
+                budget=base.budget, planner="matisse-g",
+                scaling={k: [list(p) for p in v] for k, v in scaling.items()},
+                note=("geometric stand-in generator; (b) and (c) timed on the first "
+                      "loop/step configurations x 30 scenes and extrapolated linearly"))
+
+
+if __name__ == "__main__":
+  main()
