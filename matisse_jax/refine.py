@@ -36,8 +36,10 @@ piecewise smooth. With sharp temperatures (``t_d, delta -> 0`` with
 and the surrogate equals the hard scene gain (tested).
 
 Optimization. Adam (optax) on the camera centre for ``steps`` (default 40)
-steps of learning rate ``learning_rate * space.scale`` (default 0.01: a 1 cm
-step in the 1 m cube of the object setting), projected after every step
+steps of learning rate ``learning_rate * space.scale`` (default 0.03: 3 cm
+steps in the 1 m cube of the object setting; on the first 10 single-object
+development meshes 0.003, 0.03 and 0.1 raised the true score of the first
+planned step by 3%, 5% and 6%), projected after every step
 onto the :class:`ActionSpace` (the axis-aligned cube of positions, or the
 spherical cap) and pushed out of the nearest obstacle box (occupied token
 cube or static box) to ``min_distance``, alternately for a few rounds. The
@@ -72,7 +74,7 @@ from matisse_jax.sim.arrays import SceneArrays
 
 KINDS = ("cube", "cap")
 DEFAULT_STEPS = 40
-DEFAULT_LEARNING_RATE = 0.01
+DEFAULT_LEARNING_RATE = 0.03
 DEFAULT_DEPTH_TEMPERATURE = 0.25
 DEFAULT_DEPTH_OFFSET = 0.5
 DEFAULT_PIXEL_TEMPERATURE = 1.0

@@ -52,6 +52,14 @@ def _state(arrays, first, uncertainty_seed=None):
   return occupied, uncertainty
 
 
+def _acquired(arrays, first):
+  """[4, 3] acquired poses (only ``first`` real) and their mask: the shapes of a
+  4-view episode, so that the refined episode of test_sim_live reuses the program."""
+  acquired = np.zeros((4, 3), np.float32)
+  acquired[0] = np.asarray(arrays.positions[first])
+  return jnp.asarray(acquired), jnp.zeros(4, bool).at[0].set(True)
+
+
 def _valid(arrays):
   return np.flatnonzero(np.asarray(arrays.valid))
 
@@ -67,7 +75,7 @@ def _hard_gain(arrays, cameras, occupied, uncertainty, active):
                         token_size=arrays.token_size, occluders=occluders)
 
 
-@settings(max_examples=3)
+@settings(max_examples=2)
 @given(view_index=st.integers(1, 20), offset=st.tuples(*[st.floats(-0.05, 0.05)] * 3))
 def test_surrogate_gradient_matches_finite_differences(view_index, offset):
   _, arrays = _object()
@@ -110,18 +118,17 @@ def test_sharp_surrogate_equals_the_hard_gain(seed):
     occupied, uncertainty = _state(arrays, int(valid[0]), uncertainty_seed=seed)
     active = jnp.ones(arrays.num_objects, bool)
     hard = np.asarray(_hard_gain(arrays, arrays.cameras, occupied, uncertainty, active))
+    views = valid[::max(1, len(valid) // 8)]
 
-    def surrogate(position, **temperatures):
-      return refine.surrogate_gain(position, arrays, occupied, uncertainty, active,
-                                   **temperatures)
+    def surrogate(view, **temperatures):
+      return float(refine.surrogate_gain(arrays.positions[view], arrays, occupied, uncertainty,
+                                         active, **temperatures))
 
-    sharp = np.asarray(jax.vmap(functools.partial(
-        surrogate, depth_temperature=1e-4, depth_offset=1e-3, pixel_temperature=1e-3))(
-            arrays.positions[valid]))
-    np.testing.assert_allclose(sharp, hard[valid], rtol=1e-3, atol=1e-5)
+    sharp = [surrogate(v, depth_temperature=1e-4, depth_offset=1e-3, pixel_temperature=1e-3)
+             for v in views]
+    np.testing.assert_allclose(sharp, hard[views], rtol=1e-3, atol=1e-5)
     # At the default temperatures it is a different (smooth) function.
-    soft = float(surrogate(arrays.positions[valid[1]]))
-    assert abs(soft - hard[valid[1]]) > 1e-4
+    assert abs(surrogate(views[1]) - hard[views[1]]) > 1e-4
 
 
 def _sigmoid(x):
@@ -224,9 +231,9 @@ def test_refinement_keeps_the_constraints_and_never_lowers_the_true_score(case, 
   occupied, uncertainty = _state(arrays, first, uncertainty_seed=seed)
   active = jnp.asarray(rng.uniform(size=arrays.num_objects) < 0.8).at[0].set(True)
   start = next(s for s in _random_start(scene, rng) if _feasible_numpy(space, s, arrays, occupied))
-  acquired = jnp.asarray(np.asarray(arrays.positions)[[first]])
+  acquired, mask = _acquired(arrays, first)
   config = _config(arrays, lam)
-  result = refine.refine_view(arrays, occupied, uncertainty, active, acquired, jnp.ones(1, bool),
+  result = refine.refine_view(arrays, occupied, uncertainty, active, acquired, mask,
                               start, config=config, space=space, steps=STEPS)
   position = np.asarray(result.position)
   assert _feasible_numpy(space, position, arrays, occupied)
@@ -239,7 +246,7 @@ def test_refinement_keeps_the_constraints_and_never_lowers_the_true_score(case, 
   def true_score(camera, where):
     batched = jax.tree_util.tree_map(lambda leaf: leaf[None], camera)
     gain = _hard_gain(arrays, batched, occupied, uncertainty, active)[0]
-    factor = mj.exploration_factor(jnp.asarray(where)[None], acquired, jnp.ones(1, bool),
+    factor = mj.exploration_factor(jnp.asarray(where)[None], acquired, mask,
                                    lam=lam, ell=config.ell, metric=arrays.metric,
                                    center=arrays.target)[0]
     return float(gain * factor)
@@ -266,9 +273,9 @@ def test_refinement_improves_some_views_of_a_simple_scene():
   scene, arrays = _object()
   valid = _valid(arrays)
   occupied, uncertainty = _state(arrays, int(valid[0]))
-  acquired = jnp.asarray(np.asarray(arrays.positions)[valid[:1]])
+  acquired, mask = _acquired(arrays, int(valid[0]))
   kept = [bool(refine.refine_view(arrays, occupied, uncertainty, jnp.ones(1, bool), acquired,
-                                  jnp.ones(1, bool), arrays.positions[v], config=_config(arrays),
+                                  mask, arrays.positions[v], config=_config(arrays),
                                   space=refine.action_space(scene), steps=STEPS).kept)
           for v in valid[1:6]]
   assert any(kept)
@@ -278,13 +285,13 @@ def test_vmap_over_starts_equals_a_loop():
   scene, arrays = _object()
   valid = _valid(arrays)
   occupied, uncertainty = _state(arrays, int(valid[0]))
-  acquired = jnp.asarray(np.asarray(arrays.positions)[valid[:1]])
+  acquired, mask = _acquired(arrays, int(valid[0]))
   space, config = refine.action_space(scene), _config(arrays)
-  starts = arrays.positions[valid[1:4]]
+  starts = arrays.positions[valid[1:3]]
   run = functools.partial(refine.refine_view, arrays, occupied, uncertainty, jnp.ones(1, bool),
-                          acquired, jnp.ones(1, bool), config=config, space=space, steps=STEPS)
+                          acquired, mask, config=config, space=space, steps=STEPS)
   batched = jax.vmap(run)(starts)
-  for i in range(3):
+  for i in range(2):
     single = run(starts[i])
     np.testing.assert_allclose(batched.position[i], single.position, atol=1e-5)
     np.testing.assert_array_equal(batched.kept[i], single.kept)

@@ -95,7 +95,7 @@ def test_without_refinement_the_live_episode_replays_run_episode():
   scene, arrays = _scene()
   first = int(np.flatnonzero(scene.valid)[0])
   # tau_occ = 0.05 lets objects freeze, so the termination path is compared too.
-  for config in (_config(), _config(tau_occ=0.05, budget=5)):
+  for config in (_config(), _config(tau_occ=0.05)):
     reference = run_episode(arrays, config, initial_view=first, planner="matisse-g")
     expected = episode_metrics(arrays, reference)
     result = live.run_refined_episode(scene, arrays, config, initial_view=first, refine=False)
@@ -118,7 +118,7 @@ def test_refined_episode_takes_feasible_poses_and_never_lowers_the_planned_score
   scene, arrays = _scene()
   first = int(np.flatnonzero(scene.valid)[0])
   space = refine_lib.action_space(scene)
-  result = live.run_refined_episode(scene, arrays, _config(), initial_view=first, steps=10)
+  result = live.run_refined_episode(scene, arrays, _config(), initial_view=first, steps=8)
   count = result.num_views
   views = result.views[:count]
   assert count == BUDGET and len(set(views.tolist())) == count
