@@ -14,7 +14,8 @@ import matisse_jax as mj
 from matisse_jax import refine as refine_lib
 from matisse_jax.camera import make_camera, look_at
 from matisse_jax.episode import episode_metrics, run_episode
-from matisse_jax.sim import carving, object_scene, precompute
+from matisse_jax.sim import (carve_view, carving, initial_reconstruction, object_scene,
+                             precompute, reconstruction_metrics)
 from matisse_jax.sim import live
 
 BUDGET = 4
@@ -112,6 +113,16 @@ def test_without_refinement_the_live_episode_replays_run_episode():
                                   np.asarray(arrays.positions)[result.views[:count]])
     assert not result.kept.any()
     np.testing.assert_array_equal(result.true_gains[1:count], result.discrete_gains[1:count])
+  # Per-view metrics (tau_occ = 0: nothing freezes) against a replay of the carving.
+  carved, acquired = initial_reconstruction(arrays), np.zeros(arrays.num_candidates, bool)
+  result = live.run_refined_episode(scene, arrays, _config(), initial_view=first, refine=False)
+  for step, view in enumerate(result.views):
+    carved = carve_view(carved, arrays, int(view))
+    acquired[view] = True
+    expected = reconstruction_metrics(arrays, carved, jnp.asarray(acquired))
+    for name in ("chamfer_mm", "iou", "coverage"):
+      np.testing.assert_allclose(getattr(result.metrics_per_view, name)[step],
+                                 getattr(expected, name), rtol=1e-6)
 
 
 def test_refined_episode_takes_feasible_poses_and_never_lowers_the_planned_score():

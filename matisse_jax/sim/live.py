@@ -186,6 +186,8 @@ class RefinedEpisode:
     metrics: :class:`~matisse_jax.sim.ReconstructionMetrics` of [O] arrays
       (Chamfer in mm and IoU of ``carved``; coverage from the live
       observations of the poses taken).
+    metrics_per_view: the same after each view, [B, O] arrays (NaN after
+      the stop); its last filled row equals ``metrics``.
     plan_seconds: [B] float64 wall time of planning (scoring the
       candidates and refining) per step (NaN at step 0).
   """
@@ -200,6 +202,7 @@ class RefinedEpisode:
   active: np.ndarray  # [O]
   carved: np.ndarray  # [O, G^3]
   metrics: metrics_lib.ReconstructionMetrics
+  metrics_per_view: metrics_lib.ReconstructionMetrics  # [B, O]
   plan_seconds: np.ndarray  # [B]
 
 
@@ -321,6 +324,9 @@ def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig
   deltas = np.zeros((budget, num_objects), np.float32)
   plan_seconds = np.full(budget, np.nan)
   observed = np.zeros((budget,) + tuple(arrays.observed.shape[1:]), bool)
+  per_view = {name: np.full((budget, num_objects), np.nan, np.float32)
+              for name in ("chamfer_mm", "iou", "coverage")}
+  nothing = jnp.zeros(arrays.num_candidates, bool)
 
   empty = memory_init(arrays.num_tokens, config.memory_depth)
   memory = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (num_objects,) + x.shape), empty)
@@ -340,6 +346,11 @@ def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig
       active = next_active
     views[step], positions[step], observed[step] = view, position, row.observed
     acquired[view] = taken_mask[step] = True
+    # Chamfer and IoU of the carving; coverage from the live observations.
+    quality = metrics_lib.reconstruction_metrics(arrays, carved, nothing)
+    per_view["chamfer_mm"][step] = np.asarray(quality.chamfer_mm)
+    per_view["iou"][step] = np.asarray(quality.iou)
+    per_view["coverage"][step] = np.mean(np.any(observed[:step + 1], axis=0), axis=-1)
 
   take(0, initial_view, scene.camera(initial_view), np.asarray(arrays.positions[initial_view]))
   step = 1
@@ -366,12 +377,10 @@ def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig
     step += 1
 
   num_views = step
-  partial = metrics_lib.reconstruction_metrics(arrays, carved,
-                                               jnp.zeros(arrays.num_candidates, bool))
-  coverage = np.mean(np.any(observed[:num_views], axis=0), axis=-1).astype(np.float32)
   metrics = metrics_lib.ReconstructionMetrics(
-      chamfer_mm=np.asarray(partial.chamfer_mm), iou=np.asarray(partial.iou), coverage=coverage)
+      **{name: values[num_views - 1].copy() for name, values in per_view.items()})
   return RefinedEpisode(views=views, positions=positions, kept=kept, true_gains=true_gains,
                         discrete_gains=discrete_gains, num_views=num_views, deltas=deltas,
                         active=np.asarray(active), carved=np.asarray(carved), metrics=metrics,
+                        metrics_per_view=metrics_lib.ReconstructionMetrics(**per_view),
                         plan_seconds=plan_seconds)
