@@ -259,7 +259,8 @@ def main(argv=None):
   parser.add_argument("--no-scaling", action="store_true")
   args = parser.parse_args(argv)
 
-  records = []
+  records = [report("load average at start (1 min)", os.getloadavg()[0], "",
+                    note="other processes share this machine's 2 cores")]
   start = time.perf_counter()
   scenes = _object_arrays(sim.SINGLE_OBJECT_DEV_SET, resolution=args.resolution,
                           grid_size=args.grid_size, token_grid=args.token_grid)
@@ -312,7 +313,7 @@ def main(argv=None):
       for x, seconds in values:
         records.append(report(f"scaling/{name}", seconds, "s per episode", x=x))
     _plot(scaling, RESULTS_DIR / "sweep.png")
-  write_results("sweep", records, resolution=args.resolution, grid_size=args.grid_size,
+  write_results("sweep", records, load_average=os.getloadavg(), resolution=args.resolution, grid_size=args.grid_size,
                 token_grid=args.token_grid, configs=len(points), scenes=len(scenes),
                 budget=base.budget, planner="matisse-g",
                 scaling={k: [list(p) for p in v] for k, v in scaling.items()},
