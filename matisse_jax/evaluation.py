@@ -184,7 +184,7 @@ def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
   if planner == REFINED_PLANNER:
     if scene is None:
       raise ValueError(f"planner {REFINED_PLANNER!r} needs the scene (it renders live)")
-    return [_refined_run(scene, arrays, config, seed, max_points) for seed in seeds]
+    return [_refined_run(scene, arrays, config, seed) for seed in seeds]
   starts = jnp.asarray([initial_view(arrays, s) for s in seeds], jnp.int32)
   keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
   fn = _batched_episode(planner)
@@ -204,8 +204,8 @@ def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
   return runs
 
 
-def _refined_run(scene, arrays, config, seed, max_points) -> dict:
-  """One ``matisse-g+refine`` episode as a run record (metrics only at the end)."""
+def _refined_run(scene, arrays, config, seed) -> dict:
+  """One ``matisse-g+refine`` episode as a run record."""
   from matisse_jax.sim import live  # pylint: disable=import-outside-toplevel
 
   start = time.perf_counter()
@@ -213,8 +213,8 @@ def _refined_run(scene, arrays, config, seed, max_points) -> dict:
   total = time.perf_counter() - start
   count = int(episode.num_views)
   final = {name: float(np.mean(getattr(episode.metrics, name))) for name in METRIC_NAMES}
-  # Only the final reconstruction is measured; earlier views are NaN.
-  per_view = {name: [float("nan")] * (count - 1) + [value] for name, value in final.items()}
+  per_view = {name: [float(v) for v in np.mean(np.asarray(
+      getattr(episode.metrics_per_view, name))[:count], axis=-1)] for name in METRIC_NAMES}
   plan = np.asarray(episode.plan_seconds)[1:count]
   return dict(planner=REFINED_PLANNER, seed=seed,
               views=[int(v) for v in np.asarray(episode.views)[:count]],

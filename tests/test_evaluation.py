@@ -140,4 +140,6 @@ def test_refined_planner_runs_from_the_seeded_view():
                              atol=1e-5)
   for name in evaluation.METRIC_NAMES:
     assert np.isfinite(run["metrics"][name])
-    assert run["metrics_per_view"][name][-1] == run["metrics"][name]
+    assert run["metrics_per_view"][name][-1] == pytest.approx(run["metrics"][name], rel=1e-6)
+    assert len(run["metrics_per_view"][name]) == len(run["views"])
+    assert all(np.isfinite(run["metrics_per_view"][name]))
