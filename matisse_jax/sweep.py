@@ -30,6 +30,10 @@ that runs as one ``jit``-compiled, ``vmap``-ed program:
   repeats of episode 0, whose results are dropped). Memory grows with the
   chunk size, not with the sweep. Every chunk has the same shape, so one
   compilation serves all of them.
+* **Metrics** (Chamfer, IoU, coverage) are computed by a second compiled
+  program once per distinct final reconstruction of a chunk: many
+  configurations end with the same views, and on a CPU the 4096 x 4096
+  Chamfer distance costs more than the planning.
 * **Checkpoints**: with ``checkpoint_dir``, the state is saved after each
   chunk (:mod:`matisse_jax.checkpoint`) and ``resume=True`` continues from
   the last complete one; the resumed results equal an uninterrupted run.
@@ -69,6 +73,7 @@ from matisse_jax.sim.metrics import reconstruction_metrics
 
 SWEPT = ("alpha", "lam", "ell", "gamma", "tau_occ")  # the sweepable float leaves
 DEFAULT_CHUNK_SIZE = 256  # episodes per compiled call
+METRICS_BATCH = 16  # reconstructions per call of the metrics program
 CACHE_ENV = "MATISSE_JAX_CACHE_DIR"
 DEFAULT_CACHE_DIR = Path("~/.cache/matisse_jax/jax_compilation_cache")
 BATCH_AXIS = "batch"
@@ -196,9 +201,9 @@ def _mesh(devices) -> Mesh:
 
 
 @functools.lru_cache(maxsize=None)
-def _compiled_chunk(mesh: Mesh, planner: str, max_occupied: int, method: str, max_points: int,
-                    keep_memory: bool):
-  """One jit-compiled, sharded program: a chunk of episodes of one planner."""
+def _compiled_plan(mesh: Mesh, planner: str, max_occupied: int, method: str,
+                   keep_memory: bool):
+  """One jit-compiled, sharded program: the episodes of a chunk for one planner."""
 
   def one(stacked, configs, config_index, scene_index, view, key):
     arrays = scene_at(stacked, scene_index)
@@ -211,28 +216,71 @@ def _compiled_chunk(mesh: Mesh, planner: str, max_occupied: int, method: str, ma
       out.update(memory_evidence=result.memory.evidence, memory_frames=result.memory.frames)
     return out
 
-  def metrics(stacked, inputs):
+  def local(stacked, configs, config_index, scene_index, view, key):
+    return jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0))(
+        stacked, configs, config_index, scene_index, view, key)
+
+  batch, replicated = PartitionSpec(BATCH_AXIS), PartitionSpec()
+  return jax.jit(jax.shard_map(local, mesh=mesh,
+                               in_specs=(replicated, replicated, batch, batch, batch, batch),
+                               out_specs=batch, check_vma=False))
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled_metrics(mesh: Mesh, max_points: int):
+  """One jit-compiled, sharded program: the metrics of a batch of reconstructions."""
+
+  def one(stacked, inputs):
     scene_index, carved, acquired = inputs
     values = reconstruction_metrics(scene_at(stacked, scene_index), carved, acquired,
                                     max_points=max_points)
     return dict(chamfer_mm=values.chamfer_mm, iou=values.iou, coverage=values.coverage)
 
-  def local(stacked, configs, config_index, scene_index, view, key):
-    out = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0))(
-        stacked, configs, config_index, scene_index, view, key)
-    # The metrics run one episode at a time (lax.map): their matmuls then do
-    # not depend on the batch size, so results are bit-identical for every
-    # chunk size and device count (a vmapped matmul may round differently).
-    carved, acquired = out.pop("carved"), out.pop("acquired")
-    out.update(jax.lax.map(functools.partial(metrics, stacked),
-                           (scene_index, carved, acquired)))
-    return out
+  def local(stacked, scene_index, carved, acquired):
+    # One reconstruction at a time (lax.map): the metrics' matmuls then do not
+    # depend on the batch size, so they are bit-identical for every chunk size
+    # and device count (a vmapped matmul may round differently).
+    return jax.lax.map(functools.partial(one, stacked), (scene_index, carved, acquired))
 
   batch, replicated = PartitionSpec(BATCH_AXIS), PartitionSpec()
-  sharded = jax.shard_map(local, mesh=mesh,
-                          in_specs=(replicated, replicated, batch, batch, batch, batch),
-                          out_specs=batch, check_vma=False)
-  return jax.jit(sharded)
+  return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(replicated, batch, batch, batch),
+                               out_specs=batch, check_vma=False))
+
+
+def _distinct(scene_index, carved, acquired):
+  """Indices of the first episode of each distinct (scene, reconstruction, views acquired),
+  and for every episode the position of its representative among them."""
+  first, position = {}, np.empty(len(scene_index), np.int64)
+  for i in range(len(scene_index)):
+    key = (int(scene_index[i]), np.packbits(carved[i]).tobytes(),
+           np.packbits(acquired[i]).tobytes())
+    position[i] = first.setdefault(key, len(first))
+  representatives = np.zeros(len(first), np.int64)
+  for i in range(len(scene_index) - 1, -1, -1):
+    representatives[position[i]] = i
+  return representatives, position
+
+
+def _chunk_metrics(mesh, stacked_on_mesh, scene_index, carved, acquired, max_points,
+                   metrics_batch):
+  """Metrics of a chunk's episodes, computed once per distinct reconstruction.
+
+  Many configurations of a sweep end with the same views, hence the same
+  reconstruction; its metrics are computed once, in batches of
+  ``metrics_batch`` (the last one padded with repeats) by one program.
+  """
+  representatives, position = _distinct(scene_index, carved, acquired)
+  program = _compiled_metrics(mesh, max_points)
+  batch = PartitionSpec(BATCH_AXIS)
+  parts = []
+  for begin in range(0, len(representatives), metrics_batch):
+    take = representatives[begin:begin + metrics_batch]
+    take = np.concatenate([take, np.full(metrics_batch - len(take), take[0])])
+    values = _get(program(stacked_on_mesh, _put(mesh, scene_index[take], batch),
+                          _put(mesh, carved[take], batch), _put(mesh, acquired[take], batch)))
+    parts.append(values)
+  return {name: np.concatenate([part[name] for part in parts])[position]
+          for name in _METRIC_NAMES}
 
 
 def _put(mesh: Mesh, value: np.ndarray, spec: PartitionSpec):
@@ -356,6 +404,7 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
   chunk = min(int(chunk_size), num_episodes)
   chunk = -(-chunk // num_devices) * num_devices
   chunks_per_planner = -(-num_episodes // chunk)
+  metrics_batch = min(chunk, -(-METRICS_BATCH // num_devices) * num_devices)
   total_chunks = chunks_per_planner * len(planners)
 
   budget, depth = configs.budget, configs.memory_depth
@@ -402,16 +451,18 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
       episodes = np.arange(begin, begin + chunk)
       real = episodes < num_episodes
       episodes = np.where(real, episodes, 0)
-      program = _compiled_chunk(mesh, planners[p], max_occupied, method, max_points,
-                                bool(keep_memory))
-      out = program(stacked_on_mesh, configs_on_mesh,
-                    _put(mesh, config_index[episodes], batch),
-                    _put(mesh, scene_index[episodes], batch),
-                    _put(mesh, starts[scene_index[episodes], seed_index[episodes]], batch),
-                    _put(mesh, keys[seed_index[episodes]], batch))
-      out = _get(out)
+      plan = _compiled_plan(mesh, planners[p], max_occupied, method, bool(keep_memory))
+      out = _get(plan(stacked_on_mesh, configs_on_mesh,
+                      _put(mesh, config_index[episodes], batch),
+                      _put(mesh, scene_index[episodes], batch),
+                      _put(mesh, starts[scene_index[episodes], seed_index[episodes]], batch),
+                      _put(mesh, keys[seed_index[episodes]], batch)))
+      carved, acquired = out.pop("carved")[real], out.pop("acquired")[real]
+      out.update(_chunk_metrics(mesh, stacked_on_mesh, scene_index[episodes[real]], carved,
+                                acquired, max_points, metrics_batch))
       for name in results:
-        results[name][p, episodes[real]] = out[name][real]
+        values = out[name]
+        results[name][p, episodes[real]] = values if name in _METRIC_NAMES else values[real]
       if store is not None:
         store.save(step + 1, results, total_chunks=total_chunks)
       if progress is not None:
