@@ -264,7 +264,7 @@ def soft_visibility(camera: Camera, points, in_buffer, half_size, *, depth_tempe
   Returns:
     [M] soft visibility in [0, 1].
   """
-  row, col, distance = visibility._footprint_cells(  # pylint: disable=protected-access
+  row, col, distance = visibility.footprint_cells(
       camera, points, in_buffer, half_size, buffer_size=buffer_size, splats=splats,
       footprint_scale=footprint_scale)
   num_cells = buffer_size * buffer_size
@@ -333,7 +333,7 @@ def _surrogate(position, intrinsics, target, token_centers, token_size, occupied
   in_buffer = (occluders & occupied).reshape(-1)
   half = 0.5 * jnp.broadcast_to(jnp.reshape(token_size, (-1, 1)).astype(dtype),
                                 (num_objects, num_tokens)).reshape(-1)
-  index, mask = visibility._compact(in_buffer, max_occupied)  # pylint: disable=protected-access
+  index, mask = visibility.compact_indices(in_buffer, max_occupied)
   gather = jnp.minimum(index, points.shape[0] - 1)
   visible = soft_visibility(camera, points[gather], mask, half[gather],
                             depth_temperature=depth_temperature, depth_offset=depth_offset,

@@ -59,10 +59,13 @@ DEFAULT_SPLATS = 3
 DEFAULT_FOOTPRINT_SCALE = 1.0
 
 
-def _footprint_cells(camera: Camera, points: jax.Array, valid: jax.Array,
-                     half_size: jax.Array, *, buffer_size: int, splats: int,
-                     footprint_scale: float) -> tuple[tuple, tuple, jax.Array]:
-  """Rasterizes the token footprints into one camera's depth buffer.
+def footprint_cells(camera: Camera, points: jax.Array, valid: jax.Array,
+                    half_size: jax.Array, *, buffer_size: int, splats: int,
+                    footprint_scale: float) -> tuple[tuple, tuple, jax.Array]:
+  """Rasterizes the token footprints into one camera's depth buffer (no checks).
+
+  A building block of :func:`compact_visibility` and of the soft visibility
+  of :mod:`matisse_jax.refine`.
 
   Args:
     camera: unbatched camera.
@@ -210,8 +213,8 @@ def check_camera(camera: Camera, batch_rank: int):
   _checks.check_finite("camera.intrinsics", camera.intrinsics)
 
 
-def _compact(occupied: jax.Array, max_occupied: int | None):
-  """Indices [M] of the occupied points (padded with P) and their mask [M]."""
+def compact_indices(occupied: jax.Array, max_occupied: int | None):
+  """Indices [M] of the occupied points (padded with P) and their mask [M] (no checks)."""
   num_points = occupied.shape[0]
   size = num_points if max_occupied is None else min(max_occupied, num_points)
   (index,) = jnp.nonzero(occupied, size=size, fill_value=num_points)
@@ -232,11 +235,11 @@ def compact_visibility(cameras: Camera, points, occupied, token_size, *, max_occ
   """
   num_points = points.shape[0]
   half_size = 0.5 * jnp.broadcast_to(jnp.asarray(token_size, jnp.float32), (num_points,))
-  index, mask = _compact(occupied, max_occupied)
+  index, mask = compact_indices(occupied, max_occupied)
   gather = jnp.minimum(index, num_points - 1)
   compact_points = points[gather].astype(jnp.float32)
   compact_half = half_size[gather]
-  kernel = functools.partial(_footprint_cells, buffer_size=buffer_size, splats=splats,
+  kernel = functools.partial(footprint_cells, buffer_size=buffer_size, splats=splats,
                              footprint_scale=footprint_scale)
   row, col, distance = jax.vmap(kernel, in_axes=(0, None, None, None))(
       cameras, compact_points, mask, compact_half)

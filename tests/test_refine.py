@@ -151,7 +151,7 @@ def test_soft_visibility_matches_a_numpy_loop():
   points = np.asarray(arrays.token_centers)[0, slots]
   half = 0.5 * float(arrays.token_size[0])
   # The integer cell layout is the hard buffer's; everything else is redone here.
-  row, col, _ = visibility._footprint_cells(  # pylint: disable=protected-access
+  row, col, _ = visibility.footprint_cells(
       camera, jnp.asarray(points), jnp.ones(len(slots), bool), jnp.full(len(slots), half),
       buffer_size=64, splats=3, footprint_scale=1.0)
   row = [np.asarray(a) for a in row]
