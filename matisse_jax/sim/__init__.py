@@ -13,6 +13,9 @@ surface, not a generator's cross-attention.
 """
 
 from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.sim.batch import pad_objects
+from matisse_jax.sim.batch import scene_at
+from matisse_jax.sim.batch import stack_scenes
 from matisse_jax.sim.arrays import carve_view
 from matisse_jax.sim.arrays import cell_centers
 from matisse_jax.sim.arrays import initial_reconstruction
@@ -21,6 +24,11 @@ from matisse_jax.sim.carving import carve
 from matisse_jax.sim.carving import pack_cells
 from matisse_jax.sim.carving import token_occupancy
 from matisse_jax.sim.carving import unpack_cells
+from matisse_jax.sim.export import scene_glb
+from matisse_jax.sim.live import RefinedEpisode
+from matisse_jax.sim.live import ViewObservation
+from matisse_jax.sim.live import observe
+from matisse_jax.sim.live import run_refined_episode
 from matisse_jax.sim.metrics import ReconstructionMetrics
 from matisse_jax.sim.metrics import chamfer_distance
 from matisse_jax.sim.metrics import occupancy_iou
@@ -41,6 +49,8 @@ from matisse_jax.sim.scene import object_scene
 from matisse_jax.sim.scene import room_scene
 from matisse_jax.sim.scene import tabletop_dev_scenes
 from matisse_jax.sim.scene import tabletop_scene
+from matisse_jax.sim.trajectory import spiral_positions
+from matisse_jax.sim.trajectory import trajectory_scene
 from matisse_jax.sim.voxelize import VoxelizedObject
 from matisse_jax.sim.voxelize import clean_mesh
 from matisse_jax.sim.voxelize import load_mesh
@@ -51,11 +61,13 @@ __all__ = (
     "NO_HIT",
     "Observation",
     "ReconstructionMetrics",
+    "RefinedEpisode",
     "SETTINGS",
     "SINGLE_OBJECT_DEV_SET",
     "Scene",
     "SceneArrays",
     "TABLETOP_DEV_SPECS",
+    "ViewObservation",
     "VoxelizedObject",
     "YCB_V_OBJECTS",
     "carve",
@@ -66,18 +78,26 @@ __all__ = (
     "initial_reconstruction",
     "load_mesh",
     "object_scene",
+    "observe",
     "occupancy_iou",
     "pack_cells",
+    "pad_objects",
     "precompute",
     "reconstruction_metrics",
     "reconstruction_tokens",
     "room_scene",
+    "run_refined_episode",
+    "scene_at",
+    "scene_glb",
+    "spiral_positions",
+    "stack_scenes",
     "surface_cells",
     "surface_coverage",
     "surface_samples",
     "tabletop_dev_scenes",
     "tabletop_scene",
     "token_occupancy",
+    "trajectory_scene",
     "unpack_cells",
     "voxelize",
 )
