@@ -25,7 +25,7 @@ CHUNK = 2  # 16 episodes in 8 chunks
 PLANNERS = t.PLANNERS[:1]
 
 _WORKER = textwrap.dedent("""
-    import sys, time
+    import pickle, sys, time
     from matisse_jax import sweep as sweep_lib
     from tests import test_sweep as t
     sweep_lib.enable_compilation_cache(sys.argv[2])
@@ -33,7 +33,9 @@ _WORKER = textwrap.dedent("""
     def progress(count):
       print(count, flush=True)
       time.sleep(0.1)
-    sweep_lib.sweep(t._scenes(), configs, planners=t.PLANNERS[:1], seeds=t.SEEDS,
+    with open(sys.argv[3], "rb") as stream:
+      scenes = pickle.load(stream)
+    sweep_lib.sweep(scenes, configs, planners=t.PLANNERS[:1], seeds=t.SEEDS,
                     chunk_size=2, keep_memory=True, checkpoint_dir=sys.argv[1], resume=True,
                     progress=progress)
     print("finished", flush=True)
@@ -57,9 +59,9 @@ def _assert_same(result, expected):
                                   getattr(expected.object_metrics, name))
 
 
-def _kill_after(directory, cache, lines: int, delay: float) -> list[int]:
+def _kill_after(directory, cache, scenes, lines: int, delay: float) -> list[int]:
   """Runs the worker, SIGKILLs it ``delay`` s after its ``lines``-th progress line."""
-  worker = subprocess.Popen([sys.executable, "-c", _WORKER, str(directory), str(cache)],
+  worker = subprocess.Popen([sys.executable, "-c", _WORKER, str(directory), str(cache), str(scenes)],
                             cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT),
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
   counts = []
@@ -84,11 +86,12 @@ def killed_and_resumed(tmp_path_factory):
   """A sweep killed twice at random points, then resumed to the end in this process."""
   directory = tmp_path_factory.mktemp("checkpoints") / "sweep"
   cache = tmp_path_factory.mktemp("cache")
+  scenes = t.write_scenes(cache / "scenes.pkl")
   rng = random.Random(os.urandom(8))
   delays = (rng.uniform(0.0, 0.4), rng.uniform(0.0, 0.4))
-  first = _kill_after(directory, cache, 2, delays[0])
+  first = _kill_after(directory, cache, scenes, 2, delays[0])
   # The resumed worker first reports the restored episodes, then new chunks.
-  second = _kill_after(directory, cache, 2, delays[1])
+  second = _kill_after(directory, cache, scenes, 2, delays[1])
   result = _sweep(directory)
   return directory, result, first, second, delays
 
@@ -99,7 +102,7 @@ def test_a_sweep_killed_and_resumed_equals_an_uninterrupted_run(killed_and_resum
   # where the first run's reports ended, and the second progressed further.
   assert second[0] >= sum(first), (first, second, delays)
   assert second[1] == CHUNK, (first, second, delays)
-  _assert_same(result, t._sweep(16, True, PLANNERS))
+  _assert_same(result, t._sweep(CHUNK, True, PLANNERS))
   assert len(SweepCheckpoint(directory, fingerprint="", description={}).steps()) == 2
 
 

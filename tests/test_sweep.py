@@ -7,6 +7,7 @@ command (JSON, table, PNG, exit code 2 without output on bad input)."""
 import functools
 import json
 import os
+import pickle
 import subprocess
 import sys
 import textwrap
@@ -39,6 +40,13 @@ def _object(name):
 
 def _scenes():
   return [_object(name) for name in OBJECTS]
+
+
+def write_scenes(path):
+  """Pickles the precomputed scenes for a subprocess (which then skips the precompute)."""
+  with open(path, "wb") as stream:
+    pickle.dump([jax.device_get(arrays) for arrays in _scenes()], stream)
+  return path
 
 
 def _base(**overrides):
@@ -87,7 +95,7 @@ def test_sweep_equals_a_loop_over_run_episode():
 
 
 def test_the_chunk_size_does_not_change_the_results_and_memory_is_kept():
-  small, whole = _sweep(), _sweep(16, True, PLANNERS[:1])
+  small, whole = _sweep(), _sweep(2, True, PLANNERS[:1])  # test_checkpoint's program
   np.testing.assert_array_equal(whole.views, small.views[:1])
   for name in METRICS:
     np.testing.assert_array_equal(getattr(whole.object_metrics, name),
@@ -121,7 +129,7 @@ def test_padded_tabletop_scenes_report_their_real_objects():
 
 
 _SHARDED = textwrap.dedent("""
-    import json, sys
+    import json, pickle, sys
     import jax, numpy as np
     counts = dict(hits=0)
     def listen(event, **kwargs):
@@ -132,7 +140,9 @@ _SHARDED = textwrap.dedent("""
     from tests import test_sweep as t
     sweep_lib.enable_compilation_cache(sys.argv[1])
     configs, _ = sweep_lib.config_grid(t._base(), **t.GRID)
-    result = sweep_lib.sweep(t._scenes(), configs, planners=t.PLANNERS[:1], seeds=t.SEEDS,
+    with open(sys.argv[3], "rb") as stream:
+      scenes = pickle.load(stream)
+    result = sweep_lib.sweep(scenes, configs, planners=t.PLANNERS[:1], seeds=t.SEEDS,
                              chunk_size=8)
     np.savez(sys.argv[2], views=result.views, chamfer=result.object_metrics.chamfer_mm, iou=result.object_metrics.iou,
              coverage=result.object_metrics.coverage)
@@ -144,10 +154,11 @@ def test_sharded_over_four_devices_equals_one_device_and_the_cache_is_reused(tmp
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
              PYTHONPATH=ROOT)
   cache = tmp_path / "cache"
+  scenes = write_scenes(tmp_path / "scenes.pkl")
   reports = []
   for run in range(2):
     out = tmp_path / f"run{run}.npz"
-    done = subprocess.run([sys.executable, "-c", _SHARDED, str(cache), str(out)], env=env,
+    done = subprocess.run([sys.executable, "-c", _SHARDED, str(cache), str(out), str(scenes)], env=env,
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     reports.append(json.loads(done.stdout.strip().splitlines()[-1]))
