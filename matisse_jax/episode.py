@@ -89,6 +89,9 @@ class EpisodeResult:
       grid at each step; 0 at step 0 (no previous reconstruction), for frozen
       objects and after the stop.
     active: [O] bool objects not frozen at the end.
+    updated: [B, O] bool the objects whose memory and carving each view
+      updated (the objects still active when it was taken); False after
+      the stop.
     acquired: [N] bool the acquired candidates.
     carved: [O, G^3] bool final carved reconstruction.
     memory: :class:`~matisse_jax.EvidenceMemory` with fields [O, Q, D], the
@@ -99,6 +102,7 @@ class EpisodeResult:
   num_views: jax.Array  # []
   deltas: jax.Array  # [B, O]
   active: jax.Array  # [O]
+  updated: jax.Array  # [B, O]
   acquired: jax.Array  # [N]
   carved: jax.Array  # [O, G^3]
   memory: EvidenceMemory  # [O, Q, D]
@@ -115,6 +119,7 @@ class _State(NamedTuple):
   done: jax.Array  # [] bool
   views: jax.Array  # [B] int32
   deltas: jax.Array  # [B, O] float32
+  updated: jax.Array  # [B, O] bool
 
 
 def _observe(memory, carved, arrays: SceneArrays, view, update):
@@ -187,10 +192,11 @@ def _step(state: _State, arrays: SceneArrays, config: PlannerConfig, key, **opti
   index = jnp.minimum(state.step, state.views.shape[0] - 1)
   views = state.views.at[index].set(jnp.where(take, choice, state.views[index]))
   deltas = state.deltas.at[index].set(jnp.where(take, delta, state.deltas[index]))
+  updated = state.updated.at[index].set(jnp.where(take, update, state.updated[index]))
   acquired = state.acquired.at[view].set(state.acquired[view] | take)
   done = state.done | ~take | ~jnp.any(active) | (step >= state.views.shape[0])
   return _State(memory=memory, carved=carved, acquired=acquired, active=active, step=step,
-                done=done, views=views, deltas=deltas)
+                done=done, views=views, deltas=deltas, updated=updated)
 
 
 def _initial_state(arrays: SceneArrays, config: PlannerConfig, initial_view) -> _State:
@@ -208,13 +214,14 @@ def _initial_state(arrays: SceneArrays, config: PlannerConfig, initial_view) -> 
       acquired=jnp.zeros(arrays.num_candidates, bool).at[initial_view].set(True),
       active=everyone, step=jnp.int32(1), done=jnp.asarray(budget <= 1),
       views=jnp.full(budget, -1, jnp.int32).at[0].set(initial_view),
-      deltas=jnp.zeros((budget, num_objects), jnp.float32))
+      deltas=jnp.zeros((budget, num_objects), jnp.float32),
+      updated=jnp.zeros((budget, num_objects), bool).at[0].set(everyone))
 
 
 def _result(state: _State) -> EpisodeResult:
   return EpisodeResult(views=state.views, num_views=state.step, deltas=state.deltas,
-                       active=state.active, acquired=state.acquired, carved=state.carved,
-                       memory=state.memory)
+                       active=state.active, updated=state.updated, acquired=state.acquired,
+                       carved=state.carved, memory=state.memory)
 
 
 @functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))

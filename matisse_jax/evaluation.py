@@ -74,39 +74,47 @@ def scene_config(arrays: SceneArrays, **overrides) -> PlannerConfig:
   return planner_config(**options)
 
 
-def frames_metrics(arrays: SceneArrays, frames, *, max_points: int = DEFAULT_MAX_POINTS):
+def frames_metrics(arrays: SceneArrays, frames, *, carves=None,
+                   max_points: int = DEFAULT_MAX_POINTS):
   """Object-mean metrics of the reconstruction carved by a set of views (jit-able).
 
   Args:
     arrays: the scene's :class:`~matisse_jax.sim.SceneArrays`.
     frames: [K] int32 candidate indices; -1 entries are ignored.
+    carves: optional [K, O] bool, which objects each frame carves (default:
+      all; an episode's frozen objects are not carved any more).
     max_points: static bound on reconstruction points per object.
 
   Returns:
     ``(chamfer_mm, iou, coverage)``, [] float32 each, means over the objects.
   """
-  def body(carved, frame):
-    return jnp.where(frame >= 0, carve(carved, arrays.free_bits[jnp.maximum(frame, 0)]),
-                     carved), None
+  if carves is None:
+    carves = jnp.ones((frames.shape[0], arrays.num_objects), bool)
 
-  carved, _ = jax.lax.scan(body, initial_reconstruction(arrays), frames)
+  def body(carved, frame_carves):
+    frame, mask = frame_carves
+    new = carve(carved, arrays.free_bits[jnp.maximum(frame, 0)])
+    return jnp.where((frame >= 0) & mask[:, None], new, carved), None
+
+  carved, _ = jax.lax.scan(body, initial_reconstruction(arrays), (frames, carves))
   acquired = jnp.zeros(arrays.num_candidates, bool).at[jnp.maximum(frames, 0)].max(frames >= 0)
   metrics = reconstruction_metrics(arrays, carved, acquired, max_points=max_points)
   return tuple(jnp.mean(m) for m in (metrics.chamfer_mm, metrics.iou, metrics.coverage))
 
 
 @functools.partial(jax.jit, static_argnames=("max_points",))
-def _metrics_per_view(arrays: SceneArrays, views, max_points: int):
+def _metrics_per_view(arrays: SceneArrays, views, updated, max_points: int):
   budget = views.shape[0]
   steps = jnp.arange(budget)
   # Row t holds the first t + 1 views (the rest -1).
   prefixes = jnp.where(steps[None, :] <= steps[:, None], views[None, :], -1)
-  values = jax.lax.map(lambda f: frames_metrics(arrays, f, max_points=max_points), prefixes)
+  values = jax.lax.map(lambda f: frames_metrics(arrays, f, carves=updated,
+                                                max_points=max_points), prefixes)
   taken = views >= 0
   return prefixes, tuple(jnp.where(taken, v, jnp.nan) for v in values)
 
 
-def metrics_per_view(arrays: SceneArrays, views, *,
+def metrics_per_view(arrays: SceneArrays, views, *, updated=None,
                      max_points: int = DEFAULT_MAX_POINTS) -> dict[str, jax.Array]:
   """The object-mean metrics after each acquired view of an episode (jit-compiled).
 
@@ -114,6 +122,9 @@ def metrics_per_view(arrays: SceneArrays, views, *,
     arrays: the scene's :class:`~matisse_jax.sim.SceneArrays`.
     views: [B] int acquired candidates in order, -1 after the episode stopped
       (:attr:`~matisse_jax.episode.EpisodeResult.views`).
+    updated: optional [B, O] bool, the objects each view carved
+      (:attr:`~matisse_jax.episode.EpisodeResult.updated`: frozen objects
+      are not carved); default all.
     max_points: static bound on reconstruction points per object.
 
   Returns:
@@ -124,8 +135,13 @@ def metrics_per_view(arrays: SceneArrays, views, *,
   views = jnp.asarray(views)
   _checks.check_integer("views", views)
   _checks.check_shape("views", views, (None,))
+  if updated is None:
+    updated = jnp.ones((views.shape[0], arrays.num_objects), bool)
+  updated = jnp.asarray(updated)
+  _checks.check_bool("updated", updated)
+  _checks.check_shape("updated", updated, (views.shape[0], arrays.num_objects))
   max_points = _checks.check_static_int("max_points", max_points, minimum=1)
-  _, values = _metrics_per_view(arrays, views.astype(jnp.int32), max_points)
+  _, values = _metrics_per_view(arrays, views.astype(jnp.int32), updated, max_points)
   return dict(zip(METRIC_NAMES, values))
 
 
@@ -193,7 +209,8 @@ def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
   runs = []
   for i, seed in enumerate(seeds):
     views = np.asarray(result.views[i])
-    per_view = metrics_per_view(arrays, views, max_points=max_points)
+    per_view = metrics_per_view(arrays, views, updated=result.updated[i],
+                                max_points=max_points)
     count = int(result.num_views[i])
     per_view = {name: [float(v) for v in np.asarray(values)[:count]]
                 for name, values in per_view.items()}

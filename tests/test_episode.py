@@ -228,7 +228,10 @@ def test_frozen_objects_keep_their_reconstruction():
   # Replay: an object is carved by each view until its Delta drops below tau_occ.
   carved = carve_view(initial_reconstruction(arrays), arrays, int(views[0]))
   active = np.ones(arrays.num_objects, bool)
+  updated = np.asarray(result.updated)
+  assert updated[0].all() and not updated[count:].any()
   for step, view in enumerate(views[1:], start=1):
+    np.testing.assert_array_equal(updated[step], active)
     new = np.where(active[:, None], np.asarray(carve_view(carved, arrays, int(view))), carved)
     delta = np.asarray(mj.occupancy_change(jnp.asarray(carved), jnp.asarray(new), batch_dims=1))
     np.testing.assert_allclose(deltas[step], np.where(active, delta, 0.0), rtol=1e-6)

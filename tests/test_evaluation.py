@@ -14,7 +14,7 @@ from hypothesis import given, strategies as st
 import matisse_jax as mj
 from matisse_jax import evaluation
 from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
-                             reconstruction_metrics)
+                             reconstruction_metrics, tabletop_scene)
 
 
 @functools.lru_cache(maxsize=None)
@@ -143,3 +143,33 @@ def test_refined_planner_runs_from_the_seeded_view():
     assert run["metrics_per_view"][name][-1] == pytest.approx(run["metrics"][name], rel=1e-6)
     assert len(run["metrics_per_view"][name]) == len(run["views"])
     assert all(np.isfinite(run["metrics_per_view"][name]))
+
+
+@functools.lru_cache(maxsize=None)
+def _tabletop():
+  scene = tabletop_scene(("025_mug", "011_banana"), seed=2, count=10, width=64, height=48,
+                         grid_size=32, token_grid=8)
+  return precompute(scene, num_samples=128, progress=False)
+
+
+def test_metrics_per_view_leave_frozen_objects_uncarved():
+  arrays = _tabletop()
+  first = evaluation.initial_view(arrays, 0)
+  config = evaluation.scene_config(arrays, budget=5, tau_occ=0.0)
+  probe = mj.run_episode(arrays, config, initial_view=first, planner="matisse-g")
+  # tau_occ between the two objects' first Deltas: one object freezes after view 2.
+  tau = float(np.mean(np.asarray(probe.deltas[1])))
+  config = evaluation.scene_config(arrays, budget=5, tau_occ=tau)
+  result = mj.run_episode(arrays, config, initial_view=first, planner="matisse-g")
+  updated = np.asarray(result.updated)
+  count = int(result.num_views)
+  assert updated[0].all() and not updated[count:].any()
+  assert not updated[:count].all()  # someone froze and was not carved afterwards
+  per_view = evaluation.metrics_per_view(arrays, result.views, updated=result.updated)
+  final = mj.episode_metrics(arrays, result, max_points=4096)
+  for name in evaluation.METRIC_NAMES:
+    np.testing.assert_allclose(per_view[name][count - 1], np.mean(getattr(final, name)),
+                               rtol=1e-5)
+  (run,) = evaluation.run_planner(arrays, "matisse-g", [0], config=config)
+  assert run["metrics"]["chamfer_mm"] == pytest.approx(float(np.mean(final.chamfer_mm)),
+                                                       rel=1e-5)
