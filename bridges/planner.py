@@ -191,8 +191,8 @@ def _generator_device(generator) -> torch.device:
 def plan_with_generator(generator: SparseStructureGenerator,
                         render_view: Callable[[int], object], cameras: mj.Camera, *,
                         cube_center, cube_edge: float, budget: int = 5, first: int = 0,
-                        valid=None, alpha: float = 1.0, lam: float = 0.5, ell: float = 0.5,
-                        metric: str = "euclidean", center=None, tau_occ: float = 0.1,
+                        valid=None, alpha: float = 1.0, lam: float = mj.config.DEFAULT_LAM,
+                        ell: float = 0.5, metric: str = "euclidean", center=None, tau_occ: float = 0.1,
                         memory_depth: int = 5, evidence_backend: str = "jax",
                         on_copy: str = "warn", device: torch.device | None = None,
                         visibility: dict | None = None) -> PlanResult:

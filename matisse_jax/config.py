@@ -60,10 +60,19 @@ class PlannerConfig:
     return jnp.shape(self.alpha)
 
 
+DEFAULT_LAM = 0.75
+"""The exploration strength lambda (not given in the paper), chosen by
+``matisse sweep --grid lam=0,0.25,0.5,0.75,1`` with Matisse-G on the 30
+single-object and the 12 tabletop development scenes (3 seeds, geometric
+stand-in): 0.75 has the lowest Chamfer distance relative to each setting's
+best, averaged over both settings (1.6% above the best on single objects,
+the best on tabletops; lam = 0 is 16% worse on tabletops)."""
+
+
 def planner_config(
     *,
     alpha=1.0,
-    lam=0.5,
+    lam=DEFAULT_LAM,
     ell=0.5,
     gamma=0.9,
     tau_occ=0.1,
@@ -77,9 +86,9 @@ def planner_config(
 ) -> PlannerConfig:
   """Builds a checked :class:`PlannerConfig` (paper defaults, Table 6).
 
-  ``lam`` is not given in the paper; 0.5 is a provisional default until the
-  simulator sweep chooses one. Float arguments may be arrays of one common
-  shape (a batch of configurations for ``vmap``).
+  ``lam`` is not given in the paper; :data:`DEFAULT_LAM` was chosen by a
+  sweep on the development sets (see the constant). Float arguments may be
+  arrays of one common shape (a batch of configurations for ``vmap``).
 
   Returns:
     A :class:`PlannerConfig` whose float leaves are float32 arrays.
