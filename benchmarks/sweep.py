@@ -16,7 +16,11 @@ episodes), with the metrics of every episode. Three ways:
     call, with a host round trip (``jax.device_get`` of the whole state)
     after every step; then the metrics.
 
-(b) and (c) are timed on a subset of the episodes (``--loop-episodes``,
+(d) the same step loop run eagerly, op by op (``jax.disable_jit()``): what
+    an eager implementation without any compilation does; timed on a few
+    episodes only (``--eager-episodes``).
+
+(b), (c) and (d) are timed on a subset of the episodes (``--loop-episodes``,
 ``--step-episodes``: the first configurations, all scenes) and extrapolated
 linearly to the 1920 episodes; the JSON says so. Compile time (first call
 chunk minus a steady chunk) is reported apart from the steady state, and
@@ -140,6 +144,54 @@ def _step_loop(scenes, base, points, seed=0):
   return np.asarray(views)
 
 
+def _eager_loop(scenes, base, points, seed=0):
+  """(d): the step loop of (c) with every operation dispatched eagerly (no jit)."""
+  key = jax.random.PRNGKey(seed)
+  views = []
+  with jax.disable_jit():
+    for point in points:
+      config = planner_config(**{**_statics(base), **point})
+      row = []
+      for arrays in scenes:
+        state = jax.device_get(episode_lib._initial_state(arrays, config,
+                                                          sweep_lib.initial_view(arrays, seed)))
+        for _ in range(config.budget - 1):
+          state = jax.device_get(episode_lib._step(
+              jax.tree_util.tree_map(jnp.asarray, state), arrays, config, key,
+              planner="matisse-g", max_occupied=arrays.num_objects * arrays.num_tokens,
+              method="auto"))
+        result = episode_lib._result(jax.tree_util.tree_map(jnp.asarray, state))
+        block(episode_metrics(arrays, result))
+        row.append(np.asarray(result.views))
+      views.append(row)
+  return np.asarray(views)
+
+
+def _step_loops_only(args):
+  """(c) and (d) on the same few episodes, in one process (their ratio only)."""
+  scenes = _object_arrays(sim.SINGLE_OBJECT_DEV_SET[:args.eager_episodes],
+                          resolution=args.resolution, grid_size=args.grid_size,
+                          token_grid=args.token_grid)
+  base = planner_config(grid_size=args.grid_size, token_grid=args.token_grid, budget=5)
+  _, points = _configs(base, 1)
+  records = [report("load average at start (1 min)", os.getloadavg()[0], "",
+                    note="other processes share this machine's 2 cores")]
+  _, per_c, views_c = _time_loop(_step_loop, scenes, base, points)
+  start = time.perf_counter()
+  views_d = _eager_loop(scenes, base, points)
+  per_d = (time.perf_counter() - start) / len(scenes)
+  np.testing.assert_array_equal(views_c, views_d)
+  records.append(report("c/step loop with host round trips", per_c, "s per episode",
+                        timed_episodes=len(scenes)))
+  records.append(report("d/eager step loop (no jit)", per_d, "s per episode",
+                        timed_episodes=len(scenes)))
+  records.append(report("ratio d/c (seconds per episode)", per_d / per_c, "x"))
+  write_results("sweep_step_loops", records, load_average=os.getloadavg(),
+                resolution=args.resolution, grid_size=args.grid_size,
+                token_grid=args.token_grid, planner="matisse-g",
+                note="geometric stand-in generator; (c) and (d) on the same episodes")
+
+
 def _time_loop(fn, scenes, base, points):
   """(first call s, steady s per episode, views) of a Python-driven loop."""
   start = time.perf_counter()
@@ -257,7 +309,14 @@ def main(argv=None):
   parser.add_argument("--scaling-configs", type=int, default=8)
   parser.add_argument("--scaling-resolution", type=int, default=64)
   parser.add_argument("--no-scaling", action="store_true")
+  parser.add_argument("--eager-episodes", type=int, default=2,
+                      help="episodes timed in (d), the eager step loop")
+  parser.add_argument("--step-loops-only", action="store_true",
+                      help="only time (c) against (d) on --eager-episodes episodes")
   args = parser.parse_args(argv)
+  if args.step_loops_only:
+    _step_loops_only(args)
+    return
 
   records = [report("load average at start (1 min)", os.getloadavg()[0], "",
                     note="other processes share this machine's 2 cores")]
@@ -303,8 +362,17 @@ def main(argv=None):
   records.append(report("c/step loop with host round trips", per_c * episodes,
                         "s (extrapolated)", timed_episodes=len(step_points) * len(scenes),
                         episodes_per_s=round(rate_c, 2), first_call_s=round(first_c, 2)))
+  eager_scenes = scenes[:args.eager_episodes]
+  start = time.perf_counter()
+  views_d = _eager_loop(eager_scenes, base, points[:1])
+  per_d = (time.perf_counter() - start) / len(eager_scenes)
+  np.testing.assert_array_equal(views_d, result.views[0, :1, :len(eager_scenes), 0])
+  rate_d = 1.0 / per_d
+  records.append(report("d/eager step loop (no jit)", per_d * episodes, "s (extrapolated)",
+                        timed_episodes=len(eager_scenes), episodes_per_s=round(rate_d, 3)))
   records.append(report("ratio a/b (episodes per s)", rate_a / rate_b, "x"))
   records.append(report("ratio a/c (episodes per s)", rate_a / rate_c, "x"))
+  records.append(report("ratio a/d (episodes per s)", rate_a / rate_d, "x"))
 
   scaling = {}
   if not args.no_scaling:
