@@ -122,3 +122,20 @@ def planner_config(
   return PlannerConfig(**floats, memory_depth=memory_depth, num_selected=num_selected,
                        horizon=horizon, budget=budget, grid_size=grid_size,
                        token_grid=token_grid, metric=metric)
+
+
+def check_scene_config(arrays, config: PlannerConfig) -> None:
+  """Raises ValueError unless ``config`` is one scalar configuration of a scene's sizes.
+
+  Args:
+    arrays: a :class:`~matisse_jax.sim.SceneArrays` (its static sizes and metric).
+    config: a :class:`PlannerConfig`.
+  """
+  for name in ("grid_size", "token_grid", "metric"):
+    if getattr(config, name) != getattr(arrays, name):
+      raise ValueError(f"config.{name} ({getattr(config, name)!r}) must equal the scene's "
+                       f"arrays.{name} ({getattr(arrays, name)!r})")
+  for name in ("alpha", "lam", "ell", "gamma", "tau_occ"):
+    if jnp.ndim(getattr(config, name)) != 0:
+      raise ValueError(f"config.{name} must be a scalar (vmap over batched configurations), "
+                       f"got shape {jnp.shape(getattr(config, name))}")

@@ -50,6 +50,7 @@ import jax.numpy as jnp
 
 from matisse_jax import _checks
 from matisse_jax.config import PlannerConfig
+from matisse_jax.config import check_scene_config
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.memory import memory_init
 from matisse_jax.memory import memory_update
@@ -269,14 +270,7 @@ def run_episode(arrays: SceneArrays, config: PlannerConfig, *, initial_view, pla
     raise ValueError(f"planner must be one of {PLANNERS}, got {planner!r}")
   if method not in METHODS:
     raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-  for name in ("grid_size", "token_grid", "metric"):
-    if getattr(config, name) != getattr(arrays, name):
-      raise ValueError(f"config.{name} ({getattr(config, name)!r}) must equal the scene's "
-                       f"arrays.{name} ({getattr(arrays, name)!r})")
-  for name in ("alpha", "lam", "ell", "gamma", "tau_occ"):
-    if jnp.ndim(getattr(config, name)) != 0:
-      raise ValueError(f"config.{name} must be a scalar (vmap over batched configurations), "
-                       f"got shape {jnp.shape(getattr(config, name))}")
+  check_scene_config(arrays, config)
   num_objects = arrays.num_objects
   if arrays.object_mask is not None and _checks.is_concrete(arrays.object_mask):
     num_objects = max(1, int(jnp.sum(arrays.object_mask)))

@@ -24,9 +24,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -36,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
+from matisse_jax._io import atomic_write
 from matisse_jax.config import PlannerConfig
 from matisse_jax.config import planner_config
 from matisse_jax.episode import PLANNERS
@@ -302,17 +301,8 @@ def write_json(path, payload) -> Path:
   path = Path(path)
   if path.is_dir():
     raise ValueError(f"the JSON output {str(path)!r} is a directory")
-  path.parent.mkdir(parents=True, exist_ok=True)
-  text = json.dumps(payload, indent=1, allow_nan=True)
-  handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-  try:
-    with os.fdopen(handle, "w") as stream:
-      stream.write(text + "\n")
-    os.replace(temporary, path)
-  except BaseException:
-    os.unlink(temporary)
-    raise
-  return path
+  text = json.dumps(payload, indent=1, allow_nan=True) + "\n"
+  return atomic_write(path, lambda stream: stream.write(text.encode()))
 
 
 ROOM_DEV_SCENES = (("006_mustard_bottle", 0), ("025_mug", 1), ("035_power_drill", 2),

@@ -17,12 +17,12 @@ not import it.
 from __future__ import annotations
 
 import math
-import os
 import pathlib
-import tempfile
 from collections.abc import Mapping, Sequence
 
 import numpy as np
+
+from matisse_jax._io import atomic_write
 
 DEFAULT_NOTE = "geometric stand-in generator"
 """The caption of every figure unless the caller gives ``note=``."""
@@ -141,17 +141,8 @@ def _finish(figure, path: pathlib.Path, *, title: str, note: str) -> pathlib.Pat
   if title:
     figure.suptitle(title)
   figure.text(0.995, 0.005, note, ha="right", va="bottom", fontsize=7, color="0.35")
-  path.parent.mkdir(parents=True, exist_ok=True)
-  handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-  try:
-    with os.fdopen(handle, "wb") as stream:
-      figure.savefig(stream, format=path.suffix.lower()[1:], dpi=figure.dpi)
-    os.replace(temporary, path)
-  except BaseException:
-    if os.path.exists(temporary):
-      os.remove(temporary)
-    raise
-  return path
+  return atomic_write(path, lambda stream: figure.savefig(
+      stream, format=path.suffix.lower()[1:], dpi=figure.dpi))
 
 
 def _colors(count: int) -> list:

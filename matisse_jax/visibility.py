@@ -250,7 +250,6 @@ def compact_visibility(cameras: Camera, points, occupied, token_size, *, max_occ
     jax.jit, static_argnames=("max_occupied", "buffer_size", "splats", "footprint_scale"))
 def _visible_tokens_batched(cameras, points, occupied, token_size, *, max_occupied,
                             buffer_size, splats, footprint_scale):
-  num_points = points.shape[0]
   index, compact_visible = compact_visibility(
       cameras, points, occupied, token_size, max_occupied=max_occupied,
       buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)

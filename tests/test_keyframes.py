@@ -4,7 +4,6 @@ selection against step-by-step replays, and the plateau fit against scipy."""
 import dataclasses
 import functools
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

@@ -22,10 +22,8 @@ world coordinates back, ``.dump()`` the viewer's.
 
 from __future__ import annotations
 
-import os
 import pathlib
 import re
-import tempfile
 from collections.abc import Mapping
 
 import numpy as np
@@ -33,6 +31,7 @@ import trimesh
 from trimesh.visual import TextureVisuals
 from trimesh.visual.material import PBRMaterial
 
+from matisse_jax._io import atomic_write
 from matisse_jax.candidates import cameras_looking_at
 from matisse_jax.sim.scene import Scene
 
@@ -152,17 +151,7 @@ def scene_glb(path, scene: Scene, views_by_planner=None, *, positions=None,
                   fallback_depth, transform)
 
   data = glb.export(file_type="glb")
-  path.parent.mkdir(parents=True, exist_ok=True)
-  handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-  try:
-    with os.fdopen(handle, "wb") as stream:
-      stream.write(data)
-    os.replace(temporary, path)
-  except BaseException:
-    if os.path.exists(temporary):
-      os.remove(temporary)
-    raise
-  return path
+  return atomic_write(path, lambda stream: stream.write(data))
 
 
 def _add_frusta(glb, planner, frusta, color, scene, target, frustum_depth, fallback_depth,

@@ -36,6 +36,7 @@ from matisse_jax import _checks
 from matisse_jax import refine as refine_lib
 from matisse_jax.camera import Camera
 from matisse_jax.config import PlannerConfig
+from matisse_jax.config import check_scene_config
 from matisse_jax.memory import memory_init, memory_update, total_evidence
 from matisse_jax.scoring import exploration_factor, greedy_select, scene_gains
 from matisse_jax.search import receding_horizon
@@ -296,14 +297,7 @@ def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig
     raise ValueError(f"planner must be one of {REFINED_PLANNERS}, got {planner!r}")
   if arrays.num_candidates != scene.num_candidates or arrays.num_objects != scene.num_objects:
     raise ValueError("arrays must be the precomputed arrays of scene")
-  for name in ("grid_size", "token_grid", "metric"):
-    if getattr(config, name) != getattr(arrays, name):
-      raise ValueError(f"config.{name} ({getattr(config, name)!r}) must equal the scene's "
-                       f"arrays.{name} ({getattr(arrays, name)!r})")
-  for name in ("alpha", "lam", "ell", "gamma", "tau_occ"):
-    if jnp.ndim(getattr(config, name)) != 0:
-      raise ValueError(f"config.{name} must be a scalar, got shape "
-                       f"{jnp.shape(getattr(config, name))}")
+  check_scene_config(arrays, config)
   initial_view = _checks.check_static_int("initial_view", initial_view, minimum=0)
   if initial_view >= arrays.num_candidates or not bool(arrays.valid[initial_view]):
     raise ValueError(f"initial_view must be the index of a valid candidate in "
