@@ -151,3 +151,11 @@ def test_greedy_demo_example_prints_each_step():
   assert [int(row[0]) for row in steps] == [0, 1, 2]
   chosen = [int(row[1]) for row in steps]
   assert len(set(chosen)) == 3 and f"views chosen: {sorted(chosen)}" in result.stdout
+
+
+def test_torch_bridge_demo_example_runs():
+  pytest.importorskip("torch")
+  result = subprocess.run([sys.executable, "-m", "examples.torch_bridge_demo", "--budget", "2"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
+  assert result.returncode == 0, result.stderr
+  assert "copies: 0" in result.stdout and "selected [" in result.stdout
