@@ -85,7 +85,8 @@ def frames_metrics(arrays: SceneArrays, frames, *, carves=None,
     max_points: static bound on reconstruction points per object.
 
   Returns:
-    ``(chamfer_mm, iou, coverage)``, [] float32 each, means over the objects.
+    ``(chamfer_mm, iou, coverage)``, [] float32 each, means over the real
+    (not padded) objects.
   """
   if carves is None:
     carves = jnp.ones((frames.shape[0], arrays.num_objects), bool)
@@ -98,7 +99,10 @@ def frames_metrics(arrays: SceneArrays, frames, *, carves=None,
   carved, _ = jax.lax.scan(body, initial_reconstruction(arrays), (frames, carves))
   acquired = jnp.zeros(arrays.num_candidates, bool).at[jnp.maximum(frames, 0)].max(frames >= 0)
   metrics = reconstruction_metrics(arrays, carved, acquired, max_points=max_points)
-  return tuple(jnp.mean(m) for m in (metrics.chamfer_mm, metrics.iou, metrics.coverage))
+  real = arrays.real_objects  # padded objects (NaN metrics) do not count
+  count = jnp.maximum(jnp.sum(real), 1)
+  return tuple(jnp.sum(jnp.where(real, m, 0.0)) / count
+               for m in (metrics.chamfer_mm, metrics.iou, metrics.coverage))
 
 
 @functools.partial(jax.jit, static_argnames=("max_points",))

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, strategies as st
 
 import matisse_jax as mj
-from matisse_jax import evaluation
+from matisse_jax import evaluation, sim
 from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
                              reconstruction_metrics, tabletop_scene)
 
@@ -173,3 +173,15 @@ def test_metrics_per_view_leave_frozen_objects_uncarved():
   (run,) = evaluation.run_planner(arrays, "matisse-g", [0], config=config)
   assert run["metrics"]["chamfer_mm"] == pytest.approx(float(np.mean(final.chamfer_mm)),
                                                        rel=1e-5)
+
+
+def test_metrics_per_view_ignore_padded_objects():
+  arrays = _tabletop()
+  padded = sim.pad_objects(arrays, arrays.num_objects + 2)
+  valid = np.flatnonzero(np.asarray(arrays.valid))
+  views = np.array([valid[0], valid[3], -1])
+  plain = evaluation.metrics_per_view(arrays, views)
+  extra = evaluation.metrics_per_view(padded, views)
+  for name in evaluation.METRIC_NAMES:
+    np.testing.assert_allclose(extra[name][:2], plain[name][:2], rtol=1e-6)
+    assert np.all(np.isfinite(np.asarray(extra[name][:2])))
