@@ -6,7 +6,9 @@ episodes), with the metrics of every episode. Three ways:
 
 (a) :func:`matisse_jax.sweep.sweep`: one call, sharded over the available
     devices, in chunks of 320 episodes (6 runs of one compiled program; all
-    1920 episodes in one chunk would need ~29 GB at Q = 4096);
+    1920 episodes in one chunk would need ~29 GB at Q = 4096); also timed
+    with ``max_occupied="auto"`` (a smaller depth buffer with an exact
+    fallback; the ``matisse sweep`` default);
 (b) a Python loop over configurations and scenes calling
     :func:`~matisse_jax.episode.run_episode` and
     :func:`~matisse_jax.episode.episode_metrics` (each jit-compiled once and
@@ -341,6 +343,19 @@ def main(argv=None):
                         compile_s=round(durations[0] - steady_chunk, 2),
                         chunks=len(durations), chunk_size=args.chunk_size,
                         devices=len(jax.devices()), peak_rss_gb=round(rss_gb, 2)))
+  stamps = [time.perf_counter()]
+  auto = sweep_lib.sweep(scenes, configs, chunk_size=args.chunk_size, max_occupied="auto",
+                         progress=lambda count: stamps.append(time.perf_counter()))
+  auto_chunks = np.diff(stamps)
+  auto_steady = (float(np.median(auto_chunks[1:])) if len(auto_chunks) > 1
+                 else float(auto_chunks[0])) * len(auto_chunks)
+  same_views = float(np.mean(np.all(auto.views == result.views, axis=-1)))
+  records.append(report("a-auto/sweep one call, max_occupied='auto'", auto_steady,
+                        "s (steady)", episodes=episodes,
+                        episodes_per_s=round(episodes / auto_steady, 2),
+                        first_call_s=round(auto_chunks.sum(), 2),
+                        fallback_chunks=auto.fallback_chunks,
+                        share_of_episodes_with_the_same_views=round(same_views, 4)))
   small, _ = _configs(base, 2)
   cold, warm = _second_process(scenes[:2], small, 4)
   records.append(report("compile/first call, fresh process, cold cache", cold, "s",
@@ -373,6 +388,9 @@ def main(argv=None):
   records.append(report("ratio a/b (episodes per s)", rate_a / rate_b, "x"))
   records.append(report("ratio a/c (episodes per s)", rate_a / rate_c, "x"))
   records.append(report("ratio a/d (episodes per s)", rate_a / rate_d, "x"))
+  records.append(report("ratio a-auto/a (episodes per s)", steady / auto_steady, "x"))
+  records.append(report("ratio a-auto/c (episodes per s)", (episodes / auto_steady) / rate_c,
+                        "x", note="(c) keeps the full buffer"))
 
   scaling = {}
   if not args.no_scaling:

@@ -97,6 +97,10 @@ class EpisodeResult:
     carved: [O, G^3] bool final carved reconstruction.
     memory: :class:`~matisse_jax.EvidenceMemory` with fields [O, Q, D], the
       final evidence memory of every object.
+    max_occluders: [] int32 the most occluding tokens (exposed occupied
+      tokens of all objects) the depth buffer had to hold at a planning
+      step (0 for planners without one). The gains were exact, no token
+      dropped, iff it is at most ``max_occupied``.
   """
 
   views: jax.Array  # [B]
@@ -107,6 +111,7 @@ class EpisodeResult:
   acquired: jax.Array  # [N]
   carved: jax.Array  # [O, G^3]
   memory: EvidenceMemory  # [O, Q, D]
+  max_occluders: jax.Array  # []
 
 
 class _State(NamedTuple):
@@ -121,6 +126,7 @@ class _State(NamedTuple):
   views: jax.Array  # [B] int32
   deltas: jax.Array  # [B, O] float32
   updated: jax.Array  # [B, O] bool
+  max_occluders: jax.Array  # [] int32
 
 
 def _observe(memory, carved, arrays: SceneArrays, view, update):
@@ -137,51 +143,54 @@ def _observe(memory, carved, arrays: SceneArrays, view, update):
 
 
 def _gains(arrays: SceneArrays, occupied, uncertainty, active, max_occupied):
-  """[N] object-balanced scene gains of every candidate."""
+  """[N] object-balanced scene gains of every candidate, and [] the occluder count."""
   grid = arrays.token_grid
   occluders = exposed_tokens(occupied.reshape(-1, grid, grid, grid)).reshape(occupied.shape)
-  return scene_gains(arrays.cameras, arrays.token_centers, occupied, uncertainty, active,
-                     token_size=arrays.token_size, occluders=occluders,
-                     max_occupied=max_occupied)
+  gains = scene_gains(arrays.cameras, arrays.token_centers, occupied, uncertainty, active,
+                      token_size=arrays.token_size, occluders=occluders,
+                      max_occupied=max_occupied)
+  return gains, jnp.sum(occluders).astype(jnp.int32)
 
 
 def _choose(state: _State, arrays: SceneArrays, config: PlannerConfig, key, *, planner: str,
             max_occupied: int, method: str):
-  """The next view of ``planner`` (-1 when no valid unacquired candidate is left)."""
+  """The next view of ``planner`` (-1 when none is left) and the buffer's occluder count."""
+  no_buffer = jnp.int32(0)
   allowed = arrays.valid & ~state.acquired
   if planner == "random":
     logits = jnp.where(allowed, 0.0, -jnp.inf)
     choice = jax.random.categorical(jax.random.fold_in(key, state.step), logits)
-    return jnp.where(jnp.any(allowed), choice.astype(jnp.int32), jnp.int32(-1))
+    return jnp.where(jnp.any(allowed), choice.astype(jnp.int32), jnp.int32(-1)), no_buffer
   if planner == "oracle":
     seen = jnp.any(arrays.observed & state.acquired[:, None, None], axis=0)  # [O, S]
     gains = jnp.sum(arrays.observed & ~seen[None], axis=(1, 2)).astype(jnp.float32)
-    return greedy_select(gains, allowed)
+    return greedy_select(gains, allowed), no_buffer
   factor = exploration_factor(arrays.positions, arrays.positions, state.acquired,
                               lam=config.lam, ell=config.ell, metric=arrays.metric,
                               center=arrays.target)
   if planner == "no-ig":
-    return greedy_select(factor, allowed)
+    return greedy_select(factor, allowed), no_buffer
   occupied = reconstruction_tokens(state.carved, arrays)  # [O, Q]
   accumulated = total_evidence(state.memory)  # [O, Q]
   if planner in ("occupancy-f", "occupancy-rh"):
     uncertainty = (accumulated <= 0).astype(jnp.float32)
   else:
     uncertainty = evidential_uncertainty(accumulated, config.alpha)
-  gains = _gains(arrays, occupied, uncertainty, state.active, max_occupied)
+  gains, count = _gains(arrays, occupied, uncertainty, state.active, max_occupied)
   if planner == "no-exploration":
-    return greedy_select(gains, allowed)
+    return greedy_select(gains, allowed), count
   if planner in ("matisse-rh", "occupancy-rh"):
     result = receding_horizon(gains, arrays.positions, arrays.positions, state.acquired,
                               allowed, horizon=config.horizon, gamma=config.gamma,
                               lam=config.lam, ell=config.ell, metric=arrays.metric,
                               center=arrays.target, method=method)
-    return result.first.astype(jnp.int32)
-  return greedy_select(gains * factor, allowed)  # matisse-g, occupancy-f
+    return result.first.astype(jnp.int32), count
+  return greedy_select(gains * factor, allowed), count  # matisse-g, occupancy-f
 
 
 def _step(state: _State, arrays: SceneArrays, config: PlannerConfig, key, **options):
-  choice = _choose(state, arrays, config, key, **options)
+  choice, occluders = _choose(state, arrays, config, key, **options)
+  max_occluders = jnp.maximum(state.max_occluders, jnp.where(state.done, 0, occluders))
   take = ~state.done & (choice >= 0)
   view = jnp.maximum(choice, 0)
   update = state.active & take
@@ -197,7 +206,8 @@ def _step(state: _State, arrays: SceneArrays, config: PlannerConfig, key, **opti
   acquired = state.acquired.at[view].set(state.acquired[view] | take)
   done = state.done | ~take | ~jnp.any(active) | (step >= state.views.shape[0])
   return _State(memory=memory, carved=carved, acquired=acquired, active=active, step=step,
-                done=done, views=views, deltas=deltas, updated=updated)
+                done=done, views=views, deltas=deltas, updated=updated,
+                max_occluders=max_occluders)
 
 
 def _initial_state(arrays: SceneArrays, config: PlannerConfig, initial_view) -> _State:
@@ -216,13 +226,15 @@ def _initial_state(arrays: SceneArrays, config: PlannerConfig, initial_view) -> 
       active=everyone, step=jnp.int32(1), done=jnp.asarray(budget <= 1),
       views=jnp.full(budget, -1, jnp.int32).at[0].set(initial_view),
       deltas=jnp.zeros((budget, num_objects), jnp.float32),
-      updated=jnp.zeros((budget, num_objects), bool).at[0].set(everyone))
+      updated=jnp.zeros((budget, num_objects), bool).at[0].set(everyone),
+      max_occluders=jnp.int32(0))
 
 
 def _result(state: _State) -> EpisodeResult:
   return EpisodeResult(views=state.views, num_views=state.step, deltas=state.deltas,
                        active=state.active, updated=state.updated, acquired=state.acquired,
-                       carved=state.carved, memory=state.memory)
+                       carved=state.carved, memory=state.memory,
+                       max_occluders=state.max_occluders)
 
 
 @functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))

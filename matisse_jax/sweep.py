@@ -74,6 +74,10 @@ from matisse_jax.sim.metrics import reconstruction_metrics
 SWEPT = ("alpha", "lam", "ell", "gamma", "tau_occ")  # the sweepable float leaves
 DEFAULT_CHUNK_SIZE = 256  # episodes per compiled call
 METRICS_BATCH = 16  # reconstructions per call of the metrics program
+AUTO_OCCLUDER_SHARE = 0.375
+"""``max_occupied="auto"``: the depth buffer first holds this share of each
+real object's Q tokens (1536 of 4096; the shell of a full 16^3 grid has
+1352 exposed tokens, carved reconstructions fewer)."""
 CACHE_ENV = "MATISSE_JAX_CACHE_DIR"
 DEFAULT_CACHE_DIR = Path("~/.cache/matisse_jax/jax_compilation_cache")
 BATCH_AXIS = "batch"
@@ -180,6 +184,8 @@ class SweepResult:
       final memories with ``keep_memory=True``, else None.
     planners: static tuple of the P planners.
     seeds: static tuple of the K seeds.
+    fallback_chunks: static number of chunks (of this call) that
+      ``max_occupied="auto"`` ran again with the full buffer.
   """
 
   views: np.ndarray  # [P, C, S, K, B]
@@ -191,6 +197,7 @@ class SweepResult:
   memory: EvidenceMemory | None  # [P, C, S, K, O, Q, D]
   planners: tuple = dataclasses.field(metadata=dict(static=True))
   seeds: tuple = dataclasses.field(metadata=dict(static=True))
+  fallback_chunks: int = dataclasses.field(default=0, metadata=dict(static=True))
 
 
 def _mesh(devices) -> Mesh:
@@ -211,7 +218,7 @@ def _compiled_plan(mesh: Mesh, planner: str, max_occupied: int, method: str,
     result = run_episode(arrays, config, initial_view=view, planner=planner, key=key,
                          max_occupied=max_occupied, method=method)
     out = dict(views=result.views, num_views=result.num_views, carved=result.carved,
-               acquired=result.acquired)
+               acquired=result.acquired, max_occluders=result.max_occluders)
     if keep_memory:
       out.update(memory_evidence=result.memory.evidence, memory_frames=result.memory.frames)
     return out
@@ -315,7 +322,7 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
           seeds: Sequence[int] = (0,), chunk_size: int = DEFAULT_CHUNK_SIZE, devices=None,
           checkpoint_dir=None, resume: bool = False,
           max_to_keep: int = checkpoint_lib.DEFAULT_MAX_TO_KEEP, keep_memory: bool = False,
-          max_occupied: int | None = None, method: str = "auto",
+          max_occupied: int | str | None = None, method: str = "auto",
           max_points: int = DEFAULT_MAX_POINTS,
           progress: Callable[[int], None] | None = None,
           scene_names: Sequence[str] | None = None) -> SweepResult:
@@ -343,8 +350,14 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
     max_to_keep: checkpoints kept.
     keep_memory: also return (and checkpoint) every final evidence memory.
     max_occupied: static bound on the occluding tokens (see
-      :func:`~matisse_jax.episode.run_episode`); default the largest real
-      object count times Q, which never drops a token.
+      :func:`~matisse_jax.episode.run_episode`); default (None) the largest
+      real object count times Q, which never drops a token. ``"auto"``: a
+      chunk first runs with :data:`AUTO_OCCLUDER_SHARE` of that bound (about
+      2.5x faster at Q = 4096); if any of its episodes needed more
+      (``EpisodeResult.max_occluders``), the chunk runs again with the full
+      bound. No token is ever dropped; the gains are then summed over fewer
+      buffer slots, so they may differ from the default in the last float
+      bits (and a view choice only on an exact near-tie).
     method: static search method of the receding-horizon planners.
     max_points: static bound on the reconstruction points of the metrics.
     progress: called with the number of episodes done after every chunk.
@@ -390,8 +403,17 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
   object_mask = np.asarray(stacked.real_objects)
   num_configs, (num_scenes, num_objects) = configs.batch_shape[0], object_mask.shape
   num_tokens = stacked.num_tokens
+  full_bound = int(object_mask.sum(axis=1).max()) * num_tokens
+  fallback_bound = None
   if max_occupied is None:
-    max_occupied = int(object_mask.sum(axis=1).max()) * num_tokens
+    max_occupied = full_bound
+  elif max_occupied == "auto":
+    per_object = -(-int(AUTO_OCCLUDER_SHARE * num_tokens) // 64) * 64
+    max_occupied = min(full_bound, per_object * int(object_mask.sum(axis=1).max()))
+    fallback_bound = full_bound if max_occupied < full_bound else None
+  elif isinstance(max_occupied, bool) or not isinstance(max_occupied, (int, np.integer)) \
+      or max_occupied < 1:
+    raise ValueError(f"max_occupied must be None, 'auto' or an int >= 1, got {max_occupied!r}")
   starts = np.asarray([[initial_view(scene_at(stacked, s), seed) for seed in seeds]
                        for s in range(num_scenes)], np.int32)  # [S, K]
   keys = np.stack([np.asarray(jax.random.PRNGKey(seed)) for seed in seeds])  # [K, 2]
@@ -417,9 +439,10 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
   results = {name: np.zeros((len(planners), num_episodes) + shape, dtype)
              for name, (shape, dtype) in shapes.items()}
 
-  options = dict(chunk=chunk, keep_memory=bool(keep_memory), max_occupied=max_occupied,
-                 method=method, max_points=max_points)
+  options = dict(chunk=chunk, keep_memory=bool(keep_memory), max_occupied=int(max_occupied),
+                 fallback=fallback_bound, method=method, max_points=max_points)
   completed = 0
+  fallback_chunks = 0
   store = None
   if checkpoint_dir is not None:
     description = dict(planners=list(planners), seeds=list(seeds), configs=num_configs,
@@ -451,12 +474,18 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
       episodes = np.arange(begin, begin + chunk)
       real = episodes < num_episodes
       episodes = np.where(real, episodes, 0)
+      inputs = (stacked_on_mesh, configs_on_mesh,
+                _put(mesh, config_index[episodes], batch),
+                _put(mesh, scene_index[episodes], batch),
+                _put(mesh, starts[scene_index[episodes], seed_index[episodes]], batch),
+                _put(mesh, keys[seed_index[episodes]], batch))
       plan = _compiled_plan(mesh, planners[p], max_occupied, method, bool(keep_memory))
-      out = _get(plan(stacked_on_mesh, configs_on_mesh,
-                      _put(mesh, config_index[episodes], batch),
-                      _put(mesh, scene_index[episodes], batch),
-                      _put(mesh, starts[scene_index[episodes], seed_index[episodes]], batch),
-                      _put(mesh, keys[seed_index[episodes]], batch)))
+      out = _get(plan(*inputs))
+      if fallback_bound is not None and np.any(out["max_occluders"][real] > max_occupied):
+        plan = _compiled_plan(mesh, planners[p], fallback_bound, method, bool(keep_memory))
+        out = _get(plan(*inputs))
+        fallback_chunks += 1
+      out.pop("max_occluders")
       carved, acquired = out.pop("carved")[real], out.pop("acquired")[real]
       out.update(_chunk_metrics(mesh, stacked_on_mesh, scene_index[episodes[real]], carved,
                                 acquired, max_points, metrics_batch))
@@ -471,10 +500,11 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
     if store is not None:
       store.close()
   return _result(results, planners, seeds, starts, object_mask,
-                 (num_configs, num_scenes, len(seeds)))
+                 (num_configs, num_scenes, len(seeds)), fallback_chunks)
 
 
-def _result(results, planners, seeds, starts, object_mask, grid) -> SweepResult:
+def _result(results, planners, seeds, starts, object_mask, grid,
+            fallback_chunks: int) -> SweepResult:
   shaped = {name: value.reshape((len(planners),) + grid + value.shape[2:])
             for name, value in results.items()}
   object_metrics = ReconstructionMetrics(**{name: shaped[name] for name in _METRIC_NAMES})
@@ -490,7 +520,8 @@ def _result(results, planners, seeds, starts, object_mask, grid) -> SweepResult:
     memory = EvidenceMemory(evidence=shaped["memory_evidence"], frames=shaped["memory_frames"])
   return SweepResult(views=shaped["views"], num_views=shaped["num_views"], initial_views=starts,
                      object_metrics=object_metrics, metrics=metrics, object_mask=object_mask,
-                     memory=memory, planners=tuple(planners), seeds=tuple(seeds))
+                     memory=memory, planners=tuple(planners), seeds=tuple(seeds),
+                     fallback_chunks=fallback_chunks)
 
 
 def summary(result: SweepResult) -> dict[str, np.ndarray]:

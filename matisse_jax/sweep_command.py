@@ -87,6 +87,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--grid-size", type=int, default=64, help="occupancy grid G")
   parser.add_argument("--token-grid", type=int, default=16, help="token grid T (Q = T^3)")
   parser.add_argument("--samples", type=int, default=4096, help="true surface samples")
+  parser.add_argument("--exact-buffer", action="store_true",
+                      help="always size the depth buffer for every token (bit-identical to "
+                           "run_episode); default: max_occupied='auto', a smaller buffer with "
+                           "an exact fallback (see matisse_jax.sweep.sweep)")
   parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -328,7 +332,8 @@ def _run(args) -> int:
     result = sweep_lib.sweep(arrays, configs, planners=planners, seeds=seeds,
                              chunk_size=args.chunk_size, checkpoint_dir=args.checkpoint,
                              resume=args.resume, max_to_keep=args.keep, progress=bar.update,
-                             scene_names=names)
+                             scene_names=names,
+                             max_occupied=None if args.exact_buffer else "auto")
   except ValueError as error:
     raise UsageError(str(error)) from None
   finally:

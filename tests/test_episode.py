@@ -252,3 +252,18 @@ def test_vmap_over_keys_and_initial_views_equals_a_loop():
     single = run_episode(arrays, config, initial_view=int(starts[i]), planner="random",
                          key=keys[i])
     np.testing.assert_array_equal(batched[i], single.views)
+
+
+@pytest.mark.parametrize("planner", ["matisse-g", "random"])
+def test_max_occluders_is_the_largest_buffer_of_the_planning_steps(planner):
+  arrays = _arrays()
+  result = _episode(planner)
+  views = np.asarray(result.views)[:int(result.num_views)]
+  carved, counts = initial_reconstruction(arrays), []
+  t = arrays.token_grid
+  for view in views[:-1]:  # the reconstruction each planning step saw
+    carved = carve_view(carved, arrays, int(view))
+    occupied = reconstruction_tokens(carved, arrays)
+    counts.append(int(mj.exposed_tokens(occupied.reshape(-1, t, t, t)).sum()))
+  expected = max(counts) if planner == "matisse-g" else 0  # random builds no buffer
+  assert int(result.max_occluders) == expected

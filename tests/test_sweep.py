@@ -278,3 +278,23 @@ def test_the_sweep_command_rejects_a_degenerate_mesh(tmp_path, capsys):
                              "--no-compile-cache", "--json", str(out / "out.json")])
   assert code == 2 and "flat" in capsys.readouterr().err
   assert list(out.iterdir()) == []
+
+
+@pytest.mark.parametrize("share", [0.01, 1.0, sweep_lib.AUTO_OCCLUDER_SHARE])
+def test_auto_buffer_bound_falls_back_and_equals_the_full_bound(share, monkeypatch):
+  monkeypatch.setattr(sweep_lib, "AUTO_OCCLUDER_SHARE", share)
+  configs, _ = sweep_lib.config_grid(_base(), **GRID)
+  auto = sweep_lib.sweep(_scenes(), configs, planners=("matisse-g",), seeds=SEEDS,
+                         chunk_size=5, max_occupied="auto")
+  exact = _sweep(planners=PLANNERS)
+  np.testing.assert_array_equal(auto.views[0], exact.views[0])
+  for name in METRICS:
+    np.testing.assert_array_equal(getattr(auto.metrics, name)[0],
+                                  getattr(exact.metrics, name)[0])
+  chunks = -(-auto.views[0].size // auto.views.shape[-1] // 5)
+  if share == 0.01:  # 64 buffer slots per object: every chunk overflows and reruns
+    assert auto.fallback_chunks == chunks
+  elif share == 1.0:  # the full bound: nothing to fall back to
+    assert auto.fallback_chunks == 0
+  with pytest.raises(ValueError, match="max_occupied"):
+    sweep_lib.sweep(_scenes(), configs, max_occupied="small")
