@@ -126,39 +126,22 @@ def _STEP(state, arrays, config, key, *, planner, max_occupied, method):
 _INIT = jax.jit(episode_lib._initial_state)
 
 
-def _step_loop(scenes, base, points, seed=0):
-  """(c): one jitted planning step per call, a host round trip after every step."""
-  key = jax.random.PRNGKey(seed)
-  views = []
-  for point in points:
-    config = planner_config(**{**_statics(base), **point})
-    row = []
-    for arrays in scenes:
-      state = jax.device_get(_INIT(arrays, config, sweep_lib.initial_view(arrays, seed)))
-      for _ in range(config.budget - 1):
-        state = jax.device_get(_STEP(state, arrays, config, key, planner="matisse-g",
-                                     max_occupied=arrays.num_objects * arrays.num_tokens,
-                                     method="auto"))
-      result = episode_lib._result(jax.tree_util.tree_map(jnp.asarray, state))
-      block(episode_metrics(arrays, result))
-      row.append(np.asarray(result.views))
-    views.append(row)
-  return np.asarray(views)
+def _step_loop(scenes, base, points, seed=0, *, eager=False):
+  """(c): one jitted planning step per call, a host round trip after every step.
 
-
-def _eager_loop(scenes, base, points, seed=0):
-  """(d): the step loop of (c) with every operation dispatched eagerly (no jit)."""
+  With ``eager``, (d): the same loop with every operation dispatched eagerly (no jit).
+  """
   key = jax.random.PRNGKey(seed)
+  init, step = (episode_lib._initial_state, episode_lib._step) if eager else (_INIT, _STEP)
   views = []
-  with jax.disable_jit():
+  with jax.disable_jit(eager):
     for point in points:
       config = planner_config(**{**_statics(base), **point})
       row = []
       for arrays in scenes:
-        state = jax.device_get(episode_lib._initial_state(arrays, config,
-                                                          sweep_lib.initial_view(arrays, seed)))
+        state = jax.device_get(init(arrays, config, sweep_lib.initial_view(arrays, seed)))
         for _ in range(config.budget - 1):
-          state = jax.device_get(episode_lib._step(
+          state = jax.device_get(step(
               jax.tree_util.tree_map(jnp.asarray, state), arrays, config, key,
               planner="matisse-g", max_occupied=arrays.num_objects * arrays.num_tokens,
               method="auto"))
@@ -180,7 +163,7 @@ def _step_loops_only(args):
                     note="other processes share this machine's 2 cores")]
   _, per_c, views_c = _time_loop(_step_loop, scenes, base, points)
   start = time.perf_counter()
-  views_d = _eager_loop(scenes, base, points)
+  views_d = _step_loop(scenes, base, points, eager=True)
   per_d = (time.perf_counter() - start) / len(scenes)
   np.testing.assert_array_equal(views_c, views_d)
   records.append(report("c/step loop with host round trips", per_c, "s per episode",
@@ -379,7 +362,7 @@ def main(argv=None):
                         episodes_per_s=round(rate_c, 2), first_call_s=round(first_c, 2)))
   eager_scenes = scenes[:args.eager_episodes]
   start = time.perf_counter()
-  views_d = _eager_loop(eager_scenes, base, points[:1])
+  views_d = _step_loop(eager_scenes, base, points[:1], eager=True)
   per_d = (time.perf_counter() - start) / len(eager_scenes)
   np.testing.assert_array_equal(views_d, result.views[0, :1, :len(eager_scenes), 0])
   rate_d = 1.0 / per_d
