@@ -42,7 +42,7 @@ def main(argv=None):
                            grid_size=args.grid_size, token_grid=args.token_grid)
   arrays = sim.precompute(scene, progress=False)
   records = [report("precompute", time.perf_counter() - start, "s", object=args.object)]
-  config = planner_config(grid_size=args.grid_size, token_grid=args.token_grid, tau_occ=0.0)
+  config = planner_config(tau_occ=0.0)
   first = int(np.flatnonzero(np.asarray(arrays.valid))[0])
   key = jax.random.PRNGKey(0)
   for planner in PLANNERS:
@@ -56,8 +56,7 @@ def main(argv=None):
                           budget=config.budget))
   lams = jnp.linspace(0.0, 1.0, args.configs)
   batch = planner_config(lam=lams, alpha=jnp.ones_like(lams), ell=jnp.full_like(lams, 0.5),
-                         gamma=jnp.full_like(lams, 0.9), tau_occ=jnp.zeros_like(lams),
-                         grid_size=args.grid_size, token_grid=args.token_grid)
+                         gamma=jnp.full_like(lams, 0.9), tau_occ=jnp.zeros_like(lams))
   sweep = jax.jit(jax.vmap(lambda c: run_episode(arrays, c, initial_view=first,
                                                  planner="matisse-g")))
   steady = time_steady(sweep, batch, repeats=args.repeats, warmup=1)

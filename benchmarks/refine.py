@@ -46,8 +46,7 @@ def _episodes(setting, name, scene, seeds, args, taus):
   rows = []
   valid = np.flatnonzero(scene.valid)
   for tau, seed in ((tau, seed) for tau in taus for seed in seeds):
-    config = planner_config(grid_size=scene.grid_size, token_grid=scene.token_grid,
-                            metric=scene.metric, ell=float(arrays.ell), lam=args.lam,
+    config = planner_config(ell=float(arrays.ell), lam=args.lam,
                             tau_occ=tau, budget=args.budget)
     first = int(np.random.default_rng(seed).choice(valid))
     for variant, use in (("discrete", False), ("refined", True)):

@@ -11,7 +11,7 @@ episodes), with the metrics of every episode. Three ways:
     fallback; the ``matisse sweep`` default);
 (b) a Python loop over configurations and scenes calling
     :func:`~matisse_jax.episode.run_episode` and
-    :func:`~matisse_jax.episode.episode_metrics` (each jit-compiled once and
+    :func:`~matisse_jax.sim.episode_metrics` (each jit-compiled once and
     cached), one episode per call;
 (c) a Python-driven step loop, the way an eager torch implementation runs:
     one jit-compiled planning step (choose, observe, test stability) per
@@ -60,7 +60,8 @@ from matisse_jax import episode as episode_lib
 from matisse_jax import planner_config
 from matisse_jax import sim
 from matisse_jax import sweep as sweep_lib
-from matisse_jax.episode import episode_metrics, run_episode
+from matisse_jax.episode import run_episode
+from matisse_jax.sim.metrics import episode_metrics
 
 ALPHAS = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
 LAMS = (0.0, 0.15, 0.3, 0.45, 0.6, 0.75, 0.9, 1.0)
@@ -112,8 +113,7 @@ def _loop(scenes, base, points, seed=0):
 
 
 def _statics(config):
-  return dict(grid_size=config.grid_size, token_grid=config.token_grid, budget=config.budget,
-              horizon=config.horizon, metric=config.metric)
+  return dict(budget=config.budget, horizon=config.horizon)
 
 
 @functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))
@@ -157,7 +157,7 @@ def _step_loops_only(args):
   scenes = _object_arrays(sim.SINGLE_OBJECT_DEV_SET[:args.eager_episodes],
                           resolution=args.resolution, grid_size=args.grid_size,
                           token_grid=args.token_grid)
-  base = planner_config(grid_size=args.grid_size, token_grid=args.token_grid, budget=5)
+  base = planner_config(budget=5)
   _, points = _configs(base, 1)
   records = [report("load average at start (1 min)", os.getloadavg()[0], "",
                     note="other processes share this machine's 2 cores")]
@@ -234,17 +234,17 @@ def _scaling(args):
   for per_axis in (2, 3, 4):
     scenes = _object_arrays(names, resolution=args.scaling_resolution, per_axis=per_axis,
                             **base_sizes)
-    points.append((per_axis ** 3, per_episode(scenes, planner_config(**base_sizes))))
+    points.append((per_axis ** 3, per_episode(scenes, planner_config())))
   series["N candidates"] = points
   points = []
   for token_grid in (8, 16):
     sizes = dict(grid_size=4 * token_grid, token_grid=token_grid)
     scenes = _object_arrays(names, resolution=args.scaling_resolution, **sizes)
-    points.append((token_grid ** 3, per_episode(scenes, planner_config(**sizes))))
+    points.append((token_grid ** 3, per_episode(scenes, planner_config())))
   series["Q tokens"] = points
   scenes = _object_arrays(names, resolution=args.scaling_resolution, **base_sizes)
   series["horizon L (matisse-rh)"] = [
-      (horizon, per_episode(scenes, planner_config(horizon=horizon, **base_sizes),
+      (horizon, per_episode(scenes, planner_config(horizon=horizon),
                             planner="matisse-rh")) for horizon in (1, 2, 3, 4)]
   points = []
   objects = ("025_mug", "011_banana", "061_foam_brick", "005_tomato_soup_can")
@@ -252,7 +252,7 @@ def _scaling(args):
     scene = sim.tabletop_scene(objects[:count], seed=0, width=args.scaling_resolution,
                                height=args.scaling_resolution * 3 // 4, **base_sizes)
     arrays = sim.precompute(scene, progress=False)
-    base = planner_config(metric="angular", ell=float(arrays.ell), **base_sizes)
+    base = planner_config(ell=float(arrays.ell))
     points.append((count, per_episode([arrays], base)))
   series["O objects (tabletop)"] = points
   return series
@@ -310,7 +310,7 @@ def main(argv=None):
                           grid_size=args.grid_size, token_grid=args.token_grid)
   records.append(report("precompute/30 objects", time.perf_counter() - start, "s",
                         resolution=args.resolution))
-  base = planner_config(grid_size=args.grid_size, token_grid=args.token_grid, budget=5)
+  base = planner_config(budget=5)
   configs, points = _configs(base, args.configs)
   episodes = len(points) * len(scenes)
 

@@ -44,7 +44,7 @@ def main(argv=None):
                                                   planner=planner,
                                                   key=jax.random.key(0)))
     seconds = time.perf_counter() - start
-    metrics = mj.episode_metrics(arrays, result)
+    metrics = sim.episode_metrics(arrays, result)
     views = [int(v) for v in np.asarray(result.views) if v >= 0]
     print(f"{planner:>15}  {str(views):<22} {float(metrics.chamfer_mm[0]):10.2f} "
           f"{float(metrics.iou[0]):6.3f} {float(metrics.coverage[0]):8.3f} {seconds:9.2f}")

@@ -254,7 +254,7 @@ def main(argv=None):
   scene = sim.object_scene(args.object, width=args.resolution, height=args.resolution,
                            grid_size=32, token_grid=8)
   arrays = sim.precompute(scene, num_samples=1024, progress=False)
-  config = mj.planner_config(grid_size=32, token_grid=8, budget=args.budget)
+  config = mj.planner_config(budget=args.budget)
   params = robot_params(max_speed=args.max_speed, dt=args.dt, beta=args.beta)
   first = int(np.flatnonzero(scene.valid)[0])
   start = time.perf_counter()

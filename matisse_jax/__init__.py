@@ -1,12 +1,21 @@
 """matisse_jax: evidence-space active 3D reconstruction planning in JAX.
 
-Pure functions over immutable pytrees (Matisse's planning core): evidence
-memory, evidential uncertainty and information gain, token visibility,
-exploration, greedy selection, the receding-horizon search, termination,
-whole episodes, keyframe selection and continuous view refinement. The
-simulator (the geometric stand-in generator) is :mod:`matisse_jax.sim`,
-batch sweeps are :mod:`matisse_jax.sweep`, planner evaluation is
-:mod:`matisse_jax.evaluation`.
+The core: pure functions over immutable pytrees (Matisse's planning core):
+evidence memory, evidential uncertainty and information gain, token
+visibility, exploration, greedy selection, the receding-horizon search,
+termination, the public planning step (:class:`PlannerState`,
+:func:`observe`, :func:`select_view`, the :data:`PLANNERS` registry), whole
+episodes over precomputed observations and continuous view refinement.
+Importing it loads jax, numpy and chex only.
+
+Layers on top (each imports only the ones below it):
+
+* :mod:`matisse_jax.sim`: meshes, rendering, the geometric stand-in
+  generator, precompute, metrics, keyframes, sweeps, export;
+* :mod:`matisse_jax.app`: the ``matisse`` CLI, demo, evaluation, plots and
+  file output;
+* ``bridges``: torch generators (SAM 3D's sparse-structure stage) through
+  DLPack.
 """
 
 from matisse_jax.camera import Camera
@@ -21,13 +30,7 @@ from matisse_jax.candidates import valid_positions
 from matisse_jax.config import PlannerConfig
 from matisse_jax.config import planner_config
 from matisse_jax.episode import EpisodeResult
-from matisse_jax.episode import episode_metrics
 from matisse_jax.episode import run_episode
-from matisse_jax.keyframes import KeyframeCurve
-from matisse_jax.keyframes import PlateauFit
-from matisse_jax.keyframes import fit_plateau
-from matisse_jax.keyframes import greedy_keyframes
-from matisse_jax.keyframes import sequential_keyframes
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.memory import accumulated_evidence
 from matisse_jax.memory import fuse_features
@@ -36,6 +39,23 @@ from matisse_jax.memory import memory_update
 from matisse_jax.memory import memory_vote
 from matisse_jax.memory import posterior
 from matisse_jax.memory import total_evidence
+from matisse_jax.occupancy import carve
+from matisse_jax.occupancy import pack_cells
+from matisse_jax.occupancy import token_occupancy
+from matisse_jax.occupancy import unpack_cells
+from matisse_jax.planning import PLANNERS
+from matisse_jax.planning import Planner
+from matisse_jax.planning import PlannerState
+from matisse_jax.planning import PlanningScene
+from matisse_jax.planning import ViewChoice
+from matisse_jax.planning import candidate_gains
+from matisse_jax.planning import candidate_scores
+from matisse_jax.planning import exploration
+from matisse_jax.planning import init_state
+from matisse_jax.planning import observe
+from matisse_jax.planning import register_planner
+from matisse_jax.planning import select_view
+from matisse_jax.planning import update_active
 from matisse_jax.refine import ActionSpace
 from matisse_jax.refine import Refinement
 from matisse_jax.refine import action_space
@@ -46,6 +66,7 @@ from matisse_jax.scoring import greedy_select
 from matisse_jax.scoring import pose_distance
 from matisse_jax.scoring import scene_gains
 from matisse_jax.scoring import scene_information_gain
+from matisse_jax.scene_arrays import SceneArrays
 from matisse_jax.search import SearchResult
 from matisse_jax.search import receding_horizon
 from matisse_jax.termination import is_stable
@@ -57,29 +78,66 @@ from matisse_jax.visibility import exposed_tokens
 from matisse_jax.visibility import visible_tokens
 from matisse_jax.visibility import visible_tokens_batched
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
+
+# Names that moved out of the core in 0.2 (they need the simulator): still
+# importable from here for one release, with a DeprecationWarning, loaded
+# only on first use so that `import matisse_jax` stays light.
+_MOVED = {
+    "KeyframeCurve": "matisse_jax.sim.keyframes",
+    "PlateauFit": "matisse_jax.sim.keyframes",
+    "fit_plateau": "matisse_jax.sim.keyframes",
+    "greedy_keyframes": "matisse_jax.sim.keyframes",
+    "sequential_keyframes": "matisse_jax.sim.keyframes",
+    "episode_metrics": "matisse_jax.sim.metrics",
+}
+
+
+def __getattr__(name):
+  if name in _MOVED:
+    import importlib  # pylint: disable=import-outside-toplevel
+    import warnings  # pylint: disable=import-outside-toplevel
+    warnings.warn(f"matisse_jax.{name} moved to {_MOVED[name]} (also exported from "
+                  f"matisse_jax.sim); the alias goes away in the next release",
+                  DeprecationWarning, stacklevel=2)
+    return getattr(importlib.import_module(_MOVED[name]), name)
+  raise AttributeError(f"module 'matisse_jax' has no attribute {name!r}")
+
 
 __all__ = (
     "ActionSpace",
+    "PLANNERS",
+    "Planner",
+    "PlannerState",
+    "PlanningScene",
+    "SceneArrays",
+    "ViewChoice",
+    "candidate_gains",
+    "candidate_scores",
+    "carve",
+    "exploration",
+    "init_state",
+    "observe",
+    "pack_cells",
+    "register_planner",
+    "select_view",
+    "token_occupancy",
+    "unpack_cells",
+    "update_active",
     "Camera",
     "EpisodeResult",
     "EvidenceMemory",
-    "KeyframeCurve",
     "PlannerConfig",
-    "PlateauFit",
     "Refinement",
     "SearchResult",
     "accumulated_evidence",
     "action_space",
     "cameras_looking_at",
     "cube_grid_positions",
-    "episode_metrics",
     "evidential_uncertainty",
     "exploration_factor",
     "exposed_tokens",
-    "fit_plateau",
     "fuse_features",
-    "greedy_keyframes",
     "greedy_select",
     "is_stable",
     "look_at",
@@ -98,7 +156,6 @@ __all__ = (
     "run_episode",
     "scene_gains",
     "scene_information_gain",
-    "sequential_keyframes",
     "spherical_cap_positions",
     "surrogate_gain",
     "token_information_gain",

@@ -15,6 +15,19 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def check_type(name: str, value, types) -> None:
+  """Raises ValueError unless ``value`` is an instance of ``types`` (a type or a tuple)."""
+  if not isinstance(value, types):
+    expected = " or ".join(t.__name__ for t in (types if isinstance(types, tuple) else (types,)))
+    raise ValueError(f"{name} must be a {expected}, got {type(value).__name__}")
+
+
+def check_choice(name: str, value, choices) -> None:
+  """Raises ValueError unless ``value`` is one of ``choices``."""
+  if value not in choices:
+    raise ValueError(f"{name} must be one of {tuple(choices)}, got {value!r}")
+
+
 def is_concrete(*values) -> bool:
   """True when no leaf of ``values`` is a tracer (its value can be read)."""
   leaves = jax.tree_util.tree_leaves(values)

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
 
 from matisse_jax import _checks
 
-METRICS = ("euclidean", "angular")  # pose distances of the exploration factor
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -32,9 +32,9 @@ class PlannerConfig:
     num_selected: static K, views returned by the memory vote.
     horizon: static L, depth of the receding-horizon search.
     budget: static number of views per episode (the first one included).
-    grid_size: static edge of the decoded occupancy grid (64 in SAM3D).
-    token_grid: static edge of the token grid (16 in SAM3D, Q = 16^3).
-    metric: static pose distance, ``"euclidean"`` or ``"angular"``.
+
+  The scene's sizes (grid and token edges) and its pose metric are the
+  scene's own (:class:`~matisse_jax.PlanningScene`), not configuration.
   """
 
   alpha: jax.Array  # []
@@ -46,14 +46,6 @@ class PlannerConfig:
   num_selected: int = dataclasses.field(default=8, metadata=dict(static=True))
   horizon: int = dataclasses.field(default=4, metadata=dict(static=True))
   budget: int = dataclasses.field(default=5, metadata=dict(static=True))
-  grid_size: int = dataclasses.field(default=64, metadata=dict(static=True))
-  token_grid: int = dataclasses.field(default=16, metadata=dict(static=True))
-  metric: str = dataclasses.field(default="euclidean", metadata=dict(static=True))
-
-  @property
-  def num_tokens(self) -> int:
-    """Q, the number of tokens per object."""
-    return self.token_grid ** 3
 
   @property
   def batch_shape(self) -> tuple[int, ...]:
@@ -80,9 +72,7 @@ def planner_config(
     num_selected: int = 8,
     horizon: int = 4,
     budget: int = 5,
-    grid_size: int = 64,
-    token_grid: int = 16,
-    metric: str = "euclidean",
+    **deprecated,
 ) -> PlannerConfig:
   """Builds a checked :class:`PlannerConfig` (paper defaults, Table 6).
 
@@ -113,29 +103,27 @@ def planner_config(
   _checks.check_static_int("num_selected", num_selected, minimum=1)
   _checks.check_static_int("horizon", horizon, minimum=1)
   _checks.check_static_int("budget", budget, minimum=1)
-  _checks.check_static_int("grid_size", grid_size, minimum=1)
-  _checks.check_static_int("token_grid", token_grid, minimum=1)
-  if grid_size % token_grid:
-    raise ValueError(f"grid_size ({grid_size}) must be a multiple of token_grid ({token_grid})")
-  if metric not in METRICS:
-    raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
+  _warn_scene_options(deprecated)
   return PlannerConfig(**floats, memory_depth=memory_depth, num_selected=num_selected,
-                       horizon=horizon, budget=budget, grid_size=grid_size,
-                       token_grid=token_grid, metric=metric)
+                       horizon=horizon, budget=budget)
 
 
-def check_scene_config(arrays, config: PlannerConfig) -> None:
-  """Raises ValueError unless ``config`` is one scalar configuration of a scene's sizes.
+_SCENE_OPTIONS = ("grid_size", "token_grid", "metric")
 
-  Args:
-    arrays: a :class:`~matisse_jax.sim.SceneArrays` (its static sizes and metric).
-    config: a :class:`PlannerConfig`.
-  """
-  for name in ("grid_size", "token_grid", "metric"):
-    if getattr(config, name) != getattr(arrays, name):
-      raise ValueError(f"config.{name} ({getattr(config, name)!r}) must equal the scene's "
-                       f"arrays.{name} ({getattr(arrays, name)!r})")
-  for name in ("alpha", "lam", "ell", "gamma", "tau_occ"):
-    if jnp.ndim(getattr(config, name)) != 0:
-      raise ValueError(f"config.{name} must be a scalar (vmap over batched configurations), "
-                       f"got shape {jnp.shape(getattr(config, name))}")
+
+def _warn_scene_options(options: dict) -> None:
+  unknown = sorted(set(options) - set(_SCENE_OPTIONS))
+  if unknown:
+    raise TypeError(f"planner_config() got unexpected keyword arguments {unknown}")
+  if options:
+    warnings.warn(f"planner_config({', '.join(sorted(options))}=...) is deprecated and ignored: "
+                  "the grid sizes and the pose metric are the scene's", DeprecationWarning,
+                  stacklevel=3)
+
+
+def check_scalar_config(config) -> None:
+  """Raises ValueError unless ``config`` is one unbatched :class:`PlannerConfig`."""
+  _checks.check_type("config", config, PlannerConfig)
+  if config.batch_shape != ():
+    raise ValueError(f"config must be one configuration (vmap over batched ones), got float "
+                     f"leaves of shape {config.batch_shape}")

@@ -62,15 +62,15 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from matisse_jax import _checks
 from matisse_jax import visibility
 from matisse_jax.camera import Camera
 from matisse_jax.candidates import cameras_looking_at, valid_positions
 from matisse_jax.config import PlannerConfig
+from matisse_jax import scoring
 from matisse_jax.scoring import exploration_factor, scene_gains
-from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.scene_arrays import SceneArrays
 
 KINDS = ("cube", "cap")
 DEFAULT_STEPS = 40
@@ -122,45 +122,62 @@ class ActionSpace:
     return self.radius
 
 
-def action_space(scene) -> ActionSpace:
-  """The action space spanned by a scene's candidates (host side).
+def action_space(scene=None, *, positions=None, target=None, metric: str | None = None,
+                 bounds=None, static_boxes=None, min_distance=0.0) -> ActionSpace:
+  """The action space spanned by candidate positions (host side).
 
-  Object and room settings (Euclidean pose distance): the axis-aligned box
-  of the candidate positions (the paper's cube), intersected with the
-  scene's bounds shrunk by ``min_distance`` (rooms). Tabletop (angular):
-  the spherical cap around the vertical through the target, with the
-  candidates' radius and their widest polar angle. Static boxes and
-  ``min_distance`` are the scene's.
+  Euclidean pose distance (object and room settings): the axis-aligned box
+  of the positions (the paper's cube), intersected with ``bounds`` shrunk by
+  ``min_distance``. Angular (tabletop): the spherical cap around the
+  vertical through ``target``, with the positions' mean radius and their
+  widest polar angle.
+
+  Give either ``scene`` (any object with the attributes ``positions``,
+  ``target``, ``metric``, ``bounds``, ``static_boxes`` and ``min_distance``,
+  e.g. a :class:`~matisse_jax.sim.Scene`) or the keyword arguments.
 
   Args:
-    scene: a :class:`~matisse_jax.sim.Scene`.
+    scene: optional object carrying the arguments below as attributes.
+    positions: [N, 3] candidate camera centres.
+    target: [3] the point the cameras look at.
+    metric: ``"euclidean"`` (cube) or ``"angular"`` (cap).
+    bounds: optional [2, 3] lower and upper corner of the free space.
+    static_boxes: optional [K, 2, 3] static obstacle boxes (lower, upper).
+    min_distance: clearance from every obstacle (metres).
 
   Returns:
     An :class:`ActionSpace`.
   """
-  from matisse_jax.sim.scene import Scene  # pylint: disable=import-outside-toplevel
-  if not isinstance(scene, Scene):
-    raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
-  positions = np.asarray(scene.positions, np.float64)
-  target = np.asarray(scene.target, np.float64)
+  if scene is not None:
+    positions, target, metric = scene.positions, scene.target, scene.metric
+    bounds, static_boxes, min_distance = scene.bounds, scene.static_boxes, scene.min_distance
+  if positions is None or target is None or metric is None:
+    raise ValueError("action_space needs a scene or positions, target and metric")
+  _checks.check_choice("metric", metric, scoring.METRICS)
+  positions = np.asarray(positions, np.float64)
+  target = np.asarray(target, np.float64)
+  if positions.ndim != 2 or positions.shape[1] != 3 or len(positions) == 0:
+    raise ValueError(f"positions must have shape [N, 3] with N >= 1, got {positions.shape}")
   lower, upper = positions.min(axis=0), positions.max(axis=0)
-  if scene.bounds is not None:
-    lower = np.maximum(lower, scene.bounds[0] + scene.min_distance)
-    upper = np.minimum(upper, scene.bounds[1] - scene.min_distance)
+  if bounds is not None:
+    bounds = np.asarray(bounds, np.float64)
+    lower = np.maximum(lower, bounds[0] + min_distance)
+    upper = np.minimum(upper, bounds[1] - min_distance)
   axis = np.array([0.0, 0.0, 1.0])
   offsets = positions - target
   distances = np.linalg.norm(offsets, axis=1)
   radius = float(np.mean(distances))
   cos_max = float(np.min(offsets @ axis / np.maximum(distances, 1e-12)))
-  boxes = np.asarray(scene.static_boxes, np.float64).reshape(-1, 2, 3)
+  boxes = np.zeros((0, 2, 3)) if static_boxes is None else static_boxes
+  boxes = np.asarray(boxes, np.float64).reshape(-1, 2, 3)
   return ActionSpace(
       center=jnp.asarray(target, jnp.float32), lower=jnp.asarray(lower, jnp.float32),
       upper=jnp.asarray(upper, jnp.float32), radius=jnp.float32(radius),
       axis=jnp.asarray(axis, jnp.float32), cos_max=jnp.float32(cos_max),
       static_lower=jnp.asarray(boxes[:, 0], jnp.float32),
       static_upper=jnp.asarray(boxes[:, 1], jnp.float32),
-      min_distance=jnp.float32(scene.min_distance),
-      kind="cap" if scene.metric == "angular" else "cube")
+      min_distance=jnp.float32(min_distance),
+      kind="cap" if metric == "angular" else "cube")
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -225,15 +242,6 @@ def look_at_pose(eye, target, up=(0.0, 0.0, 1.0)) -> jax.Array:
   rotation = jnp.stack([right, down, forward], axis=-1)
   top = jnp.concatenate([rotation, eye[:, None]], axis=-1)
   return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]], dtype)], axis=0)
-
-
-def _token_weights(occupied, uncertainty, active):
-  """[O * Q] object-balanced weight ``U / (|Q_i| * #counted)`` of each token (as scene_gains)."""
-  counts = jnp.sum(occupied, axis=1)
-  counted = active & (counts > 0)
-  per_object = jnp.where(counted, 1.0 / jnp.maximum(counts, 1), 0.0)
-  per_object = per_object / jnp.maximum(jnp.sum(counted), 1)
-  return jnp.where(occupied, uncertainty * per_object[:, None], 0.0).reshape(-1)
 
 
 def _occluders(occupied, token_grid):
@@ -339,7 +347,7 @@ def _surrogate(position, intrinsics, target, token_centers, token_size, occupied
                             depth_temperature=depth_temperature, depth_offset=depth_offset,
                             pixel_temperature=pixel_temperature, buffer_size=buffer_size,
                             splats=splats, footprint_scale=footprint_scale)
-  weight = _token_weights(occupied, uncertainty.astype(dtype), active)
+  weight = scoring.token_weights(occupied, uncertainty.astype(dtype), active)
   weight = jnp.concatenate([weight, jnp.zeros(1, weight.dtype)])[index]
   return visible @ weight
 
@@ -636,6 +644,8 @@ def _refine_view(arrays, occupied, uncertainty, active, acquired, acquired_mask,
       position = project_to_space(space, position)
       position = _push_clear(position, lower, upper, mask, space.min_distance)
     return position
+
+  import optax  # noqa: PLC0415 (loaded on first use: `import matisse_jax` stays light)
 
   optimizer = optax.adam(learning_rate * space.scale)
 

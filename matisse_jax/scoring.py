@@ -17,8 +17,9 @@ import numpy as np
 
 from matisse_jax import _checks
 from matisse_jax import visibility
-from matisse_jax.config import METRICS
 
+METRICS = ("euclidean", "angular")
+"""The pose distances of the exploration factor (see :func:`pose_distance`)."""
 
 
 def _leading_shapes(**arrays) -> tuple[int, ...]:
@@ -101,8 +102,7 @@ def _pose_distance_squared_and_angle(a, b, metric, center):
 
 
 def _check_metric(metric, center):
-  if metric not in METRICS:
-    raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
+  _checks.check_choice("metric", metric, METRICS)
   if metric == "angular":
     if center is None:
       raise ValueError("center is required for metric='angular'")
@@ -191,7 +191,13 @@ def exploration_factor(candidates, acquired, acquired_mask, *, lam, ell,
   if _checks.is_concrete(lam) and not 0.0 <= float(lam) <= 1.0:
     raise ValueError(f"lam must lie in [0, 1], got {float(lam)}")
   _checks.check_positive("ell", ell)
+  return _exploration_factor(candidates, acquired, acquired_mask, lam=lam, ell=ell,
+                             metric=metric, center=center)
 
+
+def _exploration_factor(candidates, acquired, acquired_mask, *, lam, ell, metric, center):
+  """:func:`exploration_factor` without checks (for callers that checked once)."""
+  lam, ell = jnp.asarray(lam), jnp.asarray(ell)
   dtype = jnp.promote_types(candidates.dtype, acquired.dtype)
   squared = _pose_distance_squared_and_angle(
       candidates.astype(dtype)[:, None, :], acquired.astype(dtype)[None, :, :], metric,
@@ -232,8 +238,12 @@ def greedy_select(scores, valid) -> jax.Array:
   if scores.shape[-1] == 0:
     raise ValueError("scores must hold at least one candidate, got an empty candidate set")
   _leading_shapes(scores=scores.shape[:-1], valid=valid.shape[:-1])
-  scores, valid = jnp.broadcast_arrays(scores, valid)
+  return _greedy_select(scores, valid)
 
+
+def _greedy_select(scores, valid) -> jax.Array:
+  """:func:`greedy_select` without checks (for callers that checked once)."""
+  scores, valid = jnp.broadcast_arrays(scores, valid)
   key = jnp.where(valid & ~jnp.isnan(scores), scores, -jnp.inf)
   best = jnp.max(key, axis=-1, keepdims=True)
   # First valid index attaining the best key (-inf included, so an all -inf
@@ -313,10 +323,25 @@ def _scene_gains(cameras, points, in_buffer, token_size, occupied, uncertainty, 
   index, visible = visibility.compact_visibility(
       cameras, points, in_buffer, token_size, max_occupied=max_occupied,
       buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)
+  weight = token_weights(occupied, uncertainty, active)
+  weight = jnp.concatenate([weight, jnp.zeros(1, weight.dtype)])[index]  # [M]
+  return visible.astype(weight.dtype) @ weight
+
+
+def token_weights(occupied, uncertainty, active) -> jax.Array:
+  """[O * Q] each token's share of the scene gain, ``U / (|Q_i| * #counted objects)``.
+
+  The object-balanced gain is linear in the visibility: a view's gain is the
+  sum of these weights over the tokens it sees. Unoccupied tokens and
+  objects that are inactive or have no occupied token weigh 0.
+
+  Args:
+    occupied: [O, Q] bool token occupancy.
+    uncertainty: [O, Q] float uncertainty ``U``.
+    active: [O] bool active objects.
+  """
   counts = jnp.sum(occupied, axis=1)  # [O]
   counted = active & (counts > 0)
   per_object = jnp.where(counted, 1.0 / jnp.maximum(counts, 1), 0.0)
   per_object = per_object / jnp.maximum(jnp.sum(counted), 1)
-  weight = jnp.where(occupied, uncertainty * per_object[:, None], 0.0).reshape(-1)
-  weight = jnp.concatenate([weight, jnp.zeros(1, weight.dtype)])[index]  # [M]
-  return visible.astype(weight.dtype) @ weight
+  return jnp.where(occupied, uncertainty * per_object[:, None], 0.0).reshape(-1)

@@ -66,7 +66,7 @@ from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import PLANNERS, run_episode
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.search import METHODS
-from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.scene_arrays import SceneArrays
 from matisse_jax.sim.batch import scene_at, stack_scenes
 from matisse_jax.sim.metrics import DEFAULT_MAX_POINTS, ReconstructionMetrics
 from matisse_jax.sim.metrics import reconstruction_metrics
@@ -333,8 +333,7 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
       (stacked and padded here) or the output of
       :func:`~matisse_jax.sim.batch.stack_scenes`.
     configs: a :class:`~matisse_jax.PlannerConfig` with [C] float leaves (see
-      :func:`config_grid`) or unbatched (C = 1); its ``grid_size``,
-      ``token_grid`` and ``metric`` must equal the scenes'.
+      :func:`config_grid`) or unbatched (C = 1).
     planners: names from :data:`~matisse_jax.episode.PLANNERS`; one compiled
       program each.
     seeds: non-negative ints; seed k starts from :func:`initial_view` and
@@ -380,13 +379,10 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
     configs = jax.tree_util.tree_map(lambda leaf: jnp.reshape(leaf, (1,)), configs)
   if len(configs.batch_shape) != 1:
     raise ValueError(f"configs must have float leaves of shape [C], got {configs.batch_shape}")
-  for name in ("grid_size", "token_grid", "metric"):
-    if getattr(configs, name) != getattr(stacked, name):
-      raise ValueError(f"configs.{name} ({getattr(configs, name)!r}) must equal the scenes' "
-                       f"{name} ({getattr(stacked, name)!r})")
   planners = tuple(planners)
   if not planners or any(p not in PLANNERS for p in planners):
-    raise ValueError(f"planners must be a non-empty sequence of {PLANNERS}, got {planners!r}")
+    raise ValueError(f"planners must be a non-empty sequence of {tuple(PLANNERS)}, got "
+                     f"{planners!r}")
   seeds = tuple(seeds)
   if not seeds:
     raise ValueError("seeds must be a non-empty sequence of non-negative ints")

@@ -320,8 +320,7 @@ def _run(args) -> int:
   names, arrays = _build_scenes(args, progress)
   first = arrays[0]
   try:
-    base = planner_config(grid_size=args.grid_size, token_grid=args.token_grid,
-                          metric=first.metric, ell=float(first.ell), budget=args.budget,
+    base = planner_config(ell=float(first.ell), budget=args.budget,
                           horizon=args.horizon)
     configs, points = sweep_lib.config_grid(base, **grid)
   except ValueError as error:

@@ -45,6 +45,11 @@ def occupancy_change(previous, current, *, batch_dims: int = 0) -> jax.Array:
     [*batch] float32 change (a scalar by default).
   """
   previous, current, batch_dims = _check_grids(previous, current, batch_dims)
+  return _occupancy_change(previous, current, batch_dims=batch_dims)
+
+
+def _occupancy_change(previous, current, *, batch_dims: int) -> jax.Array:
+  """:func:`occupancy_change` without checks (for callers that checked once)."""
   axes = tuple(range(batch_dims, previous.ndim))
   changed = jnp.sum(previous ^ current, axis=axes, dtype=jnp.int32)
   union = jnp.sum(previous | current, axis=axes, dtype=jnp.int32)

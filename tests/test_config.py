@@ -13,7 +13,7 @@ def test_paper_defaults():
   assert float(config.alpha) == 1.0 and float(config.tau_occ) == pytest.approx(0.1)
   assert float(config.gamma) == pytest.approx(0.9) and config.horizon == 4
   assert config.budget == 5 and config.memory_depth == 5 and config.num_selected == 8
-  assert config.num_tokens == 16 ** 3
+  assert not hasattr(config, "grid_size")  # the scene's, not configuration
 
 
 def test_floats_are_leaves_and_sizes_are_static():
@@ -50,9 +50,16 @@ def test_vmap_over_a_batch_of_configurations_equals_a_loop():
     (dict(tau_occ=-0.1), "tau_occ"), (dict(alpha=np.nan), "alpha"),
     (dict(memory_depth=0), "memory_depth"), (dict(num_selected=0), "num_selected"),
     (dict(horizon=0), "horizon"), (dict(budget=0), "budget"),
-    (dict(grid_size=60), "grid_size"), (dict(metric="manhattan"), "metric"),
     (dict(alpha=np.ones(2), lam=np.ones(3)), "share one shape"),
 ])
 def test_bad_configuration_raises(kwargs, name):
   with pytest.raises(ValueError, match=name):
     planner_config(**kwargs)
+
+
+def test_scene_sizes_are_deprecated_and_ignored():
+  with pytest.warns(DeprecationWarning, match="grid_size"):
+    config = planner_config(grid_size=32, token_grid=8, metric="angular", lam=0.5)
+  assert float(config.lam) == 0.5 and not hasattr(config, "metric")
+  with pytest.raises(TypeError, match="unexpected"):
+    planner_config(gird_size=32)

@@ -13,7 +13,8 @@ import pytest
 
 import matisse_jax as mj
 from matisse_jax import episode as episode_lib
-from matisse_jax.episode import EpisodeResult, PLANNERS, episode_metrics, run_episode
+from matisse_jax.episode import EpisodeResult, PLANNERS, run_episode
+from matisse_jax.sim.metrics import episode_metrics
 from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
                              reconstruction_tokens, tabletop_scene)
 
@@ -27,7 +28,7 @@ def _arrays():
 
 
 def _config(**overrides):
-  options = dict(grid_size=32, token_grid=8, tau_occ=0.0, horizon=2, budget=BUDGET)
+  options = dict(tau_occ=0.0, horizon=2, budget=BUDGET)
   options.update(overrides)
   return mj.planner_config(**options)
 
@@ -194,8 +195,6 @@ def test_bad_arguments_raise():
   arrays = _arrays()
   with pytest.raises(ValueError, match="planner"):
     run_episode(arrays, _config(), initial_view=_initial(), planner="greedy")
-  with pytest.raises(ValueError, match="grid_size"):
-    run_episode(arrays, _config(grid_size=64), initial_view=_initial(), planner="matisse-g")
   with pytest.raises(ValueError, match="initial_view"):
     run_episode(arrays, _config(), initial_view=arrays.num_candidates, planner="matisse-g")
   invalid = np.flatnonzero(~np.asarray(arrays.valid))
@@ -213,7 +212,7 @@ def _tabletop():
 
 def test_frozen_objects_keep_their_reconstruction():
   arrays = _tabletop()
-  options = dict(metric="angular", ell=float(arrays.ell), budget=6)
+  options = dict(ell=float(arrays.ell), budget=6)
   first = int(np.flatnonzero(np.asarray(arrays.valid))[0])
   # tau_occ between the two objects' first Deltas: one object freezes, one goes on.
   probe = run_episode(arrays, _config(tau_occ=0.0, **options), initial_view=first,

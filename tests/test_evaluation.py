@@ -64,7 +64,7 @@ def test_run_planner_equals_single_episodes():
                             planner="random", key=jax.random.PRNGKey(seed))
     count = int(result.num_views)
     assert run["views"] == [int(v) for v in np.asarray(result.views)[:count]]
-    final = mj.episode_metrics(arrays, result, max_points=4096)
+    final = sim.episode_metrics(arrays, result, max_points=4096)
     for name in evaluation.METRIC_NAMES:
       np.testing.assert_allclose(run["metrics"][name], np.mean(getattr(final, name)), rtol=1e-5)
       assert len(run["metrics_per_view"][name]) == count
@@ -166,7 +166,7 @@ def test_metrics_per_view_leave_frozen_objects_uncarved():
   assert updated[0].all() and not updated[count:].any()
   assert not updated[:count].all()  # someone froze and was not carved afterwards
   per_view = evaluation.metrics_per_view(arrays, result.views, updated=result.updated)
-  final = mj.episode_metrics(arrays, result, max_points=4096)
+  final = sim.episode_metrics(arrays, result, max_points=4096)
   for name in evaluation.METRIC_NAMES:
     np.testing.assert_allclose(per_view[name][count - 1], np.mean(getattr(final, name)),
                                rtol=1e-5)

@@ -11,7 +11,7 @@ import scipy.optimize
 from hypothesis import given, strategies as st
 
 import matisse_jax as mj
-from matisse_jax import keyframes
+from matisse_jax.sim import keyframes
 from matisse_jax.sim import carve_view, initial_reconstruction, precompute, reconstruction_metrics
 from matisse_jax.sim.trajectory import spiral_positions, trajectory_scene
 
@@ -30,7 +30,7 @@ def _arrays():
 
 
 def _config(**overrides):
-  options = dict(grid_size=32, token_grid=8, budget=6, tau_occ=0.1)
+  options = dict(budget=6, tau_occ=0.1)
   options.update(overrides)
   return mj.planner_config(**options)
 

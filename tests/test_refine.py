@@ -34,8 +34,7 @@ def _tabletop():
 
 
 def _config(arrays, lam=0.5):
-  return mj.planner_config(grid_size=32, token_grid=8, metric=arrays.metric,
-                           ell=float(arrays.ell), lam=lam)
+  return mj.planner_config(ell=float(arrays.ell), lam=lam)
 
 
 def _state(arrays, first, uncertainty_seed=None):

@@ -25,7 +25,7 @@ def _arrays():
 
 
 def _config():
-  return mj.planner_config(grid_size=32, token_grid=8, tau_occ=0.0, budget=BUDGET)
+  return mj.planner_config(tau_occ=0.0, budget=BUDGET)
 
 
 def _params(**overrides):

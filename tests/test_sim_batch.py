@@ -11,7 +11,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import matisse_jax as mj
-from matisse_jax.episode import episode_metrics, run_episode
+from matisse_jax.episode import run_episode
+from matisse_jax.sim.metrics import episode_metrics
 from matisse_jax.sim import initial_reconstruction, tabletop_scene
 from matisse_jax.sim import precompute
 from matisse_jax.sim.batch import num_scenes, pad_objects, scene_at, stack_scenes
@@ -27,8 +28,8 @@ def _tabletop(names=("025_mug", "011_banana"), seed=2):
 
 
 def _config(arrays, **overrides):
-  options = dict(grid_size=32, token_grid=8, tau_occ=0.05, horizon=2, budget=4,
-                 metric="angular", ell=float(arrays.ell))
+  options = dict(tau_occ=0.05, horizon=2, budget=4,
+                 ell=float(arrays.ell))
   options.update(overrides)
   return mj.planner_config(**options)
 

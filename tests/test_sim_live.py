@@ -13,7 +13,8 @@ from scipy import ndimage
 import matisse_jax as mj
 from matisse_jax import refine as refine_lib
 from matisse_jax.camera import make_camera, look_at
-from matisse_jax.episode import episode_metrics, run_episode
+from matisse_jax.episode import run_episode
+from matisse_jax.sim.metrics import episode_metrics
 from matisse_jax.sim import (carve_view, carving, initial_reconstruction, object_scene,
                              precompute, reconstruction_metrics)
 from matisse_jax.sim import live
@@ -87,7 +88,7 @@ def test_observe_rejects_bad_inputs():
 
 
 def _config(**overrides):
-  options = dict(grid_size=32, token_grid=8, tau_occ=0.0, horizon=2, budget=BUDGET)
+  options = dict(tau_occ=0.0, horizon=2, budget=BUDGET)
   options.update(overrides)
   return mj.planner_config(**options)
 
@@ -153,5 +154,5 @@ def test_run_refined_episode_rejects_bad_inputs():
         ~scene.valid)[0]))
   with pytest.raises(ValueError, match="planner"):
     live.run_refined_episode(scene, arrays, _config(), initial_view=0, planner="random")
-  with pytest.raises(ValueError, match="grid_size"):
-    live.run_refined_episode(scene, arrays, _config(grid_size=64), initial_view=0)
+  with pytest.raises(ValueError, match="config"):
+    live.run_refined_episode(scene, arrays, None, initial_view=0)

@@ -20,7 +20,8 @@ from hypothesis import given, settings, strategies as st
 import matisse_jax as mj
 from matisse_jax import sweep as sweep_lib
 from matisse_jax import sweep_command
-from matisse_jax.episode import episode_metrics, run_episode
+from matisse_jax.episode import run_episode
+from matisse_jax.sim.metrics import episode_metrics
 from matisse_jax.sim import object_scene, precompute
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -50,7 +51,7 @@ def write_scenes(path):
 
 
 def _base(**overrides):
-  options = dict(TINY, horizon=2, budget=4)
+  options = dict(horizon=2, budget=4)
   options.update(overrides)
   return mj.planner_config(**options)
 
@@ -183,7 +184,7 @@ def test_config_grid_is_the_cartesian_product():
   np.testing.assert_allclose(configs.alpha, [p["alpha"] for p in expected])
   np.testing.assert_allclose(configs.tau_occ, [p["tau_occ"] for p in expected])
   np.testing.assert_allclose(configs.gamma, 0.8)
-  assert configs.budget == 4 and configs.grid_size == 32
+  assert configs.budget == 4
   with pytest.raises(ValueError, match="horizon"):
     sweep_lib.config_grid(_base(), horizon=(1, 2))
   with pytest.raises(ValueError, match="alpha"):

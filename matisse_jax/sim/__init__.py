@@ -25,12 +25,18 @@ from matisse_jax.sim.carving import pack_cells
 from matisse_jax.sim.carving import token_occupancy
 from matisse_jax.sim.carving import unpack_cells
 from matisse_jax.sim.export import scene_glb
+from matisse_jax.sim.keyframes import KeyframeCurve
+from matisse_jax.sim.keyframes import PlateauFit
+from matisse_jax.sim.keyframes import fit_plateau
+from matisse_jax.sim.keyframes import greedy_keyframes
+from matisse_jax.sim.keyframes import sequential_keyframes
 from matisse_jax.sim.live import RefinedEpisode
 from matisse_jax.sim.live import ViewObservation
 from matisse_jax.sim.live import observe
 from matisse_jax.sim.live import run_refined_episode
 from matisse_jax.sim.metrics import ReconstructionMetrics
 from matisse_jax.sim.metrics import chamfer_distance
+from matisse_jax.sim.metrics import episode_metrics
 from matisse_jax.sim.metrics import occupancy_iou
 from matisse_jax.sim.metrics import reconstruction_metrics
 from matisse_jax.sim.metrics import surface_cells
@@ -57,6 +63,12 @@ from matisse_jax.sim.voxelize import load_mesh
 from matisse_jax.sim.voxelize import voxelize
 
 __all__ = (
+    "KeyframeCurve",
+    "PlateauFit",
+    "episode_metrics",
+    "fit_plateau",
+    "greedy_keyframes",
+    "sequential_keyframes",
     "NOT_CAST",
     "NO_HIT",
     "Observation",

@@ -55,6 +55,10 @@ import numpy as np
 
 from matisse_jax import _checks
 from matisse_jax.camera import Camera
+from matisse_jax.occupancy import carve  # noqa: F401  (re-exported)
+from matisse_jax.occupancy import pack_cells
+from matisse_jax.occupancy import token_occupancy  # noqa: F401
+from matisse_jax.occupancy import unpack_cells  # noqa: F401
 
 DEFAULT_NEAR = 1e-3
 """Corners nearer than this z-depth (metres) count as behind the camera."""
@@ -248,71 +252,3 @@ def view_free_cells(camera: Camera, depth, object_id, origins, cell_sizes, stati
   free = jax.vmap(lambda o, s: free_cells(camera, table, o, s, grid_size=grid_size,
                                           near=near))(origins, cell_sizes)
   return pack_cells(free)
-
-
-def pack_cells(cells) -> jax.Array:
-  """Packs boolean cells to bits along the last axis (8 cells per byte).
-
-  Args:
-    cells: [..., C] bool, C a multiple of 8.
-
-  Returns:
-    [..., C / 8] uint8 (most significant bit first, as ``numpy.packbits``).
-  """
-  cells = jnp.asarray(cells)
-  _checks.check_bool("cells", cells)
-  if cells.ndim < 1 or cells.shape[-1] % 8:
-    raise ValueError(f"cells must have shape [..., C] with C a multiple of 8, got {cells.shape}")
-  return jnp.packbits(cells, axis=-1)
-
-
-def unpack_cells(bits) -> jax.Array:
-  """Inverse of :func:`pack_cells`: [..., C / 8] uint8 -> [..., C] bool."""
-  bits = jnp.asarray(bits)
-  if bits.dtype != jnp.uint8:
-    raise ValueError(f"bits must be uint8, got dtype {bits.dtype}")
-  return jnp.unpackbits(bits, axis=-1).astype(bool)
-
-
-def carve(carved, free_bits) -> jax.Array:
-  """Removes the cells a view proves free: ``carved & ~unpack_cells(free_bits)``.
-
-  Args:
-    carved: [..., C] bool current reconstruction (True: occupied).
-    free_bits: [..., C / 8] uint8 packed free cells of the acquired view.
-
-  Returns:
-    [..., C] bool.
-  """
-  carved = jnp.asarray(carved)
-  _checks.check_bool("carved", carved)
-  free = unpack_cells(free_bits)
-  if free.shape != carved.shape:
-    raise ValueError(f"free_bits unpack to {free.shape}, carved has shape {carved.shape}")
-  return carved & ~free
-
-
-def token_occupancy(cells, *, grid_size: int, token_grid: int) -> jax.Array:
-  """Token occupancy: the ``(G / T)^3`` max-pool of a flattened cell grid.
-
-  Args:
-    cells: [..., G^3] bool, C order of ``[x, y, z]``.
-    grid_size: static G.
-    token_grid: static T (divides G).
-
-  Returns:
-    [..., T^3] bool, C order of ``[x, y, z]`` (like ``token_centers``).
-  """
-  cells = jnp.asarray(cells)
-  _checks.check_bool("cells", cells)
-  grid_size = _checks.check_static_int("grid_size", grid_size, minimum=1)
-  token_grid = _checks.check_static_int("token_grid", token_grid, minimum=1)
-  if grid_size % token_grid:
-    raise ValueError(f"grid_size ({grid_size}) must be a multiple of token_grid ({token_grid})")
-  if cells.ndim < 1 or cells.shape[-1] != grid_size ** 3:
-    raise ValueError(f"cells must have shape [..., {grid_size ** 3}], got {cells.shape}")
-  pool = grid_size // token_grid
-  batch = cells.shape[:-1]
-  grid = cells.reshape(batch + (token_grid, pool) * 3)
-  axes = tuple(len(batch) + i for i in (1, 3, 5))
-  return jnp.any(grid, axis=axes).reshape(batch + (token_grid ** 3,))

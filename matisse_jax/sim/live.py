@@ -35,18 +35,13 @@ import numpy as np
 from matisse_jax import _checks
 from matisse_jax import refine as refine_lib
 from matisse_jax.camera import Camera
+from matisse_jax import planning
 from matisse_jax.config import PlannerConfig
-from matisse_jax.config import check_scene_config
-from matisse_jax.memory import memory_init, memory_update, total_evidence
-from matisse_jax.scoring import exploration_factor, greedy_select, scene_gains
-from matisse_jax.search import receding_horizon
+from matisse_jax.config import check_scalar_config
+from matisse_jax.scene_arrays import SceneArrays
 from matisse_jax.sim import carving, evidence as evidence_lib, metrics as metrics_lib
 from matisse_jax.sim import render as render_lib
-from matisse_jax.sim.arrays import SceneArrays, initial_reconstruction, reconstruction_tokens
 from matisse_jax.sim.scene import Scene
-from matisse_jax.termination import occupancy_change
-from matisse_jax.uncertainty import evidential_uncertainty
-from matisse_jax.visibility import exposed_tokens
 
 REFINED_PLANNERS = ("matisse-g", "matisse-rh")
 
@@ -208,43 +203,77 @@ class RefinedEpisode:
 
 
 @functools.partial(jax.jit, static_argnames=("planner", "max_occupied"))
-def _plan(arrays, memory, carved, active, acquired, taken, taken_mask, config, *, planner,
-          max_occupied):
-  """The discrete choice [] (-1: none left), its true score, occupancy and U of the state."""
-  occupied = reconstruction_tokens(carved, arrays)
-  uncertainty = evidential_uncertainty(total_evidence(memory), config.alpha)
-  grid = arrays.token_grid
-  occluders = exposed_tokens(occupied.reshape(-1, grid, grid, grid)).reshape(occupied.shape)
-  gains = scene_gains(arrays.cameras, arrays.token_centers, occupied, uncertainty, active,
-                      token_size=arrays.token_size, occluders=occluders,
-                      max_occupied=max_occupied)
-  factor = exploration_factor(arrays.positions, taken, taken_mask, lam=config.lam,
-                              ell=config.ell, metric=arrays.metric, center=arrays.target)
-  allowed = arrays.valid & ~acquired
-  if planner == "matisse-rh":
-    choice = receding_horizon(gains, arrays.positions, taken, taken_mask, allowed,
-                              horizon=config.horizon, gamma=config.gamma, lam=config.lam,
-                              ell=config.ell, metric=arrays.metric,
-                              center=arrays.target).first.astype(jnp.int32)
-  else:
-    choice = greedy_select(gains * factor, allowed)
-  score = (gains * factor)[jnp.maximum(choice, 0)]
-  return choice, score, occupied, uncertainty
+def _plan(state: planning.PlannerState, arrays: SceneArrays, config: PlannerConfig, *, planner,
+          max_occupied) -> tuple[planning.ViewChoice, jax.Array, jax.Array]:
+  """The planner's choice, and the [O, Q] token occupancy and uncertainty of the state."""
+  choice = planning.select_view(state, arrays, config, planner=planner,
+                                max_occupied=max_occupied)
+  return (choice, planning.token_occupancy(state, arrays),
+          planning.evidential_token_uncertainty(state, config))
 
 
 @jax.jit
-def _acquire(memory, carved, active, evidence, free_bits, frame, tau_occ):
-  """Memory, carving, Delta [O] and active objects after one view, as run_episode does."""
-  frames = jnp.reshape(frame, (1,)).astype(jnp.int32)
-  new_memory = jax.vmap(memory_update, in_axes=(0, 0, None))(memory, evidence[:, None, :],
-                                                              frames)
-  new_carved = carving.carve(carved, free_bits)
-  memory = jax.tree_util.tree_map(
-      lambda new, old: jnp.where(active.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
-      new_memory, memory)
-  carved_next = jnp.where(active[:, None], new_carved, carved)
-  delta = jnp.where(active, occupancy_change(carved, carved_next, batch_dims=1), 0.0)
-  return memory, carved_next, delta, active & ~(active & (delta < tau_occ))
+def _observe(state: planning.PlannerState, view, evidence, free_bits, pose, tau_occ):
+  """:func:`~matisse_jax.observe` of a live view (its evidence and carving)."""
+  return planning.observe(state, view, evidence, carving.carve(state.occupancy, free_bits),
+                          pose=pose, tau_occ=tau_occ)
+
+
+class _Recorder:
+  """Host-side per-view records of a refined episode (positions, gains, metrics)."""
+
+  def __init__(self, arrays: SceneArrays, budget: int):
+    num_objects = arrays.num_objects
+    self.arrays = arrays
+    self.views = np.full(budget, -1, np.int32)
+    self.positions = np.full((budget, 3), np.nan, np.float32)
+    self.kept = np.zeros(budget, bool)
+    self.true_gains = np.full(budget, np.nan, np.float32)
+    self.discrete_gains = np.full(budget, np.nan, np.float32)
+    self.plan_seconds = np.full(budget, np.nan)
+    self.observed = np.zeros((budget,) + tuple(arrays.observed.shape[1:]), bool)
+    self.per_view = {name: np.full((budget, num_objects), np.nan, np.float32)
+                     for name in metrics_lib.METRIC_NAMES}
+    self._nothing = jnp.zeros(arrays.num_candidates, bool)
+
+  def view_taken(self, step: int, view: int, position, observed, carved) -> None:
+    """Records view ``step``: its pose, its observed samples, the metrics after it."""
+    self.views[step], self.positions[step], self.observed[step] = view, position, observed
+    # Chamfer and IoU of the carving; coverage from the live observations.
+    quality = metrics_lib.reconstruction_metrics(self.arrays, carved, self._nothing)
+    self.per_view["chamfer_mm"][step] = np.asarray(quality.chamfer_mm)
+    self.per_view["iou"][step] = np.asarray(quality.iou)
+    self.per_view["coverage"][step] = np.mean(np.any(self.observed[:step + 1], axis=0), axis=-1)
+
+  def episode(self, state: planning.PlannerState) -> RefinedEpisode:
+    num_views = int(state.step)
+    metrics = metrics_lib.ReconstructionMetrics(
+        **{name: values[num_views - 1].copy() for name, values in self.per_view.items()})
+    return RefinedEpisode(
+        views=self.views, positions=self.positions, kept=self.kept,
+        true_gains=self.true_gains, discrete_gains=self.discrete_gains, num_views=num_views,
+        deltas=np.asarray(state.deltas), active=np.asarray(state.active),
+        carved=np.asarray(state.occupancy), metrics=metrics,
+        metrics_per_view=metrics_lib.ReconstructionMetrics(**self.per_view),
+        plan_seconds=self.plan_seconds)
+
+
+def _check_refined_episode(scene, arrays, config, planner, initial_view, space, max_occupied):
+  _checks.check_type("scene", scene, Scene)
+  _checks.check_type("arrays", arrays, SceneArrays)
+  check_scalar_config(config)
+  _checks.check_choice("planner", planner, REFINED_PLANNERS)
+  if arrays.num_candidates != scene.num_candidates or arrays.num_objects != scene.num_objects:
+    raise ValueError("arrays must be the precomputed arrays of scene")
+  initial_view = _checks.check_static_int("initial_view", initial_view, minimum=0)
+  if initial_view >= arrays.num_candidates or not bool(arrays.valid[initial_view]):
+    raise ValueError(f"initial_view must be the index of a valid candidate in "
+                     f"[0, {arrays.num_candidates}), got {initial_view}")
+  space = refine_lib.action_space(scene) if space is None else space
+  total = arrays.num_objects * arrays.num_tokens
+  max_occupied = _checks.check_static_int(
+      "max_occupied", total if max_occupied is None else max_occupied, minimum=1)
+  return initial_view, space, max_occupied
 
 
 def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig, *,
@@ -259,19 +288,17 @@ def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig
   with ``planner`` on the acquired evidence (the exploration factor counts
   the poses actually taken), refine it with
   :func:`~matisse_jax.refine.refine_view` (when ``refine``), render the pose
-  taken with :func:`observe`, update memory (frame id: the candidate index)
-  and carving of the active objects, and freeze the objects whose
-  occupancy change is below ``config.tau_occ``. The candidate a step started
-  from counts as acquired. The episode stops at the budget, when every
-  object is frozen or when no valid candidate is left. With
-  ``refine=False`` it takes the same views as
-  ``run_episode(arrays, config, initial_view=..., planner=planner)``.
+  taken with :func:`observe`, and play :func:`~matisse_jax.observe` (memory,
+  carving and occupancy-stability termination of the active objects; frame
+  id: the candidate index). The candidate a step started from counts as
+  acquired. The episode stops at the budget, when every object is frozen or
+  when no valid candidate is left. With ``refine=False`` it takes the same
+  views as ``run_episode(arrays, config, initial_view=..., planner=planner)``.
 
   Args:
     scene: the :class:`~matisse_jax.sim.Scene` (rendered live).
     arrays: its :class:`~matisse_jax.sim.SceneArrays` (``precompute(scene)``).
-    config: scalar :class:`~matisse_jax.PlannerConfig` of the scene's sizes
-      and metric.
+    config: scalar :class:`~matisse_jax.PlannerConfig`.
     initial_view: index of a valid candidate.
     refine: refine each chosen view (False: the discrete planner, rendered live).
     planner: ``"matisse-g"`` (greedy) or ``"matisse-rh"`` (receding horizon).
@@ -287,94 +314,41 @@ def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig
     A :class:`RefinedEpisode`.
   """
   del key
-  if not isinstance(scene, Scene):
-    raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
-  if not isinstance(arrays, SceneArrays):
-    raise ValueError(f"arrays must be a SceneArrays, got {type(arrays).__name__}")
-  if not isinstance(config, PlannerConfig):
-    raise ValueError(f"config must be a PlannerConfig, got {type(config).__name__}")
-  if planner not in REFINED_PLANNERS:
-    raise ValueError(f"planner must be one of {REFINED_PLANNERS}, got {planner!r}")
-  if arrays.num_candidates != scene.num_candidates or arrays.num_objects != scene.num_objects:
-    raise ValueError("arrays must be the precomputed arrays of scene")
-  check_scene_config(arrays, config)
-  initial_view = _checks.check_static_int("initial_view", initial_view, minimum=0)
-  if initial_view >= arrays.num_candidates or not bool(arrays.valid[initial_view]):
-    raise ValueError(f"initial_view must be the index of a valid candidate in "
-                     f"[0, {arrays.num_candidates}), got {initial_view}")
-  space = refine_lib.action_space(scene) if space is None else space
-  total = arrays.num_objects * arrays.num_tokens
-  max_occupied = _checks.check_static_int(
-      "max_occupied", total if max_occupied is None else max_occupied, minimum=1)
-
-  budget, num_objects = config.budget, arrays.num_objects
+  initial_view, space, max_occupied = _check_refined_episode(
+      scene, arrays, config, planner, initial_view, space, max_occupied)
   geometry = cube_geometry(scene)
   samples = np.asarray(arrays.samples)
-  views = np.full(budget, -1, np.int32)
-  positions = np.full((budget, 3), np.nan, np.float32)
-  kept = np.zeros(budget, bool)
-  true_gains = np.full(budget, np.nan, np.float32)
-  discrete_gains = np.full(budget, np.nan, np.float32)
-  deltas = np.zeros((budget, num_objects), np.float32)
-  plan_seconds = np.full(budget, np.nan)
-  observed = np.zeros((budget,) + tuple(arrays.observed.shape[1:]), bool)
-  per_view = {name: np.full((budget, num_objects), np.nan, np.float32)
-              for name in ("chamfer_mm", "iou", "coverage")}
-  nothing = jnp.zeros(arrays.num_candidates, bool)
+  record = _Recorder(arrays, config.budget)
 
-  empty = memory_init(arrays.num_tokens, config.memory_depth)
-  memory = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (num_objects,) + x.shape), empty)
-  carved = initial_reconstruction(arrays)
-  active = jnp.ones(num_objects, bool)
-  acquired = np.zeros(arrays.num_candidates, bool)
-  taken_mask = np.zeros(budget, bool)
-
-  def take(step, view, camera, position):
-    nonlocal memory, carved, active
+  def take(state, view: int, camera, position):
     row = observe(scene, camera, samples, geometry=geometry)
-    memory, carved, delta, next_active = _acquire(
-        memory, carved, active, jnp.asarray(row.evidence), jnp.asarray(row.free_bits),
-        jnp.int32(view), config.tau_occ)
-    if step > 0:  # the initial view has no previous reconstruction to compare with
-      deltas[step] = np.asarray(delta)
-      active = next_active
-    views[step], positions[step], observed[step] = view, position, row.observed
-    acquired[view] = taken_mask[step] = True
-    # Chamfer and IoU of the carving; coverage from the live observations.
-    quality = metrics_lib.reconstruction_metrics(arrays, carved, nothing)
-    per_view["chamfer_mm"][step] = np.asarray(quality.chamfer_mm)
-    per_view["iou"][step] = np.asarray(quality.iou)
-    per_view["coverage"][step] = np.mean(np.any(observed[:step + 1], axis=0), axis=-1)
+    state = _observe(state, jnp.int32(view), jnp.asarray(row.evidence),
+                     jnp.asarray(row.free_bits), jnp.asarray(position, jnp.float32),
+                     config.tau_occ)
+    record.view_taken(int(state.step) - 1, view, position, row.observed, state.occupancy)
+    return state
 
-  take(0, initial_view, scene.camera(initial_view), np.asarray(arrays.positions[initial_view]))
-  step = 1
-  while step < budget and bool(jnp.any(active)):
+  state = planning.init_state(arrays, memory_depth=config.memory_depth, budget=config.budget)
+  state = take(state, initial_view, scene.camera(initial_view),
+               np.asarray(arrays.positions[initial_view]))
+  while not bool(state.done):
+    step = int(state.step)
     start = time.perf_counter()
-    choice, score, occupied, uncertainty = _plan(
-        arrays, memory, carved, active, jnp.asarray(acquired), jnp.asarray(np.nan_to_num(positions)),
-        jnp.asarray(taken_mask), config, planner=planner, max_occupied=max_occupied)
-    choice = int(choice)
-    if choice < 0:
+    choice, occupied, uncertainty = _plan(state, arrays, config, planner=planner,
+                                          max_occupied=max_occupied)
+    view = int(choice.view)
+    if view < 0:
       break
-    camera, position, gain = scene.camera(choice), np.asarray(arrays.positions[choice]), score
+    camera, position, gain = scene.camera(view), np.asarray(arrays.positions[view]), choice.score
     if refine:
       result = refine_lib.refine_view(
-          arrays, occupied, uncertainty, active, jnp.asarray(np.nan_to_num(positions)),
-          jnp.asarray(taken_mask), arrays.positions[choice], config=config, space=space,
-          steps=steps, learning_rate=learning_rate, max_occupied=max_occupied)
-      kept[step] = bool(result.kept)
-      if kept[step]:
+          arrays, occupied, uncertainty, state.active, state.poses, state.taken,
+          arrays.positions[view], config=config, space=space, steps=steps,
+          learning_rate=learning_rate, max_occupied=max_occupied)
+      record.kept[step] = bool(result.kept)
+      if record.kept[step]:
         camera, position, gain = result.camera, np.asarray(result.position), result.gain
-    plan_seconds[step] = time.perf_counter() - start
-    true_gains[step], discrete_gains[step] = float(gain), float(score)
-    take(step, choice, camera, position)
-    step += 1
-
-  num_views = step
-  metrics = metrics_lib.ReconstructionMetrics(
-      **{name: values[num_views - 1].copy() for name, values in per_view.items()})
-  return RefinedEpisode(views=views, positions=positions, kept=kept, true_gains=true_gains,
-                        discrete_gains=discrete_gains, num_views=num_views, deltas=deltas,
-                        active=np.asarray(active), carved=np.asarray(carved), metrics=metrics,
-                        metrics_per_view=metrics_lib.ReconstructionMetrics(**per_view),
-                        plan_seconds=plan_seconds)
+    record.plan_seconds[step] = time.perf_counter() - start
+    record.true_gains[step], record.discrete_gains[step] = float(gain), float(choice.score)
+    state = take(state, view, camera, position)
+  return record.episode(state)

@@ -32,13 +32,13 @@ import optax
 from matisse_jax import _checks
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import run_episode
-from matisse_jax.evaluation import frames_metrics
-from matisse_jax.evaluation import metrics_per_view
+from matisse_jax.sim.metrics import frames_metrics
+from matisse_jax.sim.metrics import metrics_per_view
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.memory import memory_init
 from matisse_jax.memory import memory_update
 from matisse_jax.memory import memory_vote
-from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.scene_arrays import SceneArrays
 
 PLATEAU_TOLERANCE = 0.05
 """A curve is on its plateau once less than this share of its total drop is left."""
@@ -146,8 +146,7 @@ def greedy_keyframes(arrays: SceneArrays, config: PlannerConfig, *, initial_fram
     A :class:`KeyframeCurve` with ``config.budget`` steps.
   """
   _check_arrays(arrays)
-  if not isinstance(config, PlannerConfig):
-    raise ValueError(f"config must be a PlannerConfig, got {type(config).__name__}")
+  _checks.check_type("config", config, PlannerConfig)
   if config.budget > arrays.num_candidates:
     raise ValueError(f"config.budget ({config.budget}) must be <= the number of frames "
                      f"({arrays.num_candidates})")
@@ -166,8 +165,7 @@ def greedy_keyframes(arrays: SceneArrays, config: PlannerConfig, *, initial_fram
 
 
 def _check_arrays(arrays):
-  if not isinstance(arrays, SceneArrays):
-    raise ValueError(f"arrays must be a SceneArrays, got {type(arrays).__name__}")
+  _checks.check_type("arrays", arrays, SceneArrays)
 
 
 @functools.partial(jax.tree_util.register_dataclass)

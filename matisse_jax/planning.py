@@ -1,0 +1,482 @@
+"""The planning step: one state, small pure sub-steps, a registry of planners.
+
+Every driver of the library (:func:`~matisse_jax.run_episode`, the live and
+refined episodes of the simulator, keyframe selection, the robot loop, the
+torch bridge) and a user's own loop (their renderer, their generator) plays
+the same step on a :class:`PlannerState`::
+
+    state = init_state(scene, memory_depth=5, budget=5, occupancy=grid)
+    state = observe(state, first_view, evidence, occupancy, pose=..., tau_occ=0.1)
+    while not state.done:
+      choice = select_view(state, scene, config, planner="matisse-g")
+      evidence, occupancy = my_generator(choice.view)   # [O, Q], [O, G^3]
+      state = observe(state, choice.view, evidence, occupancy, pose=...,
+                      tau_occ=config.tau_occ, occluders=choice.occluders)
+
+The sub-steps (see docs/math.md for the equations):
+
+* observe: :func:`observe` inserts the view's evidence into the memory of
+  every active object, replaces its reconstruction, measures the occupancy
+  change and freezes the objects that changed by less than ``tau_occ``
+  (termination, :func:`update_active`).
+* candidate scores: :func:`candidate_gains` (the planner's gain of every
+  candidate), :func:`exploration` (the factor ``w(c; S)``) and
+  :func:`candidate_scores` (their product, the one-step score).
+* selection: :func:`select_view`, greedy on the scores or the receding-horizon
+  search on the gains, or a uniform draw, as the planner's entry says.
+
+A planner is one entry of :data:`PLANNERS` (name -> :class:`Planner`); adding
+one means adding an entry with :func:`register_planner`.
+
+Everything here is pure and jit-able: no Python loops over tokens, candidates
+or branches, and no checks (the public entry points, e.g. ``run_episode``,
+check their inputs once). ``vmap`` over states, scenes or configurations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import types
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from matisse_jax import occupancy as occupancy_lib
+from matisse_jax import scoring
+from matisse_jax import search
+from matisse_jax import termination
+from matisse_jax.camera import Camera
+from matisse_jax.config import PlannerConfig
+from matisse_jax.memory import EvidenceMemory
+from matisse_jax.memory import _update as _memory_update
+from matisse_jax.memory import memory_init
+from matisse_jax.memory import total_evidence
+from matisse_jax.uncertainty import evidential_uncertainty
+from matisse_jax.visibility import exposed_tokens
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class PlanningScene:
+  """What a planner knows of a scene: candidate views and token layout (a pytree).
+
+  N candidates, O objects, Q = T^3 tokens per object, G^3 reconstruction
+  cells per object. Build it from your own geometry (no simulator needed);
+  the simulator's :class:`~matisse_jax.SceneArrays` has these fields too
+  (``arrays.planning_scene`` selects them).
+
+  Attributes:
+    positions: [N, 3] float32 candidate camera centres.
+    cameras: :class:`~matisse_jax.Camera` of batch shape [N].
+    valid: [N] bool, candidates the planner may choose.
+    token_centers: [O, Q, 3] float32 token centres (world coordinates).
+    token_size: [O] float32 token edge lengths.
+    target: [3] float32 the point the cameras look at (the centre of the
+      angular pose distance).
+    metric: static pose distance, ``"euclidean"`` or ``"angular"``.
+    grid_size: static G, the edge of the reconstruction grid.
+    token_grid: static T, the edge of the token grid (divides G).
+    object_mask: [O] bool real (not padded) objects, or None (all real).
+  """
+
+  positions: jax.Array  # [N, 3]
+  cameras: Camera  # [N]
+  valid: jax.Array  # [N]
+  token_centers: jax.Array  # [O, Q, 3]
+  token_size: jax.Array  # [O]
+  target: jax.Array  # [3]
+  metric: str = dataclasses.field(metadata=dict(static=True))
+  grid_size: int = dataclasses.field(metadata=dict(static=True))
+  token_grid: int = dataclasses.field(metadata=dict(static=True))
+  object_mask: jax.Array | None = None  # [O]
+
+  @property
+  def num_candidates(self) -> int:
+    return self.positions.shape[0]
+
+  @property
+  def num_objects(self) -> int:
+    return self.token_centers.shape[0]
+
+  @property
+  def num_tokens(self) -> int:
+    return self.token_grid ** 3
+
+  @property
+  def num_cells(self) -> int:
+    return self.grid_size ** 3
+
+  @property
+  def real_objects(self) -> jax.Array:
+    """[O] bool, the real (not padded) objects."""
+    if self.object_mask is None:
+      return jnp.ones(self.num_objects, bool)
+    return jnp.asarray(self.object_mask)
+
+
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class PlannerState:
+  """An episode between two planning steps (a pytree; leading axes under ``vmap``).
+
+  B = budget views, O objects, N candidates, Q tokens, G^3 cells, D memory
+  slots.
+
+  Attributes:
+    memory: :class:`~matisse_jax.EvidenceMemory` with fields [O, Q, D], the
+      evidence memory of every object.
+    occupancy: [O, G^3] bool the current reconstruction of every object
+      (the stand-in's carved grid, or a generator's decoded occupancy).
+    acquired: [N] bool the candidates acquired (never chosen again).
+    poses: [B, 3] float32 the camera centres taken, in order (rows past
+      ``step`` are 0); the exploration factor measures distances to them.
+    active: [O] bool objects still reconstructed (not frozen).
+    step: [] int32 views acquired so far.
+    done: [] bool the episode has stopped (budget spent, every object
+      frozen, or no candidate left); later steps change nothing.
+    views: [B] int32 acquired candidates in order, -1 where none.
+    deltas: [B, O] float32 occupancy change of each object at each step (0 at
+      step 0, for frozen objects and after the stop).
+    updated: [B, O] bool the objects each view updated.
+    max_occluders: [] int32 the most occluding tokens a depth buffer had
+      to hold at a planning step (see ``EpisodeResult.max_occluders``).
+  """
+
+  memory: EvidenceMemory  # [O, Q, D]
+  occupancy: jax.Array  # [O, G^3]
+  acquired: jax.Array  # [N]
+  poses: jax.Array  # [B, 3]
+  active: jax.Array  # [O]
+  step: jax.Array  # []
+  done: jax.Array  # []
+  views: jax.Array  # [B]
+  deltas: jax.Array  # [B, O]
+  updated: jax.Array  # [B, O]
+  max_occluders: jax.Array  # []
+
+  @property
+  def budget(self) -> int:
+    """B, the most views of the episode (the initial one included)."""
+    return self.views.shape[-1]
+
+  @property
+  def taken(self) -> jax.Array:
+    """[B] bool, the rows of ``poses`` and ``views`` that hold a view."""
+    return self.views >= 0
+
+
+def init_state(scene: PlanningScene, *, memory_depth: int, budget: int,
+               occupancy=None) -> PlannerState:
+  """The state before any view: empty memories, every real object active.
+
+  Args:
+    scene: a :class:`PlanningScene` (or :class:`~matisse_jax.SceneArrays`).
+    memory_depth: static D, evidence slots per token.
+    budget: static B, the most views (the first one included).
+    occupancy: [O, G^3] bool initial reconstruction; default: every cell of
+      a real object occupied (nothing seen yet, the stand-in's start),
+      padded objects empty (they occlude nothing).
+
+  Returns:
+    A :class:`PlannerState` at step 0.
+  """
+  real = scene.real_objects
+  num_objects = scene.num_objects
+  if occupancy is None:
+    occupancy = jnp.broadcast_to(real[:, None], (num_objects, scene.num_cells))
+  empty = memory_init(scene.num_tokens, memory_depth)
+  memory = jax.tree_util.tree_map(
+      lambda x: jnp.broadcast_to(x, (num_objects,) + x.shape), empty)
+  return PlannerState(
+      memory=memory, occupancy=jnp.asarray(occupancy, bool),
+      acquired=jnp.zeros(scene.num_candidates, bool),
+      poses=jnp.zeros((budget, 3), jnp.float32), active=real, step=jnp.int32(0),
+      done=jnp.asarray(False), views=jnp.full(budget, -1, jnp.int32),
+      deltas=jnp.zeros((budget, num_objects), jnp.float32),
+      updated=jnp.zeros((budget, num_objects), bool), max_occluders=jnp.int32(0))
+
+
+def update_active(active, deltas, updated, *, tau_occ, has_previous) -> jax.Array:
+  """Occupancy-stability termination: freeze the objects that stopped changing.
+
+  Args:
+    active: [O] bool objects active before the view.
+    deltas: [O] float32 occupancy change the view caused.
+    updated: [O] bool objects the view updated.
+    tau_occ: scalar threshold; an object freezes when ``Delta < tau_occ``.
+    has_previous: [] bool, a previous reconstruction exists (False for the
+      first view, which never freezes anything).
+
+  Returns:
+    [O] bool objects still active.
+  """
+  return active & ~(has_previous & updated & (deltas < tau_occ))
+
+
+def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
+            occluders=0) -> PlannerState:
+  """The state after acquiring ``view``: memory, reconstruction, termination.
+
+  The view updates the active objects only: their memories take the view's
+  evidence (frame id ``view``) and their reconstruction becomes
+  ``occupancy``; frozen objects keep theirs. A ``view`` of -1 (no candidate
+  left) or a finished state stops the episode and changes nothing else.
+
+  Args:
+    state: the :class:`PlannerState` before the view.
+    view: [] int candidate index (-1: none).
+    evidence: [O, Q] float32 the view's evidence ``M_v[q]`` per object.
+    occupancy: [O, G^3] bool the reconstruction after the view (e.g.
+      :func:`~matisse_jax.carve` of ``state.occupancy``, or a generator's
+      decoded grid).
+    pose: [3] float camera centre taken (exploration distances).
+    tau_occ: scalar occupancy-stability threshold.
+    occluders: [] int the depth buffer's occluder count of the planning step
+      that chose the view (its running maximum is kept).
+
+  Returns:
+    The next :class:`PlannerState`.
+  """
+  take = ~state.done & (view >= 0)
+  index = jnp.maximum(view, 0).astype(jnp.int32)
+  update = state.active & take
+  new_memory = jax.vmap(_memory_update, in_axes=(0, 0, None))(
+      state.memory, evidence[:, None, :], jnp.reshape(index, (1,)))
+  memory = jax.tree_util.tree_map(
+      lambda new, old: jnp.where(update.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+      new_memory, state.memory)
+  occupancy = jnp.where(update[:, None], occupancy, state.occupancy)
+  has_previous = state.step > 0
+  delta = jnp.where(update & has_previous,
+                    termination._occupancy_change(state.occupancy, occupancy, batch_dims=1), 0.0)
+  active = update_active(state.active, delta, update, tau_occ=tau_occ, has_previous=has_previous)
+  step = state.step + take.astype(jnp.int32)
+  row = jnp.minimum(state.step, state.budget - 1)
+
+  def record(values, value):
+    return values.at[row].set(jnp.where(take, value, values[row]))
+
+  return PlannerState(
+      memory=memory, occupancy=occupancy,
+      acquired=state.acquired.at[index].set(state.acquired[index] | take),
+      poses=record(state.poses, jnp.asarray(pose, jnp.float32)), active=active, step=step,
+      done=state.done | ~take | ~jnp.any(active) | (step >= state.budget),
+      views=record(state.views, view.astype(jnp.int32)), deltas=record(state.deltas, delta),
+      updated=record(state.updated, update),
+      max_occluders=jnp.maximum(state.max_occluders,
+                                jnp.where(state.done, 0, occluders).astype(jnp.int32)))
+
+
+# --- Candidate scores --------------------------------------------------------------
+
+
+def token_occupancy(state: PlannerState, scene: PlanningScene) -> jax.Array:
+  """[O, Q] bool token occupancy of the state's reconstruction (max-pool of the cells)."""
+  return occupancy_lib._token_occupancy(state.occupancy, grid_size=scene.grid_size,
+                                        token_grid=scene.token_grid)
+
+
+def evidential_token_uncertainty(state: PlannerState, config: PlannerConfig) -> jax.Array:
+  """[O, Q] evidential uncertainty ``U = 1 / (1 + E / alpha)`` of the memories (Eq. 6)."""
+  return evidential_uncertainty(total_evidence(state.memory), config.alpha)
+
+
+def unobserved_tokens(state: PlannerState) -> jax.Array:
+  """[O, Q] float32 1 on tokens without evidence yet, 0 elsewhere (occupancy planners)."""
+  return (total_evidence(state.memory) <= 0).astype(jnp.float32)
+
+
+def visible_uncertainty_gains(scene: PlanningScene, occupied, uncertainty, active, *,
+                              max_occupied: int) -> tuple[jax.Array, jax.Array]:
+  """[N] object-balanced sums of ``U`` over the tokens each candidate sees, and [] occluders.
+
+  The depth buffer holds the exposed occupied tokens of every object
+  (interior tokens are never seen first, so dropping them is exact).
+  """
+  grid = scene.token_grid
+  occluders = exposed_tokens(occupied.reshape(-1, grid, grid, grid)).reshape(occupied.shape)
+  gains = scoring.scene_gains(scene.cameras, scene.token_centers, occupied, uncertainty, active,
+                              token_size=scene.token_size, occluders=occluders,
+                              max_occupied=max_occupied)
+  return gains, jnp.sum(occluders).astype(jnp.int32)
+
+
+def evidential_gains(state, scene, config, *, max_occupied):
+  """Matisse's gain: visible evidential uncertainty (Eq. 7-8)."""
+  return visible_uncertainty_gains(scene, token_occupancy(state, scene),
+                                   evidential_token_uncertainty(state, config), state.active,
+                                   max_occupied=max_occupied)
+
+
+def unobserved_gains(state, scene, config, *, max_occupied):
+  """The occupancy baselines' gain: visible never-observed occupied tokens."""
+  del config
+  return visible_uncertainty_gains(scene, token_occupancy(state, scene),
+                                   unobserved_tokens(state), state.active,
+                                   max_occupied=max_occupied)
+
+
+def uniform_gains(state, scene, config, *, max_occupied):
+  """A gain of 1 for every candidate: the score is the exploration factor alone."""
+  del state, config, max_occupied
+  return jnp.ones(scene.num_candidates, jnp.float32), jnp.int32(0)
+
+
+def coverage_gains(state, scene, config, *, max_occupied):
+  """The oracle's gain: true surface samples a candidate observes that no view has.
+
+  Reads ground truth (``scene.observed``, [N, O, S]): needs a
+  :class:`~matisse_jax.SceneArrays`.
+  """
+  del config, max_occupied
+  seen = jnp.any(scene.observed & state.acquired[:, None, None], axis=0)  # [O, S]
+  gains = jnp.sum(scene.observed & ~seen[None], axis=(1, 2)).astype(jnp.float32)
+  return gains, jnp.int32(0)
+
+
+SEARCHES = ("greedy", "receding-horizon", "random")
+
+GainFunction = Callable[..., tuple[jax.Array, jax.Array]]
+
+
+class Planner(NamedTuple):
+  """One entry of the planner registry.
+
+  Attributes:
+    gains: ``gains(state, scene, config, *, max_occupied) -> ([N] gains, []
+      occluders)``, the planner's gain of every candidate; None for
+      ``search="random"``.
+    explore: whether the score multiplies the gain by the exploration
+      factor ``w(c; S)`` (the receding-horizon search always does).
+    search: ``"greedy"`` (best score), ``"receding-horizon"`` (the first view
+      of the best discounted branch, :func:`~matisse_jax.receding_horizon`)
+      or ``"random"`` (uniform over the allowed candidates; needs a key).
+    description: one line for the docs and the CLI.
+  """
+
+  gains: GainFunction | None
+  explore: bool
+  search: str
+  description: str = ""
+
+
+_REGISTRY: dict[str, Planner] = {
+    "matisse-g": Planner(evidential_gains, True, "greedy",
+                         "greedy on IG_scene(c) * w(c; S)"),
+    "matisse-rh": Planner(evidential_gains, True, "receding-horizon",
+                          "receding-horizon search on the evidential gains"),
+    "random": Planner(None, False, "random", "uniform over the allowed candidates"),
+    "occupancy-f": Planner(unobserved_gains, True, "greedy",
+                           "greedy on visible never-observed occupied tokens times w"),
+    "occupancy-rh": Planner(unobserved_gains, True, "receding-horizon",
+                            "receding-horizon search on the occupancy gains"),
+    "no-ig": Planner(uniform_gains, True, "greedy", "the exploration factor alone"),
+    "no-exploration": Planner(evidential_gains, False, "greedy", "the scene gain alone"),
+    "oracle": Planner(coverage_gains, False, "greedy",
+                      "true surface samples not yet observed (ground truth)"),
+}
+
+PLANNERS = types.MappingProxyType(_REGISTRY)
+"""The planner registry, name -> :class:`Planner` (read-only; see :func:`register_planner`)."""
+
+
+def register_planner(name: str, planner: Planner) -> None:
+  """Adds a planner to :data:`PLANNERS` (every driver accepts it by name).
+
+  Raises:
+    ValueError: on a taken name or a malformed entry.
+  """
+  if not isinstance(name, str) or not name:
+    raise ValueError(f"name must be a non-empty string, got {name!r}")
+  if name in _REGISTRY:
+    raise ValueError(f"planner {name!r} is already registered")
+  if not isinstance(planner, Planner):
+    raise ValueError(f"planner must be a Planner, got {type(planner).__name__}")
+  if planner.search not in SEARCHES:
+    raise ValueError(f"planner.search must be one of {SEARCHES}, got {planner.search!r}")
+  if (planner.gains is None) != (planner.search == "random"):
+    raise ValueError("planner.gains must be None exactly when planner.search is 'random'")
+  _REGISTRY[name] = planner
+
+
+def candidate_gains(state: PlannerState, scene: PlanningScene, config: PlannerConfig, *,
+                    planner: str, max_occupied: int) -> tuple[jax.Array, jax.Array]:
+  """[N] the planner's gain of every candidate, and [] the depth buffer's occluders."""
+  return PLANNERS[planner].gains(state, scene, config, max_occupied=max_occupied)
+
+
+def exploration(state: PlannerState, scene: PlanningScene, config: PlannerConfig) -> jax.Array:
+  """[N] exploration factor ``w(c; S)`` of every candidate given the poses taken (Eq. 9)."""
+  return scoring._exploration_factor(scene.positions, state.poses, state.taken, lam=config.lam,
+                                     ell=config.ell, metric=scene.metric, center=scene.target)
+
+
+def candidate_scores(state: PlannerState, scene: PlanningScene, config: PlannerConfig, *,
+                     planner: str, max_occupied: int) -> tuple[jax.Array, jax.Array]:
+  """[N] one-step scores (gain, times ``w`` when the planner explores) and [] occluders."""
+  gains, occluders = candidate_gains(state, scene, config, planner=planner,
+                                     max_occupied=max_occupied)
+  if PLANNERS[planner].explore:
+    gains = gains * exploration(state, scene, config)
+  return gains, occluders
+
+
+def allowed_candidates(state: PlannerState, scene: PlanningScene) -> jax.Array:
+  """[N] bool valid candidates not acquired yet."""
+  return scene.valid & ~state.acquired
+
+
+class ViewChoice(NamedTuple):
+  """The outcome of :func:`select_view`.
+
+  Attributes:
+    view: [] int32 the chosen candidate, -1 when none is left.
+    score: [] the chosen candidate's one-step score (NaN for ``"random"``).
+    occluders: [] int32 the depth buffer's occluder count (0 without one).
+  """
+
+  view: jax.Array
+  score: jax.Array
+  occluders: jax.Array
+
+
+def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig, key=None, *,
+                planner: str, max_occupied: int, method: str = "auto") -> ViewChoice:
+  """The next view of ``planner``: greedy, receding horizon or random, as registered.
+
+  Args:
+    state: the current :class:`PlannerState`.
+    scene: the :class:`PlanningScene` (the oracle needs a SceneArrays).
+    config: a scalar :class:`~matisse_jax.PlannerConfig`.
+    key: a PRNG key (``"random"`` only; folded with the step).
+    planner: static name in :data:`PLANNERS`.
+    max_occupied: static bound on the depth buffer's occluders.
+    method: static method of the receding-horizon search.
+
+  Returns:
+    A :class:`ViewChoice`.
+  """
+  entry = PLANNERS[planner]
+  allowed = allowed_candidates(state, scene)
+  if entry.search == "random":
+    logits = jnp.where(allowed, 0.0, -jnp.inf)
+    choice = jax.random.categorical(jax.random.fold_in(key, state.step), logits)
+    view = jnp.where(jnp.any(allowed), choice.astype(jnp.int32), jnp.int32(-1))
+    return ViewChoice(view, jnp.float32(jnp.nan), jnp.int32(0))
+  if entry.search == "receding-horizon":
+    gains, occluders = candidate_gains(state, scene, config, planner=planner,
+                                       max_occupied=max_occupied)
+    result = search.receding_horizon(
+        gains, scene.positions, state.poses, state.taken, allowed, horizon=config.horizon,
+        gamma=config.gamma, lam=config.lam, ell=config.ell, metric=scene.metric,
+        center=scene.target, method=method)
+    view = result.first.astype(jnp.int32)
+    score = (gains * exploration(state, scene, config))[jnp.maximum(view, 0)]
+    return ViewChoice(view, score, occluders)
+  scores, occluders = candidate_scores(state, scene, config, planner=planner,
+                                       max_occupied=max_occupied)
+  view = scoring._greedy_select(scores, allowed)
+  return ViewChoice(view, scores[jnp.maximum(view, 0)], occluders)
