@@ -42,7 +42,6 @@ import numpy as np
 
 import matisse_jax as mj
 from matisse_jax import sim
-from matisse_jax.memory import EvidenceMemory
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -74,19 +73,17 @@ def robot_params(*, max_speed=0.5, dt=0.1, beta=0.5) -> RobotParams:
 
 
 class LoopState(NamedTuple):
-  """The closed loop's carry. B = budget, N candidates, O objects."""
+  """The closed loop's carry: the drone and the planner. B = budget."""
 
   position: jax.Array  # [3] drone (camera) position
   goal: jax.Array  # [] int32 candidate flown to (-1: none)
-  memory: EvidenceMemory  # [O, Q, D]
-  carved: jax.Array  # [O, G^3] bool
-  acquired: jax.Array  # [N] bool visited candidates
-  active: jax.Array  # [O] bool objects not frozen
-  views: jax.Array  # [B] int32 observed candidates in order (-1: not yet)
+  planner: mj.PlannerState  # memory, reconstruction, views, freezing
   arrival: jax.Array  # [B] int32 control step of each observation (0: the initial one)
-  count: jax.Array  # [] int32 views observed
-  done: jax.Array  # [] bool
   tick: jax.Array  # [] int32 control steps taken
+
+  @property
+  def done(self) -> jax.Array:
+    return self.goal < 0
 
 
 class StepRecord(NamedTuple):
@@ -135,51 +132,26 @@ def advance(position, goal, target, max_step) -> jax.Array:
   return jnp.where(fraction >= 1.0, goal, moved)
 
 
-def _observe(state: LoopState, arrays, view, update):
-  frames = jnp.reshape(view, (1,)).astype(jnp.int32)
-  new_memory = jax.vmap(mj.memory_update, in_axes=(0, 0, None))(
-      state.memory, arrays.evidence[view][:, None, :], frames)
-  new_carved = sim.carve(state.carved, arrays.free_bits[view])
-  memory = jax.tree_util.tree_map(
-      lambda new, old: jnp.where(update.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
-      new_memory, state.memory)
-  carved = jnp.where(update[:, None], new_carved, state.carved)
-  return memory, carved
-
-
-def _choose(state: LoopState, arrays, config, params):
-  """The next goal (-1 when no valid unvisited candidate is left)."""
-  occupied = sim.reconstruction_tokens(state.carved, arrays)
-  uncertainty = mj.evidential_uncertainty(mj.total_evidence(state.memory), config.alpha)
-  grid = arrays.token_grid
-  occluders = mj.exposed_tokens(occupied.reshape(-1, grid, grid, grid)).reshape(occupied.shape)
-  gains = mj.scene_gains(arrays.cameras, arrays.token_centers, occupied, uncertainty,
-                         state.active, token_size=arrays.token_size, occluders=occluders)
-  factor = mj.exploration_factor(arrays.positions, arrays.positions, state.acquired,
-                                 lam=config.lam, ell=config.ell, metric=arrays.metric,
-                                 center=arrays.target)
+def _choose(planner: mj.PlannerState, position, arrays, config, params):
+  """The next goal: Matisse-G's score over the travel time (-1 when none is left)."""
+  scores, _ = mj.candidate_scores(planner, arrays, config, planner="matisse-g",
+                                  max_occupied=arrays.num_objects * arrays.num_tokens)
   travel = jax.vmap(path_length, in_axes=(None, 0, None))(
-      state.position, arrays.positions, arrays.target) / params.max_speed
-  scores = gains * factor / (1.0 + params.beta * travel)
-  return mj.greedy_select(scores, arrays.valid & ~state.acquired)
+      position, arrays.positions, arrays.target) / params.max_speed
+  return mj.greedy_select(scores / (1.0 + params.beta * travel),
+                          arrays.valid & ~planner.acquired)
 
 
 def _arrive(state: LoopState, arrays, config, params) -> LoopState:
-  """Observe the goal, update memory, carving and freezing, and replan."""
+  """Observe the goal (memory, carving, freezing) and replan."""
   view = state.goal
-  update = state.active
-  memory, carved = _observe(state, arrays, view, update)
-  delta = jnp.where(update, mj.occupancy_change(state.carved, carved, batch_dims=1), 0.0)
-  active = state.active & ~(update & (delta < config.tau_occ))
-  budget = state.views.shape[0]
-  index = jnp.minimum(state.count, budget - 1)
-  state = state._replace(
-      memory=memory, carved=carved, active=active, acquired=state.acquired.at[view].set(True),
-      views=state.views.at[index].set(view), arrival=state.arrival.at[index].set(state.tick),
-      count=state.count + 1)
-  goal = _choose(state, arrays, config, params)
-  done = (state.count >= budget) | ~jnp.any(active) | (goal < 0)
-  return state._replace(goal=jnp.where(done, -1, goal), done=done)
+  planner = mj.observe(state.planner, view, arrays.evidence[view],
+                       mj.carve(state.planner.occupancy, arrays.free_bits[view]),
+                       pose=arrays.positions[view], tau_occ=config.tau_occ)
+  index = jnp.minimum(state.planner.step, planner.budget - 1)
+  goal = _choose(planner, state.position, arrays, config, params)
+  return state._replace(planner=planner, arrival=state.arrival.at[index].set(state.tick),
+                        goal=jnp.where(planner.done, -1, goal))
 
 
 def robot_step(state: LoopState, arrays, config, params: RobotParams):
@@ -209,20 +181,11 @@ def robot_step(state: LoopState, arrays, config, params: RobotParams):
 @jax.jit
 def init_loop(arrays, config, params, initial_view) -> LoopState:
   """The loop's state after observing ``initial_view`` (the drone sits there) and planning."""
-  num_objects = arrays.num_objects
-  empty = mj.memory_init(arrays.num_tokens, config.memory_depth)
-  memory = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (num_objects,) + x.shape), empty)
-  state = LoopState(
-      position=arrays.positions[initial_view], goal=jnp.asarray(initial_view, jnp.int32),
-      memory=memory, carved=sim.initial_reconstruction(arrays),
-      acquired=jnp.zeros(arrays.num_candidates, bool),
-      active=jnp.ones(num_objects, bool),
-      views=jnp.full(config.budget, -1, jnp.int32),
-      arrival=jnp.full(config.budget, -1, jnp.int32),
-      count=jnp.int32(0), done=jnp.asarray(False), tick=jnp.int32(0))
-  # The first view has no previous reconstruction: it never freezes an object.
-  never_freeze = dataclasses.replace(config, tau_occ=jnp.zeros_like(config.tau_occ))
-  return _arrive(state, arrays, never_freeze, params)
+  planner = mj.init_state(arrays, memory_depth=config.memory_depth, budget=config.budget)
+  state = LoopState(position=arrays.positions[initial_view],
+                    goal=jnp.asarray(initial_view, jnp.int32), planner=planner,
+                    arrival=jnp.full(config.budget, -1, jnp.int32), tick=jnp.int32(0))
+  return _arrive(state, arrays, config, params)
 
 
 @functools.partial(jax.jit, static_argnames=("control_steps",))
@@ -264,16 +227,16 @@ def main(argv=None):
   positions = np.asarray(records.position)
   flown = np.linalg.norm(np.diff(np.concatenate([np.asarray(arrays.positions[first])[None],
                                                  positions]), axis=0), axis=1)
-  count = int(state.count)
+  count = int(state.planner.step)
   print(f"{args.object}: {count} views in {int(state.tick)} control steps "
         f"({int(state.tick) * args.dt:.1f} s simulated), one jit call {elapsed:.2f} s "
         "(compile included)")
-  for view, tick in zip(np.asarray(state.views)[:count], np.asarray(state.arrival)[:count]):
+  for view, tick in zip(np.asarray(state.planner.views)[:count], np.asarray(state.arrival)[:count]):
     where = np.asarray(arrays.positions[view], np.float64).round(3).tolist()
     print(f"  view {int(view):2d} at {where} reached at t = {int(tick) * args.dt:.1f} s")
   print(f"path flown {flown.sum():.2f} m, fastest step {flown.max() / args.dt:.3f} m/s "
         f"(limit {args.max_speed} m/s)")
-  metrics = sim.reconstruction_metrics(arrays, state.carved, state.acquired)
+  metrics = sim.reconstruction_metrics(arrays, state.planner.occupancy, state.planner.acquired)
   print(f"final Chamfer {float(metrics.chamfer_mm[0]):.2f} mm, IoU {float(metrics.iou[0]):.3f}, "
         f"coverage {float(metrics.coverage[0]):.3f}")
 

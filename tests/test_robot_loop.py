@@ -59,15 +59,15 @@ def test_every_control_step_respects_the_velocity_limit():
 def test_views_are_distinct_valid_and_observed_where_the_drone_is():
   arrays = _arrays()
   state, records = _loop()
-  count = int(state.count)
-  views = np.asarray(state.views)
+  count = int(state.planner.step)
+  views = np.asarray(state.planner.views)
   assert count == BUDGET and bool(state.done) and views[0] == _first()
   assert len(set(views.tolist())) == BUDGET and np.all(np.asarray(arrays.valid)[views])
   observed = np.asarray(records.observed)
   np.testing.assert_array_equal(observed[observed >= 0], views[1:])
   at = np.asarray(records.position)[observed >= 0]
   np.testing.assert_array_equal(at, np.asarray(arrays.positions)[views[1:]])
-  np.testing.assert_array_equal(np.flatnonzero(np.asarray(state.acquired)), np.sort(views))
+  np.testing.assert_array_equal(np.flatnonzero(np.asarray(state.planner.acquired)), np.sort(views))
   # Arrival steps increase, and the drone stops once done.
   arrival = np.asarray(state.arrival)
   assert np.all(np.diff(arrival) > 0)
@@ -78,7 +78,7 @@ def test_the_drone_keeps_the_clearance_of_the_candidates():
   arrays = _arrays()
   state, records = _loop()
   target = np.asarray(arrays.target)
-  radii = np.linalg.norm(np.asarray(arrays.positions)[np.asarray(state.views)] - target, axis=1)
+  radii = np.linalg.norm(np.asarray(arrays.positions)[np.asarray(state.planner.views)] - target, axis=1)
   flown = np.linalg.norm(np.asarray(records.position) - target, axis=1)
   assert flown.min() >= radii.min() * (1 - 1e-5)
 
@@ -130,9 +130,9 @@ def test_the_compiled_loop_equals_a_python_replay_of_its_step():
   final, records = _loop()
   np.testing.assert_array_equal(np.asarray(records.observed), observed)
   np.testing.assert_allclose(np.asarray(records.position), np.stack(positions), atol=1e-5)
-  np.testing.assert_array_equal(final.views, state.views)
+  np.testing.assert_array_equal(final.planner.views, state.planner.views)
   np.testing.assert_array_equal(final.arrival, state.arrival)
-  np.testing.assert_array_equal(final.carved, state.carved)
+  np.testing.assert_array_equal(final.planner.occupancy, state.planner.occupancy)
 
 
 @settings(max_examples=20)
