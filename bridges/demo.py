@@ -72,7 +72,8 @@ def run(options: argparse.Namespace) -> None:
   start = time.perf_counter()
   result = bridges.plan_with_generator(
       generator, lambda i: render_ball(camera_from_world[i], k[i]), cameras,
-      cube_center=np.zeros(3), cube_edge=CUBE_EDGE, budget=options.budget, ell=0.3)
+      cube_center=np.zeros(3), cube_edge=CUBE_EDGE,
+      config=mj.planner_config(budget=options.budget, ell=0.3))
   total = time.perf_counter() - start
 
   for step in result.steps:

@@ -41,6 +41,7 @@ def _checks(device: str):
   import torch
 
   import bridges
+  import matisse_jax as mj
 
   gpu = torch.device(device)
   on_cuda = gpu.type == "cuda"
@@ -110,7 +111,8 @@ def _checks(device: str):
   def planner_on_cuda():
     from tests.test_bridges_planner import candidates, render
     cameras = candidates()
-    options = dict(cube_center=np.zeros(3), cube_edge=0.3, budget=4, ell=0.3, tau_occ=0.0)
+    options = dict(cube_center=np.zeros(3), cube_edge=0.3,
+                   config=mj.planner_config(budget=4, ell=0.3, tau_occ=0.0))
     cpu = bridges.plan_with_generator(bridges.ReferenceGenerator(), render, cameras, **options)
     cuda = bridges.plan_with_generator(bridges.ReferenceGenerator().to(gpu), render, cameras,
                                        **options)

@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+import warnings
 from collections.abc import Callable
 
 import jax
@@ -47,6 +48,7 @@ import torch
 
 import matisse_jax as mj
 from matisse_jax import _checks
+from matisse_jax import planning
 from bridges.dlpack import to_jax, to_torch
 from bridges.evidence import mass_relative_evidence
 from bridges.evidence_jax import mass_relative_evidence_jax
@@ -140,20 +142,33 @@ def pool_occupancy(occupancy: jax.Array, token_grid: int) -> jax.Array:
   return jnp.any(blocks, axis=(1, 3, 5)).reshape(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("token_grid", "token_size", "metric",
-                                             "visibility"))
-def _score_step(cameras, centers, occupied, uncertainty, acquired, acquired_mask, available,
-                lam, ell, center, *, token_grid, token_size, metric, visibility):
+@functools.partial(jax.jit, static_argnames=("visibility",))
+def _score_step(state: mj.PlannerState, scene: mj.PlanningScene, config: mj.PlannerConfig,
+                occupied, uncertainty, *, visibility):
   """Gains, exploration factors, scores [N] and the greedy choice [] of one step."""
-  grid = occupied.reshape((token_grid,) * 3)
-  occluders = mj.exposed_tokens(grid).reshape(1, -1)
-  gains = mj.scene_gains(cameras, centers[None], occupied[None], uncertainty[None],
-                         jnp.ones((1,), bool), token_size=token_size, occluders=occluders,
-                         **dict(visibility))
-  factor = mj.exploration_factor(cameras.center, acquired, acquired_mask, lam=lam, ell=ell,
-                                 metric=metric, center=center)
+  gains, _ = planning.visible_uncertainty_gains(
+      scene, occupied[None], uncertainty[None], state.active,
+      max_occupied=scene.num_objects * scene.num_tokens, **dict(visibility))
+  factor = mj.exploration(state, scene, config)
   scores = gains * factor
-  return gains, factor, scores, mj.greedy_select(scores, available)
+  return gains, factor, scores, mj.greedy_select(scores, planning.allowed_candidates(state, scene))
+
+
+def _loose_config(config, budget, memory_depth, loose) -> mj.PlannerConfig:
+  """The PlannerConfig of the call; the loose float arguments are deprecated."""
+  given = {name: value for name, value in loose.items() if value is not None}
+  if config is not None:
+    _checks.check_type("config", config, mj.PlannerConfig)
+    if given or budget is not None or memory_depth is not None:
+      raise ValueError("pass either config or the deprecated loose arguments "
+                       f"({', '.join(sorted(given))}), not both")
+    return config
+  if given:
+    warnings.warn(f"plan_with_generator({', '.join(sorted(given))}=...) is deprecated: pass "
+                  "config=matisse_jax.planner_config(...)", DeprecationWarning, stacklevel=3)
+  options = dict(budget=5 if budget is None else budget,
+                 memory_depth=5 if memory_depth is None else memory_depth)
+  return mj.planner_config(**given, **options)
 
 
 def _as_image(value, index: int) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -190,12 +205,12 @@ def _generator_device(generator) -> torch.device:
 
 def plan_with_generator(generator: SparseStructureGenerator,
                         render_view: Callable[[int], object], cameras: mj.Camera, *,
-                        cube_center, cube_edge: float, budget: int = 5, first: int = 0,
-                        valid=None, alpha: float = 1.0, lam: float = mj.config.DEFAULT_LAM,
-                        ell: float = 0.5, metric: str = "euclidean", center=None, tau_occ: float = 0.1,
-                        memory_depth: int = 5, evidence_backend: str = "jax",
-                        on_copy: str = "warn", device: torch.device | None = None,
-                        visibility: dict | None = None) -> PlanResult:
+                        cube_center, cube_edge: float, config: mj.PlannerConfig | None = None,
+                        first: int = 0, valid=None, metric: str = "euclidean", center=None,
+                        evidence_backend: str = "jax", on_copy: str = "warn",
+                        device: torch.device | None = None, visibility: dict | None = None,
+                        budget: int | None = None, memory_depth: int | None = None,
+                        alpha=None, lam=None, ell=None, tau_occ=None) -> PlanResult:
   """Plans views of one object with a torch generator, step by step.
 
   See the module docstring for the loop and what it does and does not model.
@@ -210,16 +225,13 @@ def plan_with_generator(generator: SparseStructureGenerator,
     cube_center: [3] centre of the object's canonical cube (world).
     cube_edge: edge length of the canonical cube (> 0); poses are mapped to
       the canonical frame, where the cube is ``[-0.5, 0.5]^3``.
-    budget: the most views to acquire, the first included (>= 1).
+    config: a scalar :class:`matisse_jax.PlannerConfig` (``alpha``, ``lam``,
+      ``ell``, ``tau_occ``, ``memory_depth``, ``budget``: the most views to
+      acquire, the first included); default ``planner_config()``.
     first: index of the first view.
     valid: optional [N] bool, which candidates may be chosen (default all).
-    alpha: prior pseudo-evidence (> 0).
-    lam: exploration strength in [0, 1].
-    ell: exploration length scale (metres, or radians for ``"angular"``).
     metric: ``"euclidean"`` or ``"angular"`` pose distance.
     center: [3] scene centre for ``"angular"``.
-    tau_occ: occupancy-stability threshold (0 disables the stability stop).
-    memory_depth: D, evidence slots per token.
     evidence_backend: where evidence is computed when the generator returns
       attention logits: ``"jax"`` (after a zero-copy transfer of the logits)
       or ``"torch"``.
@@ -228,6 +240,9 @@ def plan_with_generator(generator: SparseStructureGenerator,
       the generator's first parameter, or the CPU).
     visibility: optional options of the token depth buffer
       (``buffer_size``, ``splats``, ``footprint_scale``).
+    budget, memory_depth, alpha, lam, ell, tau_occ: deprecated loose forms
+      of the ``config`` fields (a ``DeprecationWarning``; removed in the next
+      release).
 
   Returns:
     A :class:`PlanResult`.
@@ -248,7 +263,10 @@ def plan_with_generator(generator: SparseStructureGenerator,
   if token_grid < 1 or grid_size % token_grid:
     raise ValueError(f"generator.grid_size ({grid_size}) must be a multiple of "
                      f"generator.token_grid ({token_grid})")
-  budget = _checks.check_static_int("budget", budget, minimum=1)
+  config = _loose_config(config, budget, memory_depth,
+                         dict(alpha=alpha, lam=lam, ell=ell, tau_occ=tau_occ))
+  budget = config.budget
+  _checks.check_choice("metric", metric, mj.scoring.METRICS)
   first = _checks.check_static_int("first", first, minimum=0)
   if first >= num_candidates:
     raise ValueError(f"first must index the {num_candidates} candidates, got {first}")
@@ -258,8 +276,6 @@ def plan_with_generator(generator: SparseStructureGenerator,
   cube_center_np = np.asarray(cube_center, np.float32)
   if cube_center_np.shape != (3,):
     raise ValueError(f"cube_center must have shape (3,), got {cube_center_np.shape}")
-  if not alpha > 0:
-    raise ValueError(f"alpha must be > 0, got {alpha}")
   valid = (jnp.ones((num_candidates,), bool) if valid is None
            else jnp.asarray(valid))
   _checks.check_bool("valid", valid)
@@ -270,17 +286,17 @@ def plan_with_generator(generator: SparseStructureGenerator,
   token_size = cube_edge / token_grid
   centers = world_token_centers(cube_center=cube_center_np, cube_edge=cube_edge,
                                 token_grid=token_grid)
-  alpha_j = jnp.float32(alpha)
-  tau = jnp.float32(tau_occ)
-  lam_j, ell_j = jnp.float32(lam), jnp.float32(ell)
-  center_j = None if center is None else jnp.asarray(center, jnp.float32)
+  center_j = jnp.zeros(3, jnp.float32) if center is None else jnp.asarray(center, jnp.float32)
+  scene = mj.PlanningScene(
+      positions=cameras.center, cameras=cameras, valid=valid, token_centers=centers[None],
+      token_size=jnp.full((1,), token_size, jnp.float32), target=center_j, metric=metric,
+      grid_size=grid_size, token_grid=token_grid)
 
   # Candidate poses in the generator's canonical frame, once (zero-copy out).
   poses = to_torch(cameras.world_from_camera, on_copy="allow").clone()
   poses[:, :3, 3] = (poses[:, :3, 3] - torch.from_numpy(cube_center_np)) / cube_edge
   poses = poses.to(device)
   intrinsics = to_torch(cameras.intrinsics, on_copy="allow").to(device)
-  positions = np.asarray(cameras.center)
 
   selected = [first]
   images, masks = [], []
@@ -313,10 +329,12 @@ def plan_with_generator(generator: SparseStructureGenerator,
     timings["transfer"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    memory = mj.memory_init(num_tokens, memory_depth)
+    # The generator re-reads every view, so each step rebuilds the memory
+    # from all views' current evidence.
+    memory = mj.memory_init(num_tokens, config.memory_depth)
     for row, frame in enumerate(selected):
       memory = mj.memory_update(memory, evidence[row:row + 1], jnp.array([frame], jnp.int32))
-    uncertainty = mj.evidential_uncertainty(mj.total_evidence(memory), alpha_j)
+    uncertainty = mj.evidential_uncertainty(mj.total_evidence(memory), config.alpha)
     occupancy = occupancy_logits > 0
     token_occupancy = pool_occupancy(occupancy, token_grid)
     jax.block_until_ready((uncertainty, token_occupancy))
@@ -325,23 +343,17 @@ def plan_with_generator(generator: SparseStructureGenerator,
     change, stable = None, False
     if previous is not None:
       change = float(mj.occupancy_change(previous, occupancy))
-      stable = bool(mj.is_stable(previous, occupancy, tau_occ=tau, has_previous=True))
+      stable = bool(mj.is_stable(previous, occupancy, tau_occ=config.tau_occ,
+                                 has_previous=True))
     previous = occupancy
 
     nan = np.full((num_candidates,), np.nan, np.float32)
     stop = "stable" if stable else "budget" if len(selected) >= budget else None
     if stop is None:
       start = time.perf_counter()
-      acquired = np.zeros((budget, 3), np.float32)
-      acquired[:len(selected)] = positions[selected]
-      acquired_mask = np.arange(budget) < len(selected)
-      taken = np.zeros((num_candidates,), bool)
-      taken[selected] = True
-      available = valid & ~jnp.asarray(taken)
-      gains, factor, scores, choice = _score_step(
-          cameras, centers, token_occupancy, uncertainty, jnp.asarray(acquired),
-          jnp.asarray(acquired_mask), available, lam_j, ell_j, center_j,
-          token_grid=token_grid, token_size=token_size, metric=metric, visibility=visibility)
+      state = _planning_state(scene, selected, budget)
+      gains, factor, scores, choice = _score_step(state, scene, config, token_occupancy,
+                                                  uncertainty, visibility=visibility)
       choice = int(choice)
       timings["plan"] = time.perf_counter() - start
       gains, factor, scores = (np.asarray(x) for x in (gains, factor, scores))
@@ -365,6 +377,18 @@ def plan_with_generator(generator: SparseStructureGenerator,
                     memory=memory, evidence=evidence, uncertainty=uncertainty,
                     occupancy=occupancy, token_occupancy=token_occupancy,
                     fused_features=fused)
+
+
+def _planning_state(scene: mj.PlanningScene, selected, budget: int) -> mj.PlannerState:
+  """The :class:`matisse_jax.PlannerState` of the views taken (what the score reads)."""
+  state = mj.init_state(scene, memory_depth=1, budget=budget)
+  views = np.full(budget, -1, np.int32)
+  views[:len(selected)] = selected
+  poses = np.zeros((budget, 3), np.float32)
+  poses[:len(selected)] = np.asarray(scene.positions)[selected]
+  return dataclasses.replace(state, views=jnp.asarray(views), poses=jnp.asarray(poses),
+                             acquired=state.acquired.at[np.asarray(selected)].set(True),
+                             step=jnp.int32(len(selected)))
 
 
 def _render(render_view, index, images, masks) -> float:

@@ -26,17 +26,14 @@ import sys
 import time
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import evaluation
 from matisse_jax import sim
+from matisse_jax import planning
 from matisse_jax.episode import PLANNERS
-from matisse_jax.memory import memory_init
-from matisse_jax.memory import memory_update
-from matisse_jax.memory import total_evidence
-from matisse_jax.uncertainty import evidential_uncertainty
+from matisse_jax.episode import observe_precomputed
 
 STAND_IN_NOTE = evaluation.STAND_IN
 
@@ -56,16 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def final_uncertainty(arrays, views, config):
   """[O, Q] uncertainty and [O, Q] token occupancy after acquiring ``views`` in order."""
-  memory = memory_init(arrays.num_tokens, config.memory_depth)
-  memory = jax.tree_util.tree_map(
-      lambda x: jnp.broadcast_to(x, (arrays.num_objects,) + x.shape), memory)
-  carved = sim.initial_reconstruction(arrays)
-  update = jax.vmap(memory_update, in_axes=(0, 0, None))
+  state = planning.init_state(arrays, memory_depth=config.memory_depth, budget=len(views))
   for view in views:
-    memory = update(memory, arrays.evidence[view][:, None, :], jnp.array([view]))
-    carved = sim.carve_view(carved, arrays, view)
-  uncertainty = evidential_uncertainty(total_evidence(memory), config.alpha)
-  return np.asarray(uncertainty), np.asarray(sim.reconstruction_tokens(carved, arrays))
+    state = observe_precomputed(state, arrays, jnp.int32(view), tau_occ=0.0)
+  uncertainty = planning.evidential_token_uncertainty(state, config)
+  return np.asarray(uncertainty), np.asarray(planning.token_occupancy(state, arrays))
 
 
 def _write_outputs(out: Path, label: str, scene, arrays, runs, config) -> list[Path]:

@@ -290,17 +290,19 @@ def unobserved_tokens(state: PlannerState) -> jax.Array:
 
 
 def visible_uncertainty_gains(scene: PlanningScene, occupied, uncertainty, active, *,
-                              max_occupied: int) -> tuple[jax.Array, jax.Array]:
+                              max_occupied: int, **visibility) -> tuple[jax.Array, jax.Array]:
   """[N] object-balanced sums of ``U`` over the tokens each candidate sees, and [] occluders.
 
   The depth buffer holds the exposed occupied tokens of every object
   (interior tokens are never seen first, so dropping them is exact).
+  ``visibility``: the depth buffer's static options (``buffer_size``,
+  ``splats``, ``footprint_scale``) of :func:`~matisse_jax.scene_gains`.
   """
   grid = scene.token_grid
   occluders = exposed_tokens(occupied.reshape(-1, grid, grid, grid)).reshape(occupied.shape)
   gains = scoring.scene_gains(scene.cameras, scene.token_centers, occupied, uncertainty, active,
                               token_size=scene.token_size, occluders=occluders,
-                              max_occupied=max_occupied)
+                              max_occupied=max_occupied, **visibility)
   return gains, jnp.sum(occluders).astype(jnp.int32)
 
 

@@ -46,7 +46,10 @@ def generator():
 
 def plan(generator, cameras, **kwargs):
   # One budget everywhere: the compiled scoring step is shaped by it.
-  options = dict(cube_center=np.zeros(3), cube_edge=CUBE_EDGE, budget=4, ell=0.3, tau_occ=0.0)
+  settings = dict(budget=4, ell=0.3, tau_occ=0.0)
+  settings.update({name: kwargs.pop(name) for name in list(kwargs) if name in settings})
+  options = dict(cube_center=np.zeros(3), cube_edge=CUBE_EDGE,
+                 config=mj.planner_config(**settings))
   options.update(kwargs)
   return bridges.plan_with_generator(generator, options.pop("render", render), cameras,
                                      **options)
@@ -183,3 +186,13 @@ def test_wrong_outputs_and_arguments_are_named(cameras, generator):
     plan(object(), cameras)
   with pytest.raises(ValueError, match="render_view"):
     plan(generator, cameras, render=lambda i: torch.zeros(64, 64))
+
+
+def test_loose_planner_arguments_are_deprecated_and_agree_with_a_config(generator, cameras):
+  with pytest.warns(DeprecationWarning, match="config="):
+    loose = bridges.plan_with_generator(generator, render, cameras, cube_center=np.zeros(3),
+                                        cube_edge=CUBE_EDGE, budget=4, ell=0.3, tau_occ=0.0)
+  assert loose.selected == plan(generator, cameras).selected
+  with pytest.raises(ValueError, match="either config"):
+    bridges.plan_with_generator(generator, render, cameras, cube_center=np.zeros(3),
+                                cube_edge=CUBE_EDGE, config=mj.planner_config(), ell=0.3)
