@@ -32,8 +32,8 @@ import optax
 from matisse_jax import _checks
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import run_episode
-from matisse_jax.evaluation import frames_metrics
-from matisse_jax.evaluation import metrics_per_view
+from matisse_jax.app.evaluation import frames_metrics
+from matisse_jax.app.evaluation import metrics_per_view
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.memory import memory_init
 from matisse_jax.memory import memory_update

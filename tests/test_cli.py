@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 import trimesh
 
-from matisse_jax import cli, evaluation
+from matisse_jax.app import cli, evaluation
 from matisse_jax.sim import object_scene, precompute
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _matisse(*args, timeout=300):
-  return subprocess.run([sys.executable, "-m", "matisse_jax.cli", *args], cwd=ROOT,
+  return subprocess.run([sys.executable, "-m", "matisse_jax.app.cli", *args], cwd=ROOT,
                         capture_output=True, text=True, timeout=timeout, check=False)
 
 
@@ -24,7 +24,7 @@ def test_demo_with_the_geometric_stand_in_writes_its_outputs(tmp_path):
   out = tmp_path / "out"
   argv = ["demo", "--object", "030_fork", "--tabletop", "-1", "--planners",
           "matisse-g,oracle", "--out", str(out)]
-  code = (f"import sys, matisse_jax.cli as cli; rc = cli.main({argv!r}); "
+  code = (f"import sys, matisse_jax.app.cli as cli; rc = cli.main({argv!r}); "
           "assert 'torch' not in sys.modules, 'torch was imported'; sys.exit(rc)")
   result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=300, check=False)

@@ -12,7 +12,8 @@ import pytest
 from hypothesis import given, strategies as st
 
 import matisse_jax as mj
-from matisse_jax import evaluation, sim
+from matisse_jax import sim
+from matisse_jax.app import evaluation
 from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
                              reconstruction_metrics, tabletop_scene)
 

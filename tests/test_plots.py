@@ -10,7 +10,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from matisse_jax import plots
+from matisse_jax.app import plots
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SMALL = dict(figsize=(4.0, 3.0), dpi=40)  # 160 x 120 pixels
@@ -174,7 +174,7 @@ def test_unknown_suffix_is_refused(tmp_path):
 
 
 def test_importing_the_package_does_not_import_matplotlib():
-  code = ("import sys, matisse_jax, matisse_jax.plots, matisse_jax.sim.export; "
+  code = ("import sys, matisse_jax, matisse_jax.app.plots, matisse_jax.sim.export; "
           "assert 'matplotlib' not in sys.modules, 'matplotlib imported'")
   result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120)

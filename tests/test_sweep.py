@@ -19,7 +19,7 @@ from hypothesis import given, settings, strategies as st
 
 import matisse_jax as mj
 from matisse_jax import sweep as sweep_lib
-from matisse_jax import sweep_command
+from matisse_jax.app import sweep_command
 from matisse_jax.episode import episode_metrics, run_episode
 from matisse_jax.sim import object_scene, precompute
 

@@ -31,7 +31,7 @@ import trimesh
 from trimesh.visual import TextureVisuals
 from trimesh.visual.material import PBRMaterial
 
-from matisse_jax._io import atomic_write
+from matisse_jax.app.io import atomic_write
 from matisse_jax.candidates import cameras_looking_at
 from matisse_jax.sim.scene import Scene
 

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
-from matisse_jax._io import atomic_write
+from matisse_jax.app.io import atomic_write
 from matisse_jax.config import PlannerConfig
 from matisse_jax.config import planner_config
 from matisse_jax.episode import PLANNERS

@@ -347,7 +347,7 @@ def _run(args) -> int:
 
 
 def main(argv=None) -> int:
-  """``python -m matisse_jax.sweep_command ...`` (the same as ``matisse sweep ...``)."""
+  """``python -m matisse_jax.app.sweep_command ...`` (the same as ``matisse sweep ...``)."""
   parser = argparse.ArgumentParser(prog="matisse sweep", description=__doc__.split("\n")[0])
   add_arguments(parser)
   try:

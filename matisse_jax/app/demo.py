@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from matisse_jax import evaluation
 from matisse_jax import sim
+from matisse_jax.app import evaluation
 from matisse_jax.episode import PLANNERS
 from matisse_jax.memory import memory_init
 from matisse_jax.memory import memory_update
@@ -69,7 +69,7 @@ def final_uncertainty(arrays, views, config):
 
 
 def _write_outputs(out: Path, label: str, scene, arrays, runs, config) -> list[Path]:
-  from matisse_jax import plots  # pylint: disable=import-outside-toplevel
+  from matisse_jax.app import plots  # pylint: disable=import-outside-toplevel
   from matisse_jax.sim import export  # pylint: disable=import-outside-toplevel
 
   views = {run["planner"]: run["views"] for run in runs}

@@ -22,8 +22,8 @@ import importlib
 import sys
 from pathlib import Path
 
-from matisse_jax import demo as demo_lib
-from matisse_jax import evaluation
+from matisse_jax.app import demo as demo_lib
+from matisse_jax.app import evaluation
 
 GENERATORS = ("geometric", "torch-reference")
 
@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _sweep_command():
   try:
-    return importlib.import_module("matisse_jax.sweep_command")
+    return importlib.import_module("matisse_jax.app.sweep_command")
   except ImportError:
     return None
 
@@ -132,7 +132,8 @@ def _run_evaluate(args) -> int:
 
 
 def _run_keyframes(args) -> int:
-  from matisse_jax import keyframes, plots, sim  # pylint: disable=import-outside-toplevel
+  from matisse_jax import keyframes, sim  # pylint: disable=import-outside-toplevel
+  from matisse_jax.app import plots  # pylint: disable=import-outside-toplevel
   from matisse_jax.sim.trajectory import trajectory_scene  # pylint: disable=import-outside-toplevel
 
   if args.frames < 96:

@@ -22,7 +22,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from matisse_jax._io import atomic_write
+from matisse_jax.app.io import atomic_write
 
 DEFAULT_NOTE = "geometric stand-in generator"
 """The caption of every figure unless the caller gives ``note=``."""
