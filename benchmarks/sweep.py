@@ -4,7 +4,7 @@ The work: 64 configurations (8 alpha x 8 lambda) x the 30 single-object
 development objects x 1 seed, Matisse-G, 5 views per episode (1920
 episodes), with the metrics of every episode. Three ways:
 
-(a) :func:`matisse_jax.sweep.sweep`: one call, sharded over the available
+(a) :func:`matisse_jax.sim.sweep.sweep`: one call, sharded over the available
     devices, in chunks of 320 episodes (6 runs of one compiled program; all
     1920 episodes in one chunk would need ~29 GB at Q = 4096); also timed
     with ``max_occupied="auto"`` (a smaller depth buffer with an exact
@@ -59,7 +59,7 @@ from benchmarks._common import RESULTS_DIR, block, report, write_results
 from matisse_jax import episode as episode_lib
 from matisse_jax import planner_config
 from matisse_jax import sim
-from matisse_jax import sweep as sweep_lib
+from matisse_jax.sim import sweep as sweep_lib
 from matisse_jax.episode import episode_metrics, run_episode
 
 ALPHAS = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
@@ -190,7 +190,7 @@ def _time_loop(fn, scenes, base, points):
 _SECOND_PROCESS = """
 import json, pickle, sys, time
 t0 = time.perf_counter()
-from matisse_jax import sweep as sweep_lib
+from matisse_jax.sim import sweep as sweep_lib
 sweep_lib.enable_compilation_cache(sys.argv[1])
 with open(sys.argv[2], "rb") as stream:
   scenes, configs, chunk = pickle.load(stream)

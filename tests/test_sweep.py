@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import matisse_jax as mj
-from matisse_jax import sweep as sweep_lib
+from matisse_jax.sim import sweep as sweep_lib
 from matisse_jax.app import sweep_command
 from matisse_jax.episode import episode_metrics, run_episode
 from matisse_jax.sim import object_scene, precompute
@@ -136,7 +136,7 @@ _SHARDED = textwrap.dedent("""
       if event == "/jax/compilation_cache/cache_hits":
         counts["hits"] += 1
     jax.monitoring.register_event_listener(listen)
-    from matisse_jax import sweep as sweep_lib
+    from matisse_jax.sim import sweep as sweep_lib
     from tests import test_sweep as t
     sweep_lib.enable_compilation_cache(sys.argv[1])
     configs, _ = sweep_lib.config_grid(t._base(), **t.GRID)

@@ -52,7 +52,7 @@ from matisse_jax.sim.scene import object_scene
 from matisse_jax.sim.scene import room_scene
 from matisse_jax.sim.scene import tabletop_scene
 from matisse_jax.sim.voxelize import load_mesh
-from matisse_jax.sweep import initial_view
+from matisse_jax.sim.sweep import initial_view
 
 REFINED_PLANNER = "matisse-g+refine"
 EVALUATION_PLANNERS = PLANNERS + (REFINED_PLANNER,)

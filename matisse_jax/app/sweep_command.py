@@ -7,11 +7,11 @@ set::
   matisse sweep --setting object --grid alpha=0.01,0.1,1,10 --json alpha.json
 
 Every planner, grid point (the Cartesian product of the ``--grid`` axes),
-scene and seed is one episode; :func:`matisse_jax.sweep.sweep` runs them as
+scene and seed is one episode; :func:`matisse_jax.sim.sweep.sweep` runs them as
 one sharded ``jit``/``vmap`` program per planner, in chunks of
 ``--chunk-size`` episodes, with an optional orbax checkpoint after every
 chunk (``--checkpoint DIR``, ``--resume`` to continue). The seed picks the
-initial view (:func:`matisse_jax.sweep.initial_view`: a seeded uniform draw
+initial view (:func:`matisse_jax.sim.sweep.initial_view`: a seeded uniform draw
 among the valid candidates) and the key of the random planner
 (``jax.random.PRNGKey(seed)``).
 
@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matisse_jax import sweep as sweep_lib
+from matisse_jax.sim import sweep as sweep_lib
 from matisse_jax.episode import PLANNERS
 
 STAND_IN = "geometric stand-in generator (space carving + geometric evidence), not SAM 3D"
@@ -90,7 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--exact-buffer", action="store_true",
                       help="always size the depth buffer for every token (bit-identical to "
                            "run_episode); default: max_occupied='auto', a smaller buffer with "
-                           "an exact fallback (see matisse_jax.sweep.sweep)")
+                           "an exact fallback (see matisse_jax.sim.sweep.sweep)")
   parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

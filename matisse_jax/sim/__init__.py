@@ -10,6 +10,11 @@ What is a stand-in: the "generator" reconstruction is space carving of the
 acquired depth images (never-seen cells stay occupied), and the evidence is
 the cosine-weighted solid angle under which a view sees each token's
 surface, not a generator's cross-attention.
+
+Batched sweeps (:mod:`matisse_jax.sim.sweep`) and their orbax checkpoints
+(:mod:`matisse_jax.sim.checkpoint`) build on this package but are not
+imported by it (``import matisse_jax.sim`` does not load orbax): import them
+by name.
 """
 
 from matisse_jax.sim.arrays import SceneArrays

@@ -1,6 +1,6 @@
 """Checkpoint and resume of a sweep with orbax-checkpoint.
 
-A sweep (:func:`matisse_jax.sweep.sweep`) saves its state after every
+A sweep (:func:`matisse_jax.sim.sweep.sweep`) saves its state after every
 chunk: the host arrays of all results so far (filled for the completed
 chunks) and a small JSON record. Layout of the (absolute) directory::
 

@@ -61,7 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from matisse_jax import checkpoint as checkpoint_lib
+from matisse_jax.sim import checkpoint as checkpoint_lib
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import PLANNERS, run_episode
 from matisse_jax.memory import EvidenceMemory
