@@ -32,13 +32,13 @@ import optax
 from matisse_jax import _checks
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import run_episode
-from matisse_jax.app.evaluation import frames_metrics
-from matisse_jax.app.evaluation import metrics_per_view
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.memory import memory_init
 from matisse_jax.memory import memory_update
 from matisse_jax.memory import memory_vote
 from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.sim.metrics import frames_metrics
+from matisse_jax.sim.metrics import metrics_per_view
 
 PLATEAU_TOLERANCE = 0.05
 """A curve is on its plateau once less than this share of its total drop is left."""

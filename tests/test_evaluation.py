@@ -16,6 +16,7 @@ from matisse_jax import sim
 from matisse_jax.app import evaluation
 from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
                              reconstruction_metrics, tabletop_scene)
+from matisse_jax.sim.metrics import metrics_per_view
 
 
 @functools.lru_cache(maxsize=None)
@@ -45,7 +46,7 @@ def test_metrics_per_view_equal_a_carving_replay():
   arrays = _arrays()
   valid = np.flatnonzero(np.asarray(arrays.valid))
   views = np.array([valid[3], valid[0], valid[7], -1])
-  got = evaluation.metrics_per_view(arrays, views)
+  got = metrics_per_view(arrays, views)
   carved, acquired = initial_reconstruction(arrays), np.zeros(arrays.num_candidates, bool)
   for step, view in enumerate(views[:3]):
     carved = carve_view(carved, arrays, int(view))
@@ -166,7 +167,7 @@ def test_metrics_per_view_leave_frozen_objects_uncarved():
   count = int(result.num_views)
   assert updated[0].all() and not updated[count:].any()
   assert not updated[:count].all()  # someone froze and was not carved afterwards
-  per_view = evaluation.metrics_per_view(arrays, result.views, updated=result.updated)
+  per_view = metrics_per_view(arrays, result.views, updated=result.updated)
   final = mj.episode_metrics(arrays, result, max_points=4096)
   for name in evaluation.METRIC_NAMES:
     np.testing.assert_allclose(per_view[name][count - 1], np.mean(getattr(final, name)),
@@ -181,8 +182,8 @@ def test_metrics_per_view_ignore_padded_objects():
   padded = sim.pad_objects(arrays, arrays.num_objects + 2)
   valid = np.flatnonzero(np.asarray(arrays.valid))
   views = np.array([valid[0], valid[3], -1])
-  plain = evaluation.metrics_per_view(arrays, views)
-  extra = evaluation.metrics_per_view(padded, views)
+  plain = metrics_per_view(arrays, views)
+  extra = metrics_per_view(padded, views)
   for name in evaluation.METRIC_NAMES:
     np.testing.assert_allclose(extra[name][:2], plain[name][:2], rtol=1e-6)
     assert np.all(np.isfinite(np.asarray(extra[name][:2])))

@@ -40,9 +40,9 @@ from matisse_jax.config import planner_config
 from matisse_jax.episode import PLANNERS
 from matisse_jax.episode import run_episode
 from matisse_jax.sim.arrays import SceneArrays
-from matisse_jax.sim.arrays import initial_reconstruction
-from matisse_jax.sim.carving import carve
-from matisse_jax.sim.metrics import reconstruction_metrics
+from matisse_jax.sim.metrics import DEFAULT_MAX_POINTS
+from matisse_jax.sim.metrics import METRIC_NAMES
+from matisse_jax.sim.metrics import metrics_per_view
 from matisse_jax.sim.precompute import precompute
 from matisse_jax.sim.scene import SETTINGS
 from matisse_jax.sim.scene import SINGLE_OBJECT_DEV_SET
@@ -51,8 +51,8 @@ from matisse_jax.sim.scene import Scene
 from matisse_jax.sim.scene import object_scene
 from matisse_jax.sim.scene import room_scene
 from matisse_jax.sim.scene import tabletop_scene
-from matisse_jax.sim.voxelize import load_mesh
 from matisse_jax.sim.sweep import initial_view
+from matisse_jax.sim.voxelize import load_mesh
 
 REFINED_PLANNER = "matisse-g+refine"
 EVALUATION_PLANNERS = PLANNERS + (REFINED_PLANNER,)
@@ -60,9 +60,7 @@ EVALUATION_PLANNERS = PLANNERS + (REFINED_PLANNER,)
 :data:`~matisse_jax.episode.PLANNERS` and Matisse-G with continuous view
 refinement (:func:`~matisse_jax.sim.live.run_refined_episode`, a host-driven
 loop that renders each refined pose live)."""
-METRIC_NAMES = ("chamfer_mm", "iou", "coverage")
 STAND_IN = "geometric stand-in generator (space carving + geometric evidence), not SAM 3D Objects"
-DEFAULT_MAX_POINTS = 4096
 
 
 def scene_config(arrays: SceneArrays, **overrides) -> PlannerConfig:
@@ -71,81 +69,6 @@ def scene_config(arrays: SceneArrays, **overrides) -> PlannerConfig:
                  metric=arrays.metric, ell=float(arrays.ell))
   options.update(overrides)
   return planner_config(**options)
-
-
-def frames_metrics(arrays: SceneArrays, frames, *, carves=None,
-                   max_points: int = DEFAULT_MAX_POINTS):
-  """Object-mean metrics of the reconstruction carved by a set of views (jit-able).
-
-  Args:
-    arrays: the scene's :class:`~matisse_jax.sim.SceneArrays`.
-    frames: [K] int32 candidate indices; -1 entries are ignored.
-    carves: optional [K, O] bool, which objects each frame carves (default:
-      all; an episode's frozen objects are not carved any more).
-    max_points: static bound on reconstruction points per object.
-
-  Returns:
-    ``(chamfer_mm, iou, coverage)``, [] float32 each, means over the real
-    (not padded) objects.
-  """
-  if carves is None:
-    carves = jnp.ones((frames.shape[0], arrays.num_objects), bool)
-
-  def body(carved, frame_carves):
-    frame, mask = frame_carves
-    new = carve(carved, arrays.free_bits[jnp.maximum(frame, 0)])
-    return jnp.where((frame >= 0) & mask[:, None], new, carved), None
-
-  carved, _ = jax.lax.scan(body, initial_reconstruction(arrays), (frames, carves))
-  acquired = jnp.zeros(arrays.num_candidates, bool).at[jnp.maximum(frames, 0)].max(frames >= 0)
-  metrics = reconstruction_metrics(arrays, carved, acquired, max_points=max_points)
-  real = arrays.real_objects  # padded objects (NaN metrics) do not count
-  count = jnp.maximum(jnp.sum(real), 1)
-  return tuple(jnp.sum(jnp.where(real, m, 0.0)) / count
-               for m in (metrics.chamfer_mm, metrics.iou, metrics.coverage))
-
-
-@functools.partial(jax.jit, static_argnames=("max_points",))
-def _metrics_per_view(arrays: SceneArrays, views, updated, max_points: int):
-  budget = views.shape[0]
-  steps = jnp.arange(budget)
-  # Row t holds the first t + 1 views (the rest -1).
-  prefixes = jnp.where(steps[None, :] <= steps[:, None], views[None, :], -1)
-  values = jax.lax.map(lambda f: frames_metrics(arrays, f, carves=updated,
-                                                max_points=max_points), prefixes)
-  taken = views >= 0
-  return prefixes, tuple(jnp.where(taken, v, jnp.nan) for v in values)
-
-
-def metrics_per_view(arrays: SceneArrays, views, *, updated=None,
-                     max_points: int = DEFAULT_MAX_POINTS) -> dict[str, jax.Array]:
-  """The object-mean metrics after each acquired view of an episode (jit-compiled).
-
-  Args:
-    arrays: the scene's :class:`~matisse_jax.sim.SceneArrays`.
-    views: [B] int acquired candidates in order, -1 after the episode stopped
-      (:attr:`~matisse_jax.episode.EpisodeResult.views`).
-    updated: optional [B, O] bool, the objects each view carved
-      (:attr:`~matisse_jax.episode.EpisodeResult.updated`: frozen objects
-      are not carved); default all.
-    max_points: static bound on reconstruction points per object.
-
-  Returns:
-    ``{"chamfer_mm", "iou", "coverage"}`` -> [B] float32: entry ``t`` is the
-    metric of the reconstruction carved by ``views[:t + 1]``, NaN where
-    ``views[t] == -1``.
-  """
-  views = jnp.asarray(views)
-  _checks.check_integer("views", views)
-  _checks.check_shape("views", views, (None,))
-  if updated is None:
-    updated = jnp.ones((views.shape[0], arrays.num_objects), bool)
-  updated = jnp.asarray(updated)
-  _checks.check_bool("updated", updated)
-  _checks.check_shape("updated", updated, (views.shape[0], arrays.num_objects))
-  max_points = _checks.check_static_int("max_points", max_points, minimum=1)
-  _, values = _metrics_per_view(arrays, views.astype(jnp.int32), updated, max_points)
-  return dict(zip(METRIC_NAMES, values))
 
 
 @functools.lru_cache(maxsize=None)
