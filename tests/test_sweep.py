@@ -256,6 +256,7 @@ def test_the_sweep_command_writes_runs_summary_table_and_plot(tmp_path, capsys):
     (("--planners", "greedy"), "greedy"),
     (("--mesh", "/nonexistent/mesh.stl"), "mesh"),
     (("--resume",), "--checkpoint"),
+    (("--json", "out.png"), ".png"),
 ])
 def test_the_sweep_command_rejects_bad_input_without_output(tmp_path, capsys, extra, message):
   if extra[0] == "--grid":
@@ -267,6 +268,27 @@ def test_the_sweep_command_rejects_bad_input_without_output(tmp_path, capsys, ex
   err = capsys.readouterr().err
   assert message in err and err.count("error") == 1
   assert list(tmp_path.iterdir()) == []
+
+
+def test_the_sweep_outputs_are_written_all_or_none(tmp_path, monkeypatch):
+  payload = dict(value=1.0)
+  json_path = tmp_path / "out.json"
+
+  def broken_plot(payload, stream):
+    stream.write(b"\x89PNG")
+    raise RuntimeError("plot failed")
+
+  monkeypatch.setattr(sweep_command, "_render_plot", broken_plot)
+  with pytest.raises(RuntimeError, match="plot failed"):
+    sweep_command._write_outputs(payload, json_path)
+  assert list(tmp_path.iterdir()) == []
+  monkeypatch.setattr(sweep_command, "_render_plot", lambda payload, stream: stream.write(b"png"))
+  with pytest.raises(ValueError):  # NaN is not JSON (allow_nan=False)
+    sweep_command._write_outputs(dict(value=float("nan")), json_path)
+  assert list(tmp_path.iterdir()) == []
+  assert sweep_command._write_outputs(payload, json_path) == tmp_path / "out.png"
+  assert json.loads(json_path.read_text()) == payload
+  assert (tmp_path / "out.png").read_bytes() == b"png"
 
 
 def test_the_sweep_command_rejects_a_degenerate_mesh(tmp_path, capsys):

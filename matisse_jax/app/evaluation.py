@@ -61,6 +61,8 @@ EVALUATION_PLANNERS = PLANNERS + (REFINED_PLANNER,)
 refinement (:func:`~matisse_jax.sim.live.run_refined_episode`, a host-driven
 loop that renders each refined pose live)."""
 STAND_IN = "geometric stand-in generator (space carving + geometric evidence), not SAM 3D Objects"
+"""What generated the numbers, in every output of the ``matisse`` commands (tables, JSON,
+plot captions)."""
 
 
 def scene_config(arrays: SceneArrays, **overrides) -> PlannerConfig:

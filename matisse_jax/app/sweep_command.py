@@ -34,16 +34,19 @@ import json
 import math
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from matisse_jax.sim import sweep as sweep_lib
+from matisse_jax.app.evaluation import STAND_IN
+from matisse_jax.app.io import atomic_write_all
 from matisse_jax.episode import PLANNERS
+from matisse_jax.sim import sweep as sweep_lib
+from matisse_jax.sim.scene import SETTINGS
 
-STAND_IN = "geometric stand-in generator (space carving + geometric evidence), not SAM 3D"
-SETTINGS = ("object", "tabletop")
+SWEEP_SETTINGS = tuple(setting for setting in SETTINGS if setting != "room")
+"""The settings of :data:`matisse_jax.sim.SETTINGS` that ``matisse sweep`` builds scenes
+for (object and tabletop; not the room)."""
 _METRICS = (("chamfer_mm", "CD (mm)"), ("iou", "IoU"), ("coverage", "coverage"))
 
 
@@ -53,7 +56,7 @@ class UsageError(ValueError):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   """Adds the options of ``matisse sweep`` to ``parser``."""
-  parser.add_argument("--setting", choices=SETTINGS, default="object",
+  parser.add_argument("--setting", choices=SWEEP_SETTINGS, default="object",
                       help="object: one mesh per scene; tabletop: each --mesh is a "
                            "comma-separated group of YCB names (default: the 12 development "
                            "scenes)")
@@ -157,6 +160,9 @@ def _check_args(args):
   out = Path(args.json)
   if out.is_dir() or not out.parent.is_dir():
     raise UsageError(f"--json {args.json!r}: must be a file in an existing directory")
+  if out.suffix.lower() == ".png":
+    raise UsageError(f"--json {args.json!r}: must not end with .png (the plot is written "
+                     "beside it with that suffix)")
   return grid, planners, seeds
 
 
@@ -237,8 +243,11 @@ def format_table(payload) -> str:
   return "\n".join([title] + lines)
 
 
-def _render_plot(payload, path: Path) -> None:
-  """Mean metrics against the configurations, one line per planner (matplotlib Agg)."""
+def _render_plot(payload, stream) -> None:
+  """Mean metrics against the configurations, one line per planner, as a PNG to ``stream``.
+
+  Rendered with matplotlib's Agg canvas (no pyplot, no global state).
+  """
   from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
   from matplotlib.figure import Figure  # noqa: PLC0415
 
@@ -271,29 +280,15 @@ def _render_plot(payload, path: Path) -> None:
   figure.suptitle(f"sweep on {payload['setting']} ({len(payload['scenes'])} scenes); "
                   f"{STAND_IN}", fontsize=9)
   figure.tight_layout(rect=(0, 0, 1, 0.93))
-  figure.savefig(path, format="png")
+  figure.savefig(stream, format="png")
 
 
 def _write_outputs(payload, json_path: Path) -> Path:
   """Writes the PNG and the JSON atomically; on any failure neither is left behind."""
   png_path = json_path.with_suffix(".png")
-  directory = json_path.parent
-  temporaries = []
-  try:
-    handle, png_tmp = tempfile.mkstemp(prefix=f".{png_path.name}.", dir=directory)
-    os.close(handle)
-    temporaries.append(png_tmp)
-    _render_plot(payload, Path(png_tmp))
-    handle, json_tmp = tempfile.mkstemp(prefix=f".{json_path.name}.", dir=directory)
-    temporaries.append(json_tmp)
-    with os.fdopen(handle, "w") as stream:
-      stream.write(json.dumps(payload, indent=1, allow_nan=False) + "\n")
-    os.replace(png_tmp, png_path)
-    os.replace(json_tmp, json_path)
-  finally:
-    for temporary in temporaries:
-      if os.path.exists(temporary):
-        os.unlink(temporary)
+  text = json.dumps(payload, indent=1, allow_nan=False) + "\n"
+  atomic_write_all([(png_path, lambda stream: _render_plot(payload, stream)),
+                    (json_path, lambda stream: stream.write(text.encode()))])
   return png_path
 
 
