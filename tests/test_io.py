@@ -1,8 +1,23 @@
-"""Atomic file output: complete files or none, several files all or none."""
+"""Atomic file output: complete files or none, several files all or none, and the
+mode a plain open() would give (0o666 less the umask)."""
+
+import json
+import os
+import stat
 
 import pytest
 
+from matisse_jax.app import evaluation, sweep_command
 from matisse_jax.app.io import atomic_write, atomic_write_all
+
+
+@pytest.fixture
+def umask():
+  """Sets the process umask for one test (``umask(mask)``) and restores it afterwards."""
+  previous = os.umask(0o022)
+  os.umask(previous)
+  yield os.umask
+  os.umask(previous)
 
 
 def _fail(stream):
@@ -42,3 +57,32 @@ def test_the_same_path_twice_is_refused(tmp_path):
   with pytest.raises(ValueError, match="twice"):
     atomic_write_all([(tmp_path / "x", lambda s: None), (tmp_path / "." / "x", lambda s: None)])
   assert list(tmp_path.iterdir()) == []
+
+
+def _mode(path):
+  return stat.S_IMODE(path.stat().st_mode)
+
+
+@pytest.mark.parametrize("mask", [0o022, 0o002, 0o077, 0o027])
+def test_outputs_follow_the_umask_as_open_would(tmp_path, umask, mask):
+  umask(mask)
+  plain = tmp_path / "plain.txt"
+  with open(plain, "w") as stream:
+    stream.write("x")
+  assert _mode(plain) == 0o666 & ~mask
+  written = atomic_write(tmp_path / "atomic.txt", lambda stream: stream.write(b"x"))
+  assert _mode(written) == _mode(plain)
+  replaced = tmp_path / "replaced.txt"
+  replaced.write_bytes(b"old")
+  replaced.chmod(0o600)
+  assert _mode(atomic_write(replaced, lambda stream: stream.write(b"new"))) == 0o666 & ~mask
+
+
+def test_the_cli_writers_follow_the_umask(tmp_path, umask, monkeypatch):
+  umask(0o022)
+  json_path = evaluation.write_json(tmp_path / "eval.json", dict(a=1))
+  assert _mode(json_path) == 0o644
+  monkeypatch.setattr(sweep_command, "_render_plot", lambda payload, stream: stream.write(b"png"))
+  png_path = sweep_command._write_outputs(dict(a=1), tmp_path / "sweep.json")
+  assert json.loads((tmp_path / "sweep.json").read_text()) == dict(a=1)
+  assert _mode(png_path) == _mode(tmp_path / "sweep.json") == 0o644
