@@ -42,6 +42,32 @@ def test_demo_with_the_geometric_stand_in_writes_its_outputs(tmp_path):
     assert run["metrics"]["chamfer_mm"] == run["metrics_per_view"]["chamfer_mm"][-1]
 
 
+_BROKEN_SWEEP = """
+import sys
+
+class BrokenSweepModule:
+  \"\"\"Makes the import of the sweep command fail, as a broken module or dependency would.\"\"\"
+
+  def find_spec(self, name, path=None, target=None):
+    if name == "matisse_jax.app.sweep_command":
+      raise ImportError("simulated: the sweep command is broken")
+    return None
+
+sys.meta_path.insert(0, BrokenSweepModule())
+from matisse_jax.app import cli
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("argv", [["sweep", "--help"], ["demo", "--help"]])
+def test_a_broken_sweep_module_fails_loudly_instead_of_dropping_the_command(argv):
+  result = subprocess.run([sys.executable, "-c", _BROKEN_SWEEP, *argv], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300, check=False)
+  assert result.returncode == 1, result.stdout
+  assert "ImportError: simulated: the sweep command is broken" in result.stderr
+  assert "invalid choice" not in result.stderr
+
+
 def test_demo_with_the_torch_reference_generator():
   pytest.importorskip("torch")
   result = _matisse("demo", "--generator", "torch-reference", "--budget", "2")

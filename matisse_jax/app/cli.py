@@ -24,6 +24,7 @@ from pathlib import Path
 
 from matisse_jax.app import demo as demo_lib
 from matisse_jax.app import evaluation
+from matisse_jax.app import sweep_command
 
 GENERATORS = ("geometric", "torch-reference")
 
@@ -77,17 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
   _add_demo(commands)
   _add_evaluate(commands)
   _add_keyframes(commands)
-  sweep = _sweep_command()
-  if sweep is not None:
-    sweep.add_arguments(commands.add_parser("sweep", help="a vectorized hyperparameter sweep"))
+  sweep_command.add_arguments(commands.add_parser("sweep",
+                                                  help="a vectorized hyperparameter sweep"))
   return parser
-
-
-def _sweep_command():
-  try:
-    return importlib.import_module("matisse_jax.app.sweep_command")
-  except ImportError:
-    return None
 
 
 def main(argv=None) -> int:
@@ -182,7 +175,7 @@ def _run(args: argparse.Namespace) -> int:
     return _run_evaluate(args)
   if args.command == "keyframes":
     return _run_keyframes(args)
-  return _sweep_command().run(args)
+  return sweep_command.run(args)
 
 
 if __name__ == "__main__":
