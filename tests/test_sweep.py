@@ -270,6 +270,34 @@ def test_the_sweep_command_rejects_bad_input_without_output(tmp_path, capsys, ex
   assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("extra, message", [
+    (("--grid", "alpha=1,-1"), "alpha"),
+    (("--grid", "ell=0"), "ell"),
+    (("--grid", "lam=0,1.5"), "lam"),
+    (("--grid", "gamma=0"), "gamma"),
+    (("--grid", "gamma=1.5"), "gamma"),
+    (("--grid", "tau_occ=-0.1"), "tau_occ"),
+    (("--grid", "alpha=1", "--mesh", "/nonexistent/mesh.stl"), "mesh.stl"),
+    (("--grid", "alpha=1", "--mesh", OBJECTS[0]), "twice"),
+    (("--grid", "alpha=1", "--setting", "tabletop", "--mesh", " , "), "group"),
+])
+def test_the_sweep_command_checks_every_argument_before_building_a_scene(
+    tmp_path, capsys, monkeypatch, extra, message):
+  from matisse_jax import sim
+
+  def never(*args, **kwargs):
+    raise AssertionError("a scene was built or precomputed before the arguments were checked")
+
+  for name in ("precompute", "object_scene", "tabletop_scene"):
+    monkeypatch.setattr(sim, name, never)
+  code = sweep_command.main(["--mesh", OBJECTS[0], *extra, "--no-progress",
+                             "--no-compile-cache", "--json", str(tmp_path / "out.json")])
+  err = capsys.readouterr().err
+  assert code == 2, err
+  assert message in err and err.count("error") == 1
+  assert list(tmp_path.iterdir()) == []
+
+
 def test_the_sweep_outputs_are_written_all_or_none(tmp_path, monkeypatch):
   payload = dict(value=1.0)
   json_path = tmp_path / "out.json"

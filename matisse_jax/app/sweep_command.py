@@ -24,7 +24,9 @@ the geometric stand-in generator (space carving and geometric evidence),
 not from SAM 3D.
 
 Bad arguments and unreadable or degenerate meshes exit with code 2 and one
-message, before anything is written.
+message, before anything is written. Every argument (the grid values
+against the planner configuration's checks, and every given mesh) is
+checked before the first scene is built.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import json
 import math
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -138,6 +141,15 @@ def _parse_list(option: str, text: str, parse, allowed=None) -> list:
 
 
 def _check_args(args):
+  """Checks every argument before any heavy work: nothing is built, loaded or written on a bad one.
+
+  Returns:
+    ``(grid, planners, seeds, specs)``: the parsed ``--grid``, ``--planners``
+    and ``--seeds``, and the scenes to build (:func:`_scene_specs`).
+
+  Raises:
+    UsageError: naming the bad argument.
+  """
   grid = _parse_grid(args.grid)
   planners = _parse_list("--planners", args.planners, str, PLANNERS)
   seeds = _parse_list("--seeds", args.seeds, int)
@@ -157,17 +169,46 @@ def _check_args(args):
                      f"({args.token_grid})")
   if args.resume and not args.checkpoint:
     raise UsageError("--resume needs --checkpoint DIR")
+  for option, directory in (("--checkpoint", args.checkpoint),
+                            ("--compile-cache", None if args.no_compile_cache
+                             else args.compile_cache)):
+    if directory and Path(directory).exists() and not Path(directory).is_dir():
+      raise UsageError(f"{option} {directory!r}: exists and is not a directory")
   out = Path(args.json)
   if out.is_dir() or not out.parent.is_dir():
     raise UsageError(f"--json {args.json!r}: must be a file in an existing directory")
   if out.suffix.lower() == ".png":
     raise UsageError(f"--json {args.json!r}: must not end with .png (the plot is written "
                      "beside it with that suffix)")
-  return grid, planners, seeds
+  _check_grid_values(args, grid)
+  specs = _scene_specs(args)
+  return grid, planners, seeds, specs
 
 
-def _build_scenes(args, progress):
-  """(names, SceneArrays list); a bad mesh raises UsageError."""
+def _check_grid_values(args, grid) -> None:
+  """The swept values against the planner configuration's own checks.
+
+  :func:`~matisse_jax.sim.sweep.config_grid` on a base with the command's
+  sizes checks every value as the sweep will (alpha > 0, ell > 0, lam in
+  [0, 1], gamma in (0, 1], tau_occ >= 0). The base's unswept floats here are
+  the defaults, so only the swept values can fail.
+  """
+  from matisse_jax.config import planner_config  # noqa: PLC0415
+
+  try:
+    base = planner_config(grid_size=args.grid_size, token_grid=args.token_grid,
+                          budget=args.budget, horizon=args.horizon)
+    sweep_lib.config_grid(base, **grid)
+  except ValueError as error:
+    raise UsageError(f"--grid: {error}") from None
+
+
+def _scene_specs(args) -> list[tuple[str, Callable]]:
+  """``(name, build)`` of every scene; ``build()`` makes its Scene later.
+
+  Checks the scenes without building them: the given meshes load (and are
+  not degenerate), no tabletop group is empty, and no scene is given twice.
+  """
   from matisse_jax import sim  # noqa: PLC0415 (heavy: trimesh, embree)
 
   options = dict(grid_size=args.grid_size, token_grid=args.token_grid)
@@ -177,11 +218,14 @@ def _build_scenes(args, progress):
     specs = [(Path(m).stem if os.sep in m or "." in m else m,
               lambda m=m: sim.object_scene(m, width=width, height=width, **options))
              for m in meshes]
+    given = list(args.mesh or ())
   else:
     width = args.resolution or 640
     height = max(8, width * 3 // 4)
     if args.mesh:
       groups = [tuple(n.strip() for n in m.split(",") if n.strip()) for m in args.mesh]
+      if not all(groups):
+        raise UsageError(f"--mesh: a tabletop group names no mesh, got {args.mesh!r}")
       layout = [(g, i) for i, g in enumerate(groups)]
     else:
       layout = list(sim.TABLETOP_DEV_SPECS)
@@ -189,18 +233,32 @@ def _build_scenes(args, progress):
               lambda names=names, seed=seed: sim.tabletop_scene(
                   names, seed=seed, width=width, height=height, **options))
              for names, seed in layout]
+    given = list(dict.fromkeys(n for names, _ in layout for n in names)) if args.mesh else []
+  names = [name for name, _ in specs]
+  if len(set(names)) != len(names):
+    raise UsageError("--mesh: the same scene is given twice")
+  for mesh in given:
+    try:
+      sim.load_mesh(mesh)
+    except ValueError as error:
+      raise UsageError(f"--mesh {mesh!r}: {error}") from None
+  return specs
+
+
+def _build_scenes(specs, num_samples: int, progress):
+  """(names, SceneArrays list) of the :func:`_scene_specs`; a degenerate scene raises UsageError."""
+  from matisse_jax import sim  # noqa: PLC0415 (heavy: trimesh, embree)
+
   names, arrays = [], []
   for name, build in progress(specs, desc="precompute scenes"):
     try:
       scene = build()
-      arrays.append(sim.precompute(scene, num_samples=args.samples, progress=False))
+      arrays.append(sim.precompute(scene, num_samples=num_samples, progress=False))
     except (ValueError, OSError) as error:
       raise UsageError(f"scene {name!r}: {error}") from None
     if not np.any(np.asarray(arrays[-1].valid)):
       raise UsageError(f"scene {name!r}: no valid camera position (degenerate mesh?)")
     names.append(name)
-  if len(set(names)) != len(names):
-    raise UsageError("--mesh: the same scene is given twice")
   return names, arrays
 
 
@@ -302,7 +360,7 @@ def run(args) -> int:
 
 
 def _run(args) -> int:
-  grid, planners, seeds = _check_args(args)
+  grid, planners, seeds, specs = _check_args(args)
   from tqdm import tqdm  # noqa: PLC0415
 
   from matisse_jax.config import planner_config  # noqa: PLC0415
@@ -312,7 +370,7 @@ def _run(args) -> int:
 
   if not args.no_compile_cache:
     sweep_lib.enable_compilation_cache(args.compile_cache)
-  names, arrays = _build_scenes(args, progress)
+  names, arrays = _build_scenes(specs, args.samples, progress)
   first = arrays[0]
   try:
     base = planner_config(grid_size=args.grid_size, token_grid=args.token_grid,
