@@ -2,7 +2,8 @@
 
 DLPack exchange between torch and JAX (:func:`to_jax`, :func:`to_torch`),
 the sparse-structure generator protocol, Stream3D's mass-relative evidence
-from cross-attention (torch and JAX), a forward-hook adapter for SAM 3D
+from cross-attention (in torch, and re-exported, the JAX twin of the core's
+:mod:`matisse_jax.attention_evidence`), a forward-hook adapter for SAM 3D
 Objects' flow model, a small reference torch generator, and the planning
 loop that runs a torch generator step by step with planning in JAX.
 
@@ -21,9 +22,6 @@ from bridges.dlpack import transfer_stats
 from bridges.evidence import evidence_from_statistics
 from bridges.evidence import mass_relative_evidence
 from bridges.evidence import patch_attention_statistics
-from bridges.evidence_jax import evidence_from_statistics_jax
-from bridges.evidence_jax import mass_relative_evidence_jax
-from bridges.evidence_jax import patch_attention_statistics_jax
 from bridges.planner import PlanResult
 from bridges.planner import PlanStep
 from bridges.planner import plan_with_generator
@@ -40,6 +38,9 @@ from bridges.sam3d import attention_evidence
 from bridges.sam3d import cross_attention_logits
 from bridges.sam3d import find_cross_attention
 from bridges.sam3d import fixed_noise
+from matisse_jax.attention_evidence import evidence_from_statistics_jax
+from matisse_jax.attention_evidence import mass_relative_evidence_jax
+from matisse_jax.attention_evidence import patch_attention_statistics_jax
 
 __all__ = (
     "AttentionEvidence",

@@ -1,6 +1,6 @@
 """Stream3D's mass-relative evidence from cross-attention logits, in torch.
 
-The computation is spelled out in :mod:`bridges.evidence_jax` (the JAX twin,
+The computation is spelled out in :mod:`matisse_jax.attention_evidence` (the JAX twin,
 which gives the same numbers): softmax per head over all condition tokens,
 patch mass and entropy confidence of the renormalized patch attention, both
 averaged over heads (and batch rows), then across the V views

@@ -47,9 +47,9 @@ import torch
 
 import matisse_jax as mj
 from matisse_jax import _checks
+from matisse_jax.attention_evidence import mass_relative_evidence_jax
 from bridges.dlpack import to_jax, to_torch
 from bridges.evidence import mass_relative_evidence
-from bridges.evidence_jax import mass_relative_evidence_jax
 from bridges.protocol import (GeneratorOutput, SparseStructureGenerator, ViewBatch,
                               check_generator_output)
 

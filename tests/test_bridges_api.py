@@ -21,6 +21,13 @@ CONTRACT = ("to_jax", "to_torch", "TransferReport", "transfer_stats", "mass_rela
             "CrossAttentionRecorder", "find_cross_attention")
 
 
+def test_the_jax_evidence_is_the_cores_re_exported():
+  from matisse_jax import attention_evidence
+  for name in ("evidence_from_statistics_jax", "mass_relative_evidence_jax",
+               "patch_attention_statistics_jax"):
+    assert getattr(bridges, name) is getattr(attention_evidence, name)
+
+
 def test_all_is_sorted_unique_and_documented():
   assert list(bridges.__all__) == sorted(set(bridges.__all__))
   for name in bridges.__all__:
@@ -34,11 +41,6 @@ def test_the_issue_contract_is_exported():
 def test_matisse_jax_imports_without_torch():
   code = "import sys, matisse_jax; assert 'torch' not in sys.modules, 'torch was imported'"
   subprocess.run([sys.executable, "-c", code], check=True, cwd=pathlib.Path(__file__).parents[1])
-
-
-def test_the_jax_evidence_module_does_not_use_torch():
-  source = pathlib.Path(bridges.__file__).with_name("evidence_jax.py").read_text()
-  assert "import torch" not in source and "from torch" not in source
 
 
 def test_the_gpu_check_script_dry_runs_on_the_cpu(capsys):

@@ -11,9 +11,11 @@ torch = pytest.importorskip("torch")
 
 import jax.numpy as jnp  # noqa: E402
 
-from bridges import (evidence_from_statistics, evidence_from_statistics_jax,  # noqa: E402
-                     mass_relative_evidence, mass_relative_evidence_jax,
-                     patch_attention_statistics, patch_attention_statistics_jax, to_jax)
+from bridges import (evidence_from_statistics, mass_relative_evidence,  # noqa: E402
+                     patch_attention_statistics, to_jax)
+from matisse_jax.attention_evidence import (evidence_from_statistics_jax,  # noqa: E402
+                                            mass_relative_evidence_jax,
+                                            patch_attention_statistics_jax)
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -2,8 +2,9 @@
 
 The same computation as :func:`bridges.mass_relative_evidence` (the torch
 version, ``bridges/evidence.py``), for logits that are already JAX arrays
-(for example moved over with :func:`bridges.to_jax`). This module depends on
-JAX and NumPy only.
+(for example moved over with :func:`bridges.to_jax`). Part of the core: this
+module imports JAX, NumPy and ``matisse_jax._checks`` only, so it works
+without torch (``bridges`` re-exports its functions).
 
 Per view ``v``, head ``h`` (and batch row ``b``) and query token ``q``:
 
