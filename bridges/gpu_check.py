@@ -41,6 +41,7 @@ def _checks(device: str):
   import torch
 
   import bridges
+  from bridges import scenes
 
   gpu = torch.device(device)
   on_cuda = gpu.type == "cuda"
@@ -96,8 +97,7 @@ def _checks(device: str):
     assert r.copied and t.device.type == "cpu", r
 
   def generator_on_cuda():
-    from tests.test_bridges_reference import views_on_a_circle
-    views = views_on_a_circle(8)
+    views = scenes.views_on_a_circle(8)
     cpu = bridges.ReferenceGenerator()(views).evidence
     views_gpu = bridges.ViewBatch(**{k: (v.to(gpu) if isinstance(v, torch.Tensor) else v)
                                      for k, v in vars(views).items()})
@@ -108,12 +108,12 @@ def _checks(device: str):
     assert not report.copied and evidence.shape == (8, 4096)
 
   def planner_on_cuda():
-    from tests.test_bridges_planner import candidates, render
-    cameras = candidates()
+    cameras = scenes.candidate_cameras()
     options = dict(cube_center=np.zeros(3), cube_edge=0.3, budget=4, ell=0.3, tau_occ=0.0)
-    cpu = bridges.plan_with_generator(bridges.ReferenceGenerator(), render, cameras, **options)
-    cuda = bridges.plan_with_generator(bridges.ReferenceGenerator().to(gpu), render, cameras,
-                                       **options)
+    cpu = bridges.plan_with_generator(bridges.ReferenceGenerator(), scenes.render, cameras,
+                                      **options)
+    cuda = bridges.plan_with_generator(bridges.ReferenceGenerator().to(gpu), scenes.render,
+                                       cameras, **options)
     assert cpu.selected == cuda.selected, (cpu.selected, cuda.selected)
 
   return [contiguous, transposed_and_bf16, strided_copy, jax_to_torch, side_stream_sync,

@@ -49,3 +49,11 @@ def test_the_gpu_check_script_dry_runs_on_the_cpu(capsys):
   from bridges import gpu_check
   assert gpu_check.main(["--device", "cpu"]) == 0
   assert "skipped" in capsys.readouterr().out
+
+
+def test_shipped_code_never_imports_the_tests():
+  root = pathlib.Path(__file__).resolve().parents[1]
+  shipped = [*root.joinpath("bridges").rglob("*.py"), *root.joinpath("matisse_jax").rglob("*.py")]
+  offenders = [str(path.relative_to(root)) for path in shipped
+               if "from tests" in path.read_text() or "import tests" in path.read_text()]
+  assert not offenders

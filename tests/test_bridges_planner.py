@@ -11,32 +11,19 @@ import matisse_jax as mj  # noqa: E402
 
 import bridges  # noqa: E402
 from bridges import planner  # noqa: E402
+from bridges.scenes import (NUM_CANDIDATES, candidate_cameras, candidate_images,  # noqa: E402
+                            render)
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-NUM_CANDIDATES = 10
 CUBE_EDGE = 0.3
-
-
-def candidates():
-  positions = mj.spherical_cap_positions(center=np.zeros(3), radius=0.6, half_angle_deg=80.0,
-                                         count=NUM_CANDIDATES)
-  intrinsics = mj.pinhole_intrinsics(64, 64, fov_x_deg=50.0)
-  return mj.cameras_looking_at(positions, np.zeros(3), intrinsics=intrinsics, width=64,
-                               height=64)
-
-
-IMAGES = np.random.default_rng(0).random((NUM_CANDIDATES, 3, 64, 64), dtype=np.float32)
-
-
-def render(index):
-  return torch.from_numpy(IMAGES[index])
+IMAGES = candidate_images()
 
 
 @pytest.fixture(scope="module")
 def cameras():
-  return candidates()
+  return candidate_cameras()
 
 
 @pytest.fixture(scope="module")

@@ -1,32 +1,14 @@
 """The reference torch generator: deterministic, protocol-conformant, camera-aware."""
 
-import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-import matisse_jax as mj  # noqa: E402
-
 import bridges  # noqa: E402
+from bridges.scenes import views_on_a_circle  # noqa: E402
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-def views_on_a_circle(num_views, *, radius=1.5, size=64, fov=40.0, seed=0, masks=False):
-  """V views on a circle around the canonical cube, looking at its centre."""
-  angles = np.linspace(0.0, 2.0 * np.pi, num_views, endpoint=False)
-  eyes = np.stack([radius * np.cos(angles), radius * np.sin(angles),
-                   np.full(num_views, 0.5)], axis=-1).astype(np.float32)
-  poses = np.array(mj.look_at(eyes, np.zeros(3, np.float32)))
-  intrinsics = np.broadcast_to(np.array(mj.pinhole_intrinsics(size, size, fov_x_deg=fov)),
-                               (num_views, 3, 3)).copy()
-  generator = torch.Generator().manual_seed(seed)
-  images = torch.rand(num_views, 3, size, size, generator=generator)
-  mask = torch.ones(num_views, size, size, dtype=torch.bool) if masks else None
-  return bridges.ViewBatch(images=images, world_from_camera=torch.from_numpy(poses),
-                           intrinsics=torch.from_numpy(intrinsics), masks=mask,
-                           frames=torch.arange(num_views))
 
 
 @pytest.fixture(scope="module")

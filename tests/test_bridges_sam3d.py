@@ -220,7 +220,7 @@ def test_only_the_leading_query_tokens_are_kept_on_request():
 
 
 def test_the_hook_reads_the_reference_generators_own_attention():
-  from tests.test_bridges_reference import views_on_a_circle
+  from bridges.scenes import views_on_a_circle
   generator = bridges.ReferenceGenerator(return_logits=True)
   module = bridges.find_cross_attention(generator, block=0)
   with bridges.CrossAttentionRecorder(module, patch_start=generator.patch_start,
