@@ -37,8 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import types
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
 import jax
@@ -381,8 +380,27 @@ _REGISTRY: dict[str, Planner] = {
                       "true surface samples not yet observed (ground truth)"),
 }
 
-PLANNERS = types.MappingProxyType(_REGISTRY)
-"""The planner registry, name -> :class:`Planner` (read-only; see :func:`register_planner`)."""
+class PlannerRegistry(Mapping):
+  """The planner registry, name -> :class:`Planner` (read-only; see :func:`register_planner`).
+
+  Iterates in registration order; ``",".join(PLANNERS)`` lists the names.
+  """
+
+  def __getitem__(self, name: str) -> Planner:
+    return _REGISTRY[name]
+
+  def __iter__(self):
+    return iter(_REGISTRY)
+
+  def __len__(self) -> int:
+    return len(_REGISTRY)
+
+  def __repr__(self) -> str:
+    return f"PlannerRegistry({tuple(_REGISTRY)})"
+
+
+PLANNERS = PlannerRegistry()
+"""The planner registry, name -> :class:`Planner` (see :class:`PlannerRegistry`)."""
 
 
 def register_planner(name: str, planner: Planner) -> None:

@@ -10,7 +10,9 @@ CONTRACT = (
     "visible_tokens", "visible_tokens_batched", "scene_information_gain",
     "exploration_factor", "greedy_select", "occupancy_change", "EvidenceMemory", "Camera",
     "PlannerConfig", "cube_grid_positions", "spherical_cap_positions", "valid_positions",
-    "receding_horizon", "SearchResult")
+    "receding_horizon", "SearchResult", "PlannerState", "PlanningScene", "PLANNERS", "Planner",
+    "register_planner", "init_state", "observe", "select_view", "candidate_scores",
+    "candidate_gains", "exploration", "update_active", "SceneArrays")
 
 
 def test_all_is_sorted_and_unique():

@@ -21,6 +21,13 @@ CONTRACT = ("to_jax", "to_torch", "TransferReport", "transfer_stats", "mass_rela
             "CrossAttentionRecorder", "find_cross_attention")
 
 
+def test_the_jax_evidence_is_the_cores_re_exported():
+  from matisse_jax import attention_evidence
+  for name in ("evidence_from_statistics_jax", "mass_relative_evidence_jax",
+               "patch_attention_statistics_jax"):
+    assert getattr(bridges, name) is getattr(attention_evidence, name)
+
+
 def test_all_is_sorted_unique_and_documented():
   assert list(bridges.__all__) == sorted(set(bridges.__all__))
   for name in bridges.__all__:
@@ -36,14 +43,17 @@ def test_matisse_jax_imports_without_torch():
   subprocess.run([sys.executable, "-c", code], check=True, cwd=pathlib.Path(__file__).parents[1])
 
 
-def test_the_jax_evidence_module_does_not_use_torch():
-  source = pathlib.Path(bridges.__file__).with_name("evidence_jax.py").read_text()
-  assert "import torch" not in source and "from torch" not in source
-
-
 def test_the_gpu_check_script_dry_runs_on_the_cpu(capsys):
   # The CUDA checks themselves need a GPU; this runs the same script on the
   # CPU so that its own code is exercised (the CUDA-only checks are skipped).
   from bridges import gpu_check
   assert gpu_check.main(["--device", "cpu"]) == 0
   assert "skipped" in capsys.readouterr().out
+
+
+def test_shipped_code_never_imports_the_tests():
+  root = pathlib.Path(__file__).resolve().parents[1]
+  shipped = [*root.joinpath("bridges").rglob("*.py"), *root.joinpath("matisse_jax").rglob("*.py")]
+  offenders = [str(path.relative_to(root)) for path in shipped
+               if "from tests" in path.read_text() or "import tests" in path.read_text()]
+  assert not offenders

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 import trimesh
 
-from matisse_jax import cli, evaluation
+from matisse_jax.app import cli, evaluation
 from matisse_jax.sim import object_scene, precompute
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _matisse(*args, timeout=300):
-  return subprocess.run([sys.executable, "-m", "matisse_jax.cli", *args], cwd=ROOT,
+  return subprocess.run([sys.executable, "-m", "matisse_jax.app.cli", *args], cwd=ROOT,
                         capture_output=True, text=True, timeout=timeout, check=False)
 
 
@@ -24,7 +24,7 @@ def test_demo_with_the_geometric_stand_in_writes_its_outputs(tmp_path):
   out = tmp_path / "out"
   argv = ["demo", "--object", "030_fork", "--tabletop", "-1", "--planners",
           "matisse-g,oracle", "--out", str(out)]
-  code = (f"import sys, matisse_jax.cli as cli; rc = cli.main({argv!r}); "
+  code = (f"import sys, matisse_jax.app.cli as cli; rc = cli.main({argv!r}); "
           "assert 'torch' not in sys.modules, 'torch was imported'; sys.exit(rc)")
   result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=300, check=False)
@@ -40,6 +40,32 @@ def test_demo_with_the_geometric_stand_in_writes_its_outputs(tmp_path):
     assert len(set(run["views"])) == len(run["views"]) >= 2
     assert len(run["metrics_per_view"]["chamfer_mm"]) == len(run["views"])
     assert run["metrics"]["chamfer_mm"] == run["metrics_per_view"]["chamfer_mm"][-1]
+
+
+_BROKEN_SWEEP = """
+import sys
+
+class BrokenSweepModule:
+  \"\"\"Makes the import of the sweep command fail, as a broken module or dependency would.\"\"\"
+
+  def find_spec(self, name, path=None, target=None):
+    if name == "matisse_jax.app.sweep_command":
+      raise ImportError("simulated: the sweep command is broken")
+    return None
+
+sys.meta_path.insert(0, BrokenSweepModule())
+from matisse_jax.app import cli
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("argv", [["sweep", "--help"], ["demo", "--help"]])
+def test_a_broken_sweep_module_fails_loudly_instead_of_dropping_the_command(argv):
+  result = subprocess.run([sys.executable, "-c", _BROKEN_SWEEP, *argv], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300, check=False)
+  assert result.returncode == 1, result.stdout
+  assert "ImportError: simulated: the sweep command is broken" in result.stderr
+  assert "invalid choice" not in result.stderr
 
 
 def test_demo_with_the_torch_reference_generator():

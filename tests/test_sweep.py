@@ -18,8 +18,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import matisse_jax as mj
-from matisse_jax import sweep as sweep_lib
-from matisse_jax import sweep_command
+from matisse_jax.sim import sweep as sweep_lib
+from matisse_jax.app import sweep_command
 from matisse_jax.episode import run_episode
 from matisse_jax.sim.metrics import episode_metrics
 from matisse_jax.sim import object_scene, precompute
@@ -137,7 +137,7 @@ _SHARDED = textwrap.dedent("""
       if event == "/jax/compilation_cache/cache_hits":
         counts["hits"] += 1
     jax.monitoring.register_event_listener(listen)
-    from matisse_jax import sweep as sweep_lib
+    from matisse_jax.sim import sweep as sweep_lib
     from tests import test_sweep as t
     sweep_lib.enable_compilation_cache(sys.argv[1])
     configs, _ = sweep_lib.config_grid(t._base(), **t.GRID)
@@ -257,6 +257,7 @@ def test_the_sweep_command_writes_runs_summary_table_and_plot(tmp_path, capsys):
     (("--planners", "greedy"), "greedy"),
     (("--mesh", "/nonexistent/mesh.stl"), "mesh"),
     (("--resume",), "--checkpoint"),
+    (("--json", "out.png"), ".png"),
 ])
 def test_the_sweep_command_rejects_bad_input_without_output(tmp_path, capsys, extra, message):
   if extra[0] == "--grid":
@@ -268,6 +269,55 @@ def test_the_sweep_command_rejects_bad_input_without_output(tmp_path, capsys, ex
   err = capsys.readouterr().err
   assert message in err and err.count("error") == 1
   assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("extra, message", [
+    (("--grid", "alpha=1,-1"), "alpha"),
+    (("--grid", "ell=0"), "ell"),
+    (("--grid", "lam=0,1.5"), "lam"),
+    (("--grid", "gamma=0"), "gamma"),
+    (("--grid", "gamma=1.5"), "gamma"),
+    (("--grid", "tau_occ=-0.1"), "tau_occ"),
+    (("--grid", "alpha=1", "--mesh", "/nonexistent/mesh.stl"), "mesh.stl"),
+    (("--grid", "alpha=1", "--mesh", OBJECTS[0]), "twice"),
+    (("--grid", "alpha=1", "--setting", "tabletop", "--mesh", " , "), "group"),
+])
+def test_the_sweep_command_checks_every_argument_before_building_a_scene(
+    tmp_path, capsys, monkeypatch, extra, message):
+  from matisse_jax import sim
+
+  def never(*args, **kwargs):
+    raise AssertionError("a scene was built or precomputed before the arguments were checked")
+
+  for name in ("precompute", "object_scene", "tabletop_scene"):
+    monkeypatch.setattr(sim, name, never)
+  code = sweep_command.main(["--mesh", OBJECTS[0], *extra, "--no-progress",
+                             "--no-compile-cache", "--json", str(tmp_path / "out.json")])
+  err = capsys.readouterr().err
+  assert code == 2, err
+  assert message in err and err.count("error") == 1
+  assert list(tmp_path.iterdir()) == []
+
+
+def test_the_sweep_outputs_are_written_all_or_none(tmp_path, monkeypatch):
+  payload = dict(value=1.0)
+  json_path = tmp_path / "out.json"
+
+  def broken_plot(payload, stream):
+    stream.write(b"\x89PNG")
+    raise RuntimeError("plot failed")
+
+  monkeypatch.setattr(sweep_command, "_render_plot", broken_plot)
+  with pytest.raises(RuntimeError, match="plot failed"):
+    sweep_command._write_outputs(payload, json_path)
+  assert list(tmp_path.iterdir()) == []
+  monkeypatch.setattr(sweep_command, "_render_plot", lambda payload, stream: stream.write(b"png"))
+  with pytest.raises(ValueError):  # NaN is not JSON (allow_nan=False)
+    sweep_command._write_outputs(dict(value=float("nan")), json_path)
+  assert list(tmp_path.iterdir()) == []
+  assert sweep_command._write_outputs(payload, json_path) == tmp_path / "out.png"
+  assert json.loads(json_path.read_text()) == payload
+  assert (tmp_path / "out.png").read_bytes() == b"png"
 
 
 def test_the_sweep_command_rejects_a_degenerate_mesh(tmp_path, capsys):

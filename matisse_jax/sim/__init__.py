@@ -10,16 +10,21 @@ What is a stand-in: the "generator" reconstruction is space carving of the
 acquired depth images (never-seen cells stay occupied), and the evidence is
 the cosine-weighted solid angle under which a view sees each token's
 surface, not a generator's cross-attention.
+
+Batched sweeps (:mod:`matisse_jax.sim.sweep`) and their orbax checkpoints
+(:mod:`matisse_jax.sim.checkpoint`) build on this package but are not
+imported by it (``import matisse_jax.sim`` does not load orbax): import them
+by name.
 """
 
-from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.scene_arrays import SceneArrays
 from matisse_jax.sim.batch import pad_objects
 from matisse_jax.sim.batch import scene_at
 from matisse_jax.sim.batch import stack_scenes
-from matisse_jax.sim.arrays import carve_view
-from matisse_jax.sim.arrays import cell_centers
-from matisse_jax.sim.arrays import initial_reconstruction
-from matisse_jax.sim.arrays import reconstruction_tokens
+from matisse_jax.scene_arrays import carve_view
+from matisse_jax.scene_arrays import cell_centers
+from matisse_jax.scene_arrays import initial_reconstruction
+from matisse_jax.scene_arrays import reconstruction_tokens
 from matisse_jax.sim.carving import carve
 from matisse_jax.sim.carving import pack_cells
 from matisse_jax.sim.carving import token_occupancy
@@ -64,14 +69,10 @@ from matisse_jax.sim.voxelize import voxelize
 
 __all__ = (
     "KeyframeCurve",
-    "PlateauFit",
-    "episode_metrics",
-    "fit_plateau",
-    "greedy_keyframes",
-    "sequential_keyframes",
     "NOT_CAST",
     "NO_HIT",
     "Observation",
+    "PlateauFit",
     "ReconstructionMetrics",
     "RefinedEpisode",
     "SETTINGS",
@@ -87,6 +88,9 @@ __all__ = (
     "cell_centers",
     "chamfer_distance",
     "clean_mesh",
+    "episode_metrics",
+    "fit_plateau",
+    "greedy_keyframes",
     "initial_reconstruction",
     "load_mesh",
     "object_scene",
@@ -101,6 +105,7 @@ __all__ = (
     "run_refined_episode",
     "scene_at",
     "scene_glb",
+    "sequential_keyframes",
     "spiral_positions",
     "stack_scenes",
     "surface_cells",

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.scene_arrays import SceneArrays
 
 # Fields with the object axis, and the axis it is on.
 _OBJECT_AXIS = dict(evidence=1, free_bits=1, observed=1, token_centers=0, token_size=0,

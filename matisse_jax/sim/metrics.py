@@ -15,6 +15,8 @@ thousand points per set.
 :func:`reconstruction_metrics` evaluates all three per object of a scene
 from a carved reconstruction (reconstruction surface: the centres of its
 surface cells; true surface: the scene's seeded surface samples).
+:func:`frames_metrics` carves a set of views and returns the object-mean
+metrics; :func:`metrics_per_view` gives them after each view of an episode.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ from matisse_jax.termination import occupancy_change
 
 DEFAULT_CHUNK = 1024
 DEFAULT_MAX_POINTS = 4096
+METRIC_NAMES = ("chamfer_mm", "iou", "coverage")
+"""The fields of :class:`ReconstructionMetrics`, the keys of :func:`metrics_per_view`."""
 
 
 def _check_points(name, points, mask):
@@ -348,9 +352,6 @@ def episode_metrics(arrays, result: EpisodeResult, **options) -> ReconstructionM
   """
   _checks.check_type("result", result, EpisodeResult)
   return reconstruction_metrics(arrays, result.carved, result.acquired, **options)
-
-
-METRIC_NAMES = ("chamfer_mm", "iou", "coverage")
 
 
 def frames_metrics(arrays: SceneArrays, frames, *, carves=None,

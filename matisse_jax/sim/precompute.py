@@ -23,7 +23,7 @@ import trimesh
 
 from matisse_jax import _checks
 from matisse_jax.sim import evidence as evidence_lib, live
-from matisse_jax.sim.arrays import SceneArrays
+from matisse_jax.scene_arrays import SceneArrays
 from matisse_jax.sim.scene import Scene
 
 DEFAULT_NUM_SAMPLES = 4096

@@ -22,8 +22,9 @@ import importlib
 import sys
 from pathlib import Path
 
-from matisse_jax import demo as demo_lib
-from matisse_jax import evaluation
+from matisse_jax.app import demo as demo_lib
+from matisse_jax.app import evaluation
+from matisse_jax.app import sweep_command
 
 GENERATORS = ("geometric", "torch-reference")
 
@@ -77,17 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
   _add_demo(commands)
   _add_evaluate(commands)
   _add_keyframes(commands)
-  sweep = _sweep_command()
-  if sweep is not None:
-    sweep.add_arguments(commands.add_parser("sweep", help="a vectorized hyperparameter sweep"))
+  sweep_command.add_arguments(commands.add_parser("sweep",
+                                                  help="a vectorized hyperparameter sweep"))
   return parser
-
-
-def _sweep_command():
-  try:
-    return importlib.import_module("matisse_jax.sweep_command")
-  except ImportError:
-    return None
 
 
 def main(argv=None) -> int:
@@ -132,7 +125,9 @@ def _run_evaluate(args) -> int:
 
 
 def _run_keyframes(args) -> int:
-  from matisse_jax import keyframes, plots, sim  # pylint: disable=import-outside-toplevel
+  from matisse_jax import sim
+  from matisse_jax.sim import keyframes  # pylint: disable=import-outside-toplevel
+  from matisse_jax.app import plots  # pylint: disable=import-outside-toplevel
   from matisse_jax.sim.trajectory import trajectory_scene  # pylint: disable=import-outside-toplevel
 
   if args.frames < 96:
@@ -181,7 +176,7 @@ def _run(args: argparse.Namespace) -> int:
     return _run_evaluate(args)
   if args.command == "keyframes":
     return _run_keyframes(args)
-  return _sweep_command().run(args)
+  return sweep_command.run(args)
 
 
 if __name__ == "__main__":

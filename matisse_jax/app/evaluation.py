@@ -34,18 +34,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
-from matisse_jax._io import atomic_write
+from matisse_jax.sim.io import atomic_write
 from matisse_jax.config import PlannerConfig
 from matisse_jax.config import planner_config
 from matisse_jax.episode import PLANNERS
 from matisse_jax.episode import run_episode
-from matisse_jax.sim.arrays import SceneArrays
-from matisse_jax.sim.arrays import initial_reconstruction
-from matisse_jax.sim.carving import carve
+from matisse_jax.scene_arrays import SceneArrays
+from matisse_jax.sim.metrics import DEFAULT_MAX_POINTS
 from matisse_jax.sim.metrics import METRIC_NAMES
-from matisse_jax.sim.metrics import frames_metrics  # noqa: F401 (re-exported)
-from matisse_jax.sim.metrics import metrics_per_view  # noqa: F401
-from matisse_jax.sim.metrics import reconstruction_metrics
+from matisse_jax.sim.metrics import metrics_per_view
 from matisse_jax.sim.precompute import precompute
 from matisse_jax.sim.scene import SETTINGS
 from matisse_jax.sim.scene import SINGLE_OBJECT_DEV_SET
@@ -54,8 +51,8 @@ from matisse_jax.sim.scene import Scene
 from matisse_jax.sim.scene import object_scene
 from matisse_jax.sim.scene import room_scene
 from matisse_jax.sim.scene import tabletop_scene
+from matisse_jax.sim.sweep import initial_view
 from matisse_jax.sim.voxelize import load_mesh
-from matisse_jax.sweep import initial_view
 
 REFINED_PLANNER = "matisse-g+refine"
 EVALUATION_PLANNERS = tuple(PLANNERS) + (REFINED_PLANNER,)
@@ -64,7 +61,8 @@ EVALUATION_PLANNERS = tuple(PLANNERS) + (REFINED_PLANNER,)
 refinement (:func:`~matisse_jax.sim.live.run_refined_episode`, a host-driven
 loop that renders each refined pose live)."""
 STAND_IN = "geometric stand-in generator (space carving + geometric evidence), not SAM 3D Objects"
-DEFAULT_MAX_POINTS = 4096
+"""What generated the numbers, in every output of the ``matisse`` commands (tables, JSON,
+plot captions)."""
 
 
 def scene_config(arrays: SceneArrays, **overrides) -> PlannerConfig:

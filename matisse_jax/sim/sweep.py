@@ -35,7 +35,7 @@ that runs as one ``jit``-compiled, ``vmap``-ed program:
   configurations end with the same views, and on a CPU the 4096 x 4096
   Chamfer distance costs more than the planning.
 * **Checkpoints**: with ``checkpoint_dir``, the state is saved after each
-  chunk (:mod:`matisse_jax.checkpoint`) and ``resume=True`` continues from
+  chunk (:mod:`matisse_jax.sim.checkpoint`) and ``resume=True`` continues from
   the last complete one; the resumed results equal an uninterrupted run.
 * **Compilation cache**: :func:`enable_compilation_cache` turns on JAX's
   persistent compilation cache, so that a second process loads the compiled
@@ -61,7 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from matisse_jax import checkpoint as checkpoint_lib
+from matisse_jax.sim import checkpoint as checkpoint_lib
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import PLANNERS, run_episode
 from matisse_jax.memory import EvidenceMemory
@@ -342,7 +342,7 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
       device count, capped at the sweep's size). Memory grows with it.
     devices: the devices of the mesh; default ``jax.devices()``.
     checkpoint_dir: directory saving the state after each chunk (see
-      :mod:`matisse_jax.checkpoint`); None saves nothing.
+      :mod:`matisse_jax.sim.checkpoint`); None saves nothing.
     resume: continue from the last complete checkpoint in ``checkpoint_dir``
       (a fresh start when it holds none). Without it, a directory that
       already holds checkpoints is refused.

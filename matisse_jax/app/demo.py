@@ -29,9 +29,9 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from matisse_jax import evaluation
 from matisse_jax import sim
 from matisse_jax import planning
+from matisse_jax.app import evaluation
 from matisse_jax.episode import PLANNERS
 from matisse_jax.episode import observe_precomputed
 
@@ -61,7 +61,7 @@ def final_uncertainty(arrays, views, config):
 
 
 def _write_outputs(out: Path, label: str, scene, arrays, runs, config) -> list[Path]:
-  from matisse_jax import plots  # pylint: disable=import-outside-toplevel
+  from matisse_jax.app import plots  # pylint: disable=import-outside-toplevel
   from matisse_jax.sim import export  # pylint: disable=import-outside-toplevel
 
   views = {run["planner"]: run["views"] for run in runs}

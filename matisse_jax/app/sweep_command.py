@@ -7,11 +7,11 @@ set::
   matisse sweep --setting object --grid alpha=0.01,0.1,1,10 --json alpha.json
 
 Every planner, grid point (the Cartesian product of the ``--grid`` axes),
-scene and seed is one episode; :func:`matisse_jax.sweep.sweep` runs them as
+scene and seed is one episode; :func:`matisse_jax.sim.sweep.sweep` runs them as
 one sharded ``jit``/``vmap`` program per planner, in chunks of
 ``--chunk-size`` episodes, with an optional orbax checkpoint after every
 chunk (``--checkpoint DIR``, ``--resume`` to continue). The seed picks the
-initial view (:func:`matisse_jax.sweep.initial_view`: a seeded uniform draw
+initial view (:func:`matisse_jax.sim.sweep.initial_view`: a seeded uniform draw
 among the valid candidates) and the key of the random planner
 (``jax.random.PRNGKey(seed)``).
 
@@ -24,7 +24,9 @@ the geometric stand-in generator (space carving and geometric evidence),
 not from SAM 3D.
 
 Bad arguments and unreadable or degenerate meshes exit with code 2 and one
-message, before anything is written.
+message, before anything is written. Every argument (the grid values
+against the planner configuration's checks, and every given mesh) is
+checked before the first scene is built.
 """
 
 from __future__ import annotations
@@ -34,16 +36,20 @@ import json
 import math
 import os
 import sys
-import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from matisse_jax import sweep as sweep_lib
+from matisse_jax.app.evaluation import STAND_IN
+from matisse_jax.sim.io import atomic_write_all
 from matisse_jax.episode import PLANNERS
+from matisse_jax.sim import sweep as sweep_lib
+from matisse_jax.sim.scene import SETTINGS
 
-STAND_IN = "geometric stand-in generator (space carving + geometric evidence), not SAM 3D"
-SETTINGS = ("object", "tabletop")
+SWEEP_SETTINGS = tuple(setting for setting in SETTINGS if setting != "room")
+"""The settings of :data:`matisse_jax.sim.SETTINGS` that ``matisse sweep`` builds scenes
+for (object and tabletop; not the room)."""
 _METRICS = (("chamfer_mm", "CD (mm)"), ("iou", "IoU"), ("coverage", "coverage"))
 
 
@@ -53,7 +59,7 @@ class UsageError(ValueError):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   """Adds the options of ``matisse sweep`` to ``parser``."""
-  parser.add_argument("--setting", choices=SETTINGS, default="object",
+  parser.add_argument("--setting", choices=SWEEP_SETTINGS, default="object",
                       help="object: one mesh per scene; tabletop: each --mesh is a "
                            "comma-separated group of YCB names (default: the 12 development "
                            "scenes)")
@@ -90,7 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--exact-buffer", action="store_true",
                       help="always size the depth buffer for every token (bit-identical to "
                            "run_episode); default: max_occupied='auto', a smaller buffer with "
-                           "an exact fallback (see matisse_jax.sweep.sweep)")
+                           "an exact fallback (see matisse_jax.sim.sweep.sweep)")
   parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -135,6 +141,15 @@ def _parse_list(option: str, text: str, parse, allowed=None) -> list:
 
 
 def _check_args(args):
+  """Checks every argument before any heavy work: nothing is built, loaded or written on a bad one.
+
+  Returns:
+    ``(grid, planners, seeds, specs)``: the parsed ``--grid``, ``--planners``
+    and ``--seeds``, and the scenes to build (:func:`_scene_specs`).
+
+  Raises:
+    UsageError: naming the bad argument.
+  """
   grid = _parse_grid(args.grid)
   planners = _parse_list("--planners", args.planners, str, PLANNERS)
   seeds = _parse_list("--seeds", args.seeds, int)
@@ -154,14 +169,46 @@ def _check_args(args):
                      f"({args.token_grid})")
   if args.resume and not args.checkpoint:
     raise UsageError("--resume needs --checkpoint DIR")
+  for option, directory in (("--checkpoint", args.checkpoint),
+                            ("--compile-cache", None if args.no_compile_cache
+                             else args.compile_cache)):
+    if directory and Path(directory).exists() and not Path(directory).is_dir():
+      raise UsageError(f"{option} {directory!r}: exists and is not a directory")
   out = Path(args.json)
   if out.is_dir() or not out.parent.is_dir():
     raise UsageError(f"--json {args.json!r}: must be a file in an existing directory")
-  return grid, planners, seeds
+  if out.suffix.lower() == ".png":
+    raise UsageError(f"--json {args.json!r}: must not end with .png (the plot is written "
+                     "beside it with that suffix)")
+  _check_grid_values(args, grid)
+  specs = _scene_specs(args)
+  return grid, planners, seeds, specs
 
 
-def _build_scenes(args, progress):
-  """(names, SceneArrays list); a bad mesh raises UsageError."""
+def _check_grid_values(args, grid) -> None:
+  """The swept values against the planner configuration's own checks.
+
+  :func:`~matisse_jax.sim.sweep.config_grid` on a base with the command's
+  sizes checks every value as the sweep will (alpha > 0, ell > 0, lam in
+  [0, 1], gamma in (0, 1], tau_occ >= 0). The base's unswept floats here are
+  the defaults, so only the swept values can fail.
+  """
+  from matisse_jax.config import planner_config  # noqa: PLC0415
+
+  try:
+    base = planner_config(grid_size=args.grid_size, token_grid=args.token_grid,
+                          budget=args.budget, horizon=args.horizon)
+    sweep_lib.config_grid(base, **grid)
+  except ValueError as error:
+    raise UsageError(f"--grid: {error}") from None
+
+
+def _scene_specs(args) -> list[tuple[str, Callable]]:
+  """``(name, build)`` of every scene; ``build()`` makes its Scene later.
+
+  Checks the scenes without building them: the given meshes load (and are
+  not degenerate), no tabletop group is empty, and no scene is given twice.
+  """
   from matisse_jax import sim  # noqa: PLC0415 (heavy: trimesh, embree)
 
   options = dict(grid_size=args.grid_size, token_grid=args.token_grid)
@@ -171,11 +218,14 @@ def _build_scenes(args, progress):
     specs = [(Path(m).stem if os.sep in m or "." in m else m,
               lambda m=m: sim.object_scene(m, width=width, height=width, **options))
              for m in meshes]
+    given = list(args.mesh or ())
   else:
     width = args.resolution or 640
     height = max(8, width * 3 // 4)
     if args.mesh:
       groups = [tuple(n.strip() for n in m.split(",") if n.strip()) for m in args.mesh]
+      if not all(groups):
+        raise UsageError(f"--mesh: a tabletop group names no mesh, got {args.mesh!r}")
       layout = [(g, i) for i, g in enumerate(groups)]
     else:
       layout = list(sim.TABLETOP_DEV_SPECS)
@@ -183,18 +233,32 @@ def _build_scenes(args, progress):
               lambda names=names, seed=seed: sim.tabletop_scene(
                   names, seed=seed, width=width, height=height, **options))
              for names, seed in layout]
+    given = list(dict.fromkeys(n for names, _ in layout for n in names)) if args.mesh else []
+  names = [name for name, _ in specs]
+  if len(set(names)) != len(names):
+    raise UsageError("--mesh: the same scene is given twice")
+  for mesh in given:
+    try:
+      sim.load_mesh(mesh)
+    except ValueError as error:
+      raise UsageError(f"--mesh {mesh!r}: {error}") from None
+  return specs
+
+
+def _build_scenes(specs, num_samples: int, progress):
+  """(names, SceneArrays list) of the :func:`_scene_specs`; a degenerate scene raises UsageError."""
+  from matisse_jax import sim  # noqa: PLC0415 (heavy: trimesh, embree)
+
   names, arrays = [], []
   for name, build in progress(specs, desc="precompute scenes"):
     try:
       scene = build()
-      arrays.append(sim.precompute(scene, num_samples=args.samples, progress=False))
+      arrays.append(sim.precompute(scene, num_samples=num_samples, progress=False))
     except (ValueError, OSError) as error:
       raise UsageError(f"scene {name!r}: {error}") from None
     if not np.any(np.asarray(arrays[-1].valid)):
       raise UsageError(f"scene {name!r}: no valid camera position (degenerate mesh?)")
     names.append(name)
-  if len(set(names)) != len(names):
-    raise UsageError("--mesh: the same scene is given twice")
   return names, arrays
 
 
@@ -237,8 +301,11 @@ def format_table(payload) -> str:
   return "\n".join([title] + lines)
 
 
-def _render_plot(payload, path: Path) -> None:
-  """Mean metrics against the configurations, one line per planner (matplotlib Agg)."""
+def _render_plot(payload, stream) -> None:
+  """Mean metrics against the configurations, one line per planner, as a PNG to ``stream``.
+
+  Rendered with matplotlib's Agg canvas (no pyplot, no global state).
+  """
   from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
   from matplotlib.figure import Figure  # noqa: PLC0415
 
@@ -271,29 +338,15 @@ def _render_plot(payload, path: Path) -> None:
   figure.suptitle(f"sweep on {payload['setting']} ({len(payload['scenes'])} scenes); "
                   f"{STAND_IN}", fontsize=9)
   figure.tight_layout(rect=(0, 0, 1, 0.93))
-  figure.savefig(path, format="png")
+  figure.savefig(stream, format="png")
 
 
 def _write_outputs(payload, json_path: Path) -> Path:
   """Writes the PNG and the JSON atomically; on any failure neither is left behind."""
   png_path = json_path.with_suffix(".png")
-  directory = json_path.parent
-  temporaries = []
-  try:
-    handle, png_tmp = tempfile.mkstemp(prefix=f".{png_path.name}.", dir=directory)
-    os.close(handle)
-    temporaries.append(png_tmp)
-    _render_plot(payload, Path(png_tmp))
-    handle, json_tmp = tempfile.mkstemp(prefix=f".{json_path.name}.", dir=directory)
-    temporaries.append(json_tmp)
-    with os.fdopen(handle, "w") as stream:
-      stream.write(json.dumps(payload, indent=1, allow_nan=False) + "\n")
-    os.replace(png_tmp, png_path)
-    os.replace(json_tmp, json_path)
-  finally:
-    for temporary in temporaries:
-      if os.path.exists(temporary):
-        os.unlink(temporary)
+  text = json.dumps(payload, indent=1, allow_nan=False) + "\n"
+  atomic_write_all([(png_path, lambda stream: _render_plot(payload, stream)),
+                    (json_path, lambda stream: stream.write(text.encode()))])
   return png_path
 
 
@@ -307,7 +360,7 @@ def run(args) -> int:
 
 
 def _run(args) -> int:
-  grid, planners, seeds = _check_args(args)
+  grid, planners, seeds, specs = _check_args(args)
   from tqdm import tqdm  # noqa: PLC0415
 
   from matisse_jax.config import planner_config  # noqa: PLC0415
@@ -317,7 +370,7 @@ def _run(args) -> int:
 
   if not args.no_compile_cache:
     sweep_lib.enable_compilation_cache(args.compile_cache)
-  names, arrays = _build_scenes(args, progress)
+  names, arrays = _build_scenes(specs, args.samples, progress)
   first = arrays[0]
   try:
     base = planner_config(ell=float(first.ell), budget=args.budget,
@@ -346,7 +399,7 @@ def _run(args) -> int:
 
 
 def main(argv=None) -> int:
-  """``python -m matisse_jax.sweep_command ...`` (the same as ``matisse sweep ...``)."""
+  """``python -m matisse_jax.app.sweep_command ...`` (the same as ``matisse sweep ...``)."""
   parser = argparse.ArgumentParser(prog="matisse sweep", description=__doc__.split("\n")[0])
   add_arguments(parser)
   try:
