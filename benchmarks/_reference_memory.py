@@ -1,6 +1,6 @@
 """Plain per-token Python reference of Stream3D's Adaptive Evidential Memory.
 
-This is the loop formulation of DESIGN.md section 3 (the public Stream3D code
+This is the loop formulation of docs/math.md (the public Stream3D code
 updates its memory with Python loops over tokens). It is deliberately
 straightforward and shares no code with :mod:`matisse_jax.memory`; the tests
 and the benchmark compare the vectorized version against it.

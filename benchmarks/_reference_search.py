@@ -1,6 +1,6 @@
 """Plain Python references of the discounted receding-horizon search.
 
-The score of a branch ``b = (c_1..c_L)`` (DESIGN.md section 2, paper App. B)
+The score of a branch ``b = (c_1..c_L)`` (docs/math.md, paper App. B)
 is ``R(b) = sum_h gamma^(h-1) gains[c_h] w(c_h; acquired + c_1..c_(h-1))``
 with ``w = 1 - lam exp(-rho^2 / (2 ell^2))``, ``rho`` the distance to the
 nearest pose (``w = 1`` with no pose). Everything here is float64 and shares

@@ -1,6 +1,6 @@
 """Simulator: scene building, rendering and precomputation per setting.
 
-For each setting of DESIGN.md section 2 at its paper resolution (object: a
+For each setting of docs/settings.md at its paper resolution (object: a
 YCB object in the 1 m cube, 27 candidates at 256x256; tabletop: a
 development scene, 30 candidates at 640x480; room: a YCB object in the
 furnished room, 512 candidates at 640x480), one line per figure:

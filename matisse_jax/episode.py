@@ -1,7 +1,7 @@
 """One active-reconstruction episode as one jit-compiled function.
 
 :func:`run_episode` plays a whole episode over a scene's precomputed
-:class:`~matisse_jax.sim.SceneArrays` (DESIGN.md section 5): the initial view
+:class:`~matisse_jax.sim.SceneArrays` (docs/stand-in.md): the initial view
 is acquired, then a ``lax.scan`` over the remaining ``budget - 1`` steps
 plans, "observes" (memory update with the view's evidence, space carving
 with its free cells) and tests occupancy stability per object. Objects whose

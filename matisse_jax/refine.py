@@ -3,7 +3,7 @@
 The discrete planners choose among a fixed candidate set. :func:`refine_view`
 starts from the chosen candidate's position and moves the camera centre
 continuously (the camera always looks at the scene target) to increase the
-one-step score ``IG_scene(c) * w(c; S)`` (DESIGN.md section 2), then keeps
+one-step score ``IG_scene(c) * w(c; S)`` (docs/math.md), then keeps
 the refined pose only when its *true* score is higher.
 
 Surrogate (:func:`surrogate_gain`). The true gain uses the hard footprint

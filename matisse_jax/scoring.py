@@ -1,7 +1,7 @@
 """Candidate scoring: object-balanced scene gain, exploration factor, greedy choice.
 
 The one-step score of a candidate ``c`` is ``s(c) = IG_scene(c) * w(c; S)``
-(DESIGN.md section 2): :func:`scene_information_gain` gives the first factor
+(docs/math.md): :func:`scene_information_gain` gives the first factor
 from the token visibility of ``c``, :func:`exploration_factor` the second
 from the poses acquired so far, and :func:`greedy_select` the best valid
 candidate.

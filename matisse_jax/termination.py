@@ -1,4 +1,4 @@
-"""Occupancy-stability termination (DESIGN.md section 2).
+"""Occupancy-stability termination (docs/math.md).
 
 ``Delta_t = |P_t xor P_(t-1)| / |P_t or P_(t-1)|`` on the decoded occupancy;
 an object (or a single-object episode) stops when ``Delta_t < tau_occ``, and

@@ -87,7 +87,7 @@ def token_information_gain(accumulated, candidate_evidence, alpha, dim) -> jax.A
 def view_information_gain(uncertainty, visible, occupied) -> jax.Array:
   """First-order view gain ``IG_hat = sum over occupied, visible tokens of U``.
 
-  The binary-visibility approximation of Theorem 3 (DESIGN section 2); the
+  The binary-visibility approximation of Theorem 3 (docs/math.md); the
   last axis is the token axis and is reduced, the others broadcast.
 
   Args:

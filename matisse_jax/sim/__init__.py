@@ -1,4 +1,4 @@
-"""The embedded geometric stand-in for the generator (DESIGN.md section 5).
+"""The embedded geometric stand-in for the generator (docs/stand-in.md).
 
 Scenes of real meshes (one object, a tabletop, a room), exact depth
 observations by ray casting, and, per candidate view, the geometric

@@ -1,6 +1,6 @@
 """Space carving of the canonical occupancy grids from depth images (JAX).
 
-The reconstruction of the geometric stand-in (DESIGN.md section 5): per
+The reconstruction of the geometric stand-in (docs/stand-in.md): per
 object a ``G^3`` grid over its canonical cube, all cells occupied before any
 view; a cell is carved (known empty) once some acquired view sees through
 it. Cells never seen stay occupied (a conservative completion).

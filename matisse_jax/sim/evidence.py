@@ -1,7 +1,7 @@
 """Geometric evidence of a view: a documented stand-in for cross-attention.
 
 A real generator gives each token q an evidence weight ``M_v[q]`` from its
-cross-attention to the image of view v (DESIGN.md section 4). The stand-in
+cross-attention to the image of view v (docs/evidence.md). The stand-in
 computes it from the rendered observation only, as the cosine-weighted solid
 angle under which the view sees the token's surface, relative to a full token
 face seen head-on from ``reference_distance``:

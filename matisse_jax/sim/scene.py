@@ -1,6 +1,6 @@
 """Scenes of real meshes: one object, a tabletop, a room (host side).
 
-The three settings of DESIGN.md section 2 (paper Table 6):
+The three settings of docs/settings.md (paper Table 6):
 
 * ``object``: one object alone; the 3x3x3 grid of a 1 m cube centred on it,
   every camera looking at its centre; 256x256; Euclidean pose distance,
@@ -59,7 +59,7 @@ SINGLE_OBJECT_DEV_SET = (
     "054_softball", "057_racquetball", "059_chain", "062_dice", "065-a_cups",
     "070-a_colored_wood_blocks", "071_nine_hole_peg_test", "072-a_toy_airplane",
     "073-a_lego_duplo", "077_rubiks_cube")
-"""The 30 single-object development meshes (DESIGN.md section 6)."""
+"""The 30 single-object development meshes (docs/settings.md)."""
 
 YCB_V_OBJECTS = (
     "002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can",
@@ -67,7 +67,7 @@ YCB_V_OBJECTS = (
     "010_potted_meat_can", "011_banana", "019_pitcher_base", "021_bleach_cleanser",
     "024_bowl", "025_mug", "035_power_drill", "036_wood_block", "037_scissors",
     "040_large_marker", "051_large_clamp", "052_extra_large_clamp", "061_foam_brick")
-"""The 21 YCB-V objects (DESIGN.md section 6)."""
+"""The 21 YCB-V objects (docs/settings.md)."""
 
 TABLETOP_DEV_SPECS = (
     (("002_master_chef_can", "007_tuna_fish_can", "052_extra_large_clamp"), 0),

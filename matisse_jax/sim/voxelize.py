@@ -1,6 +1,6 @@
 """Meshes to canonical occupancy grids and token grids (host side, NumPy).
 
-This is part of the geometric stand-in for the generator (DESIGN.md section 5):
+This is part of the geometric stand-in for the generator (docs/stand-in.md):
 a mesh's solid occupancy on a ``grid_size^3`` grid over its canonical cube, and
 the ``token_grid^3`` tokens pooled from it. Nothing here runs under ``jit``.
 """
