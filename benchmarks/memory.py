@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._common import block, report, time_compile, time_steady, write_results
-from benchmarks._reference_memory import reference_update, reference_vote
+from tests.reference.memory import reference_update, reference_vote
 from matisse_jax.memory import memory_init, memory_update, memory_vote
 
 NUM_TOKENS = 4096

@@ -27,8 +27,8 @@ import numpy as np
 
 from benchmarks import memory as memory_benchmark
 from benchmarks._common import report, time_compile, time_steady, write_results
-from benchmarks._reference_visibility import (exact_visible_tokens, f1_score,
-                                              footprint_visible_numpy_vectorized)
+from tests.reference.visibility import (exact_visible_tokens, f1_score,
+                                        footprint_visible_numpy_vectorized)
 from matisse_jax import (cameras_looking_at, cube_grid_positions, evidential_uncertainty,
                          exposed_tokens, pinhole_intrinsics, scene_gains, valid_positions)
 from matisse_jax.sim.voxelize import load_mesh, voxelize

@@ -32,7 +32,7 @@ import numpy as np
 
 import matisse_jax as mj
 from benchmarks._common import block, report, time_compile, time_steady, write_results
-from benchmarks._reference_search import brute_force, reference_branch_and_bound
+from tests.reference.search import brute_force, reference_branch_and_bound
 from matisse_jax.search import DEFAULT_BEAM_WIDTH, receding_horizon
 from matisse_jax.sim.voxelize import load_mesh, voxelize
 

@@ -8,8 +8,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from benchmarks._reference_memory import (reference_accumulated, reference_update,
-                                          reference_vote)
+from tests.reference.memory import (reference_accumulated, reference_update,
+                                    reference_vote)
 from matisse_jax import memory as memory_module
 from matisse_jax.memory import (EvidenceMemory, accumulated_evidence, fuse_features,
                                 memory_init, memory_update, memory_vote, posterior,

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import matisse_jax as mj
-from benchmarks._reference_visibility import footprint_visible_numpy_vectorized
+from tests.reference.visibility import footprint_visible_numpy_vectorized
 from matisse_jax.sim.voxelize import load_mesh, voxelize
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,7 +1,7 @@
 """Tests for matisse_jax.search: the discounted receding-horizon search.
 
 Every method is compared with a float64 ``itertools`` enumeration
-(:mod:`benchmarks._reference_search`). Problems use one candidate count
+(:mod:`tests.reference.search`). Problems use one candidate count
 (N = 8 with a validity mask, S = 2 acquired slots with a mask) so that the
 number of compiled programs stays small.
 """
@@ -16,8 +16,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from benchmarks._reference_search import (brute_force, reference_branch_and_bound,
-                                          reference_score)
+from tests.reference.search import (brute_force, reference_branch_and_bound,
+                                    reference_score)
 from matisse_jax import scoring
 from matisse_jax import search
 from matisse_jax.search import SearchResult, receding_horizon

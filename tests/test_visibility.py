@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from hypothesis import given
 
-from benchmarks._reference_visibility import (exact_visible_tokens, f1_score,
-                                              footprint_visible_numpy)
+from tests.reference.visibility import (exact_visible_tokens, f1_score,
+                                        footprint_visible_numpy)
 from matisse_jax.camera import Camera, look_at, make_camera, pinhole_intrinsics
 from matisse_jax.sim.voxelize import load_mesh, voxelize
 from matisse_jax.visibility import exposed_tokens, visible_tokens, visible_tokens_batched
