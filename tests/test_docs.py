@@ -1,0 +1,32 @@
+"""The repository's docs are self-contained and the README's code runs."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TEXT_FILES = [p for p in ROOT.rglob("*") if p.is_file() and p.suffix in (".py", ".md", ".toml")
+              and not any(part.startswith(".") or part in ("build", "dist") or
+                          part.endswith(".egg-info") for part in p.relative_to(ROOT).parts)]
+
+
+def python_blocks(path: Path) -> list[str]:
+  return re.findall(r"^```python\n(.*?)^```", path.read_text(), flags=re.S | re.M)
+
+
+def test_no_file_points_outside_the_repository():
+  pattern = re.compile("DESIGN" + r"\.md|\.\./" + "shared")
+  offenders = [str(p.relative_to(ROOT)) for p in TEXT_FILES if pattern.search(p.read_text())]
+  assert not offenders
+
+
+def test_the_readme_code_blocks_run(tmp_path):
+  blocks = python_blocks(ROOT / "README.md")
+  assert blocks, "the README has an API example"
+  for number, code in enumerate(blocks):
+    script = tmp_path / f"block_{number}.py"
+    script.write_text(code)
+    run = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
