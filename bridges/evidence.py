@@ -20,6 +20,8 @@ import math
 
 import torch
 
+from matisse_jax import _checks
+
 MIN_RELATIVE_MASS = 1e-6  # Stream3D's floor on the relative mass
 
 
@@ -93,8 +95,7 @@ def patch_attention_statistics(logits: torch.Tensor, *, patch_start: int, patch_
   Returns:
     ``(mass, confidence)``: [V, Q] each, in [0, 1].
   """
-  if not isinstance(logits, torch.Tensor):
-    raise ValueError(f"logits must be a torch.Tensor, got {type(logits).__name__}")
+  _checks.check_type("logits", logits, torch.Tensor)
   if not logits.dtype.is_floating_point:
     raise ValueError(f"logits must be a floating-point tensor, got dtype {logits.dtype}")
   if logits.dim() not in (4, 5):

@@ -34,6 +34,7 @@ from collections.abc import Callable
 import torch
 
 from bridges.evidence import evidence_from_statistics, token_patch_statistics
+from matisse_jax import _checks
 
 # Stream3D's settings for SAM3D's SS stage.
 DEFAULT_BLOCK = 9
@@ -62,8 +63,7 @@ def find_cross_attention(model: torch.nn.Module, *, block: int = DEFAULT_BLOCK,
   Raises:
     ValueError: when no such module exists, naming what is missing.
   """
-  if not isinstance(model, torch.nn.Module):
-    raise ValueError(f"model must be a torch.nn.Module, got {type(model).__name__}")
+  _checks.check_type("model", model, torch.nn.Module)
   if isinstance(block, bool) or not isinstance(block, int):
     raise ValueError(f"block must be a Python int, got {type(block).__name__}")
   backbone = None

@@ -80,6 +80,28 @@ def check_nonnegative(name: str, x) -> None:
       raise ValueError(f"{name} must be >= 0 (and not NaN)")
 
 
+def check_lam(x) -> None:
+  """The exploration strength: ``lam`` in [0, 1] (checked when concrete)."""
+  check_in_range("lam", x, 0.0, 1.0, include_low=True)
+
+
+def check_gamma(x) -> None:
+  """The search discount: ``gamma`` in (0, 1] (checked when concrete)."""
+  check_in_range("gamma", x, 0.0, 1.0, include_low=False)
+
+
+def check_in_range(name: str, x, low: float, high: float, *, include_low: bool) -> None:
+  """Raises ValueError unless every value of ``x`` lies in ``[low, high]`` (or ``(low, high]``)."""
+  if not is_concrete(x):
+    return
+  values = np.asarray(x)
+  above = values >= low if include_low else values > low
+  if not np.all(above & (values <= high)):
+    bracket = "[" if include_low else "("
+    shown = float(values) if values.ndim == 0 else values
+    raise ValueError(f"{name} must lie in {bracket}{low:g}, {high:g}], got {shown}")
+
+
 def check_static_int(name: str, value, *, minimum: int) -> int:
   """Checks a static (Python) integer option such as a depth or a count."""
   if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):

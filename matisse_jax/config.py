@@ -94,11 +94,8 @@ def planner_config(
   _checks.check_positive("alpha", floats["alpha"])
   _checks.check_positive("ell", floats["ell"])
   _checks.check_nonnegative("tau_occ", floats["tau_occ"])
-  if _checks.is_concrete(floats["lam"], floats["gamma"]):
-    if not bool(jnp.all((floats["lam"] >= 0) & (floats["lam"] <= 1))):
-      raise ValueError(f"lam must lie in [0, 1], got {floats['lam']}")
-    if not bool(jnp.all((floats["gamma"] > 0) & (floats["gamma"] <= 1))):
-      raise ValueError(f"gamma must lie in (0, 1], got {floats['gamma']}")
+  _checks.check_lam(floats["lam"])
+  _checks.check_gamma(floats["gamma"])
   _checks.check_static_int("memory_depth", memory_depth, minimum=1)
   _checks.check_static_int("num_selected", num_selected, minimum=1)
   _checks.check_static_int("horizon", horizon, minimum=1)

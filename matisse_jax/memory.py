@@ -88,8 +88,7 @@ def _as_array(x):
 
 
 def _check_memory(memory: EvidenceMemory) -> None:
-  if not isinstance(memory, EvidenceMemory):
-    raise ValueError(f"memory must be an EvidenceMemory, got {type(memory).__name__}")
+  _checks.check_type("memory", memory, EvidenceMemory)
   _checks.check_rank("memory.evidence", memory.evidence, 2)
   _checks.check_shape("memory.frames", memory.frames, jnp.shape(memory.evidence))
   _checks.check_floating("memory.evidence", memory.evidence)
@@ -400,8 +399,7 @@ def accumulated_evidence(memory: EvidenceMemory, frames) -> jax.Array:
   Returns:
     [..., Q] float32 accumulated evidence.
   """
-  if not isinstance(memory, EvidenceMemory):
-    raise ValueError(f"memory must be an EvidenceMemory, got {type(memory).__name__}")
+  _checks.check_type("memory", memory, EvidenceMemory)
   frames = _as_array(frames)
   _checks.check_integer("frames", frames)
   if jnp.ndim(frames) < 1:
@@ -422,8 +420,7 @@ def _accumulated(memory: EvidenceMemory, frames: jax.Array) -> jax.Array:
 
 def total_evidence(memory: EvidenceMemory) -> jax.Array:
   """Per-token sum of all filled slots, [..., Q] float32."""
-  if not isinstance(memory, EvidenceMemory):
-    raise ValueError(f"memory must be an EvidenceMemory, got {type(memory).__name__}")
+  _checks.check_type("memory", memory, EvidenceMemory)
   return jnp.sum(jnp.where(memory.filled, memory.evidence, 0), axis=-1)
 
 

@@ -43,6 +43,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from matisse_jax import _checks
 from matisse_jax import occupancy as occupancy_lib
 from matisse_jax import scoring
 from matisse_jax import search
@@ -413,10 +414,8 @@ def register_planner(name: str, planner: Planner) -> None:
     raise ValueError(f"name must be a non-empty string, got {name!r}")
   if name in _REGISTRY:
     raise ValueError(f"planner {name!r} is already registered")
-  if not isinstance(planner, Planner):
-    raise ValueError(f"planner must be a Planner, got {type(planner).__name__}")
-  if planner.search not in SEARCHES:
-    raise ValueError(f"planner.search must be one of {SEARCHES}, got {planner.search!r}")
+  _checks.check_type("planner", planner, Planner)
+  _checks.check_choice("planner.search", planner.search, SEARCHES)
   if (planner.gains is None) != (planner.search == "random"):
     raise ValueError("planner.gains must be None exactly when planner.search is 'random'")
   _REGISTRY[name] = planner

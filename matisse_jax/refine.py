@@ -516,8 +516,7 @@ def feasible(space: ActionSpace, positions, token_centers, token_size, obstacles
 
 
 def _check_state(arrays, occupied, uncertainty, active):
-  if not isinstance(arrays, SceneArrays):
-    raise ValueError(f"arrays must be a SceneArrays, got {type(arrays).__name__}")
+  _checks.check_type("arrays", arrays, SceneArrays)
   occupied = jnp.asarray(occupied)
   uncertainty = jnp.asarray(uncertainty)
   active = jnp.asarray(active)
@@ -586,12 +585,9 @@ def refine_view(arrays: SceneArrays, occupied, uncertainty, active, acquired, ac
   """
   occupied, uncertainty, active = _check_state(arrays, occupied, uncertainty, active)
   acquired, acquired_mask = _check_acquired(acquired, acquired_mask)
-  if not isinstance(config, PlannerConfig):
-    raise ValueError(f"config must be a PlannerConfig, got {type(config).__name__}")
-  if not isinstance(space, ActionSpace):
-    raise ValueError(f"space must be an ActionSpace, got {type(space).__name__}")
-  if space.kind not in KINDS:
-    raise ValueError(f"space.kind must be one of {KINDS}, got {space.kind!r}")
+  _checks.check_type("config", config, PlannerConfig)
+  _checks.check_type("space", space, ActionSpace)
+  _checks.check_choice("space.kind", space.kind, KINDS)
   if (space.kind == "cap") != (arrays.metric == "angular"):
     raise ValueError(f"space.kind {space.kind!r} does not fit the scene's metric "
                      f"{arrays.metric!r} (cap: angular, cube: euclidean)")

@@ -188,8 +188,7 @@ def exploration_factor(candidates, acquired, acquired_mask, *, lam, ell,
   center = _check_metric(metric, center)
   lam = _checks.check_real_scalar("lam", lam)
   ell = _checks.check_real_scalar("ell", ell)
-  if _checks.is_concrete(lam) and not 0.0 <= float(lam) <= 1.0:
-    raise ValueError(f"lam must lie in [0, 1], got {float(lam)}")
+  _checks.check_lam(lam)
   _checks.check_positive("ell", ell)
   return _exploration_factor(candidates, acquired, acquired_mask, lam=lam, ell=ell,
                              metric=metric, center=center)

@@ -577,8 +577,7 @@ def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horiz
       range.
   """
   horizon = _checks.check_static_int("horizon", horizon, minimum=1)
-  if method not in METHODS:
-    raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+  _checks.check_choice("method", method, METHODS)
   if not isinstance(allow_repeats, (bool, np.bool_)):
     raise ValueError(f"allow_repeats must be a bool, got {type(allow_repeats).__name__}")
   if width is not None:
@@ -612,10 +611,8 @@ def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horiz
   # value never recompiles.
   dtype = jnp.promote_types(gains.dtype, candidates.dtype)
   gamma, lam, ell = (x.astype(dtype) for x in (gamma, lam, ell))
-  if _checks.is_concrete(gamma) and not 0.0 < float(gamma) <= 1.0:
-    raise ValueError(f"gamma must lie in (0, 1], got {float(gamma)}")
-  if _checks.is_concrete(lam) and not 0.0 <= float(lam) <= 1.0:
-    raise ValueError(f"lam must lie in [0, 1], got {float(lam)}")
+  _checks.check_gamma(gamma)
+  _checks.check_lam(lam)
   _checks.check_positive("ell", ell)
 
   branches = num ** horizon

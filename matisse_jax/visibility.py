@@ -203,8 +203,7 @@ def check_visibility_inputs(points, occupied, token_size):
 
 def check_camera(camera: Camera, batch_rank: int):
   """Checks that ``camera`` is a Camera with ``batch_rank`` batch axes and finite fields."""
-  if not isinstance(camera, Camera):
-    raise ValueError(f"camera must be a Camera, got {type(camera).__name__}")
+  _checks.check_type("camera", camera, Camera)
   _checks.check_rank("camera.world_from_camera", camera.world_from_camera, 2 + batch_rank)
   _checks.check_rank("camera.intrinsics", camera.intrinsics, 2 + batch_rank)
   if batch_rank and camera.world_from_camera.shape[0] == 0:

@@ -118,8 +118,7 @@ def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
     step) and ``compile_s`` (seconds spent compiling in this call, 0 when
     the program was cached).
   """
-  if planner not in EVALUATION_PLANNERS:
-    raise ValueError(f"planner must be one of {EVALUATION_PLANNERS}, got {planner!r}")
+  _checks.check_choice("planner", planner, EVALUATION_PLANNERS)
   seeds = [_checks.check_static_int("seeds", s, minimum=0) for s in seeds]
   if not seeds:
     raise ValueError("seeds must not be empty")
@@ -266,8 +265,7 @@ def scene_specs(setting: str, meshes: Sequence[str] | None = None, *,
     ValueError: for an unknown setting, a bad count, or a mesh that cannot
       be read or is degenerate.
   """
-  if setting not in SETTINGS:
-    raise ValueError(f"--setting must be one of {SETTINGS}, got {setting!r}")
+  _checks.check_choice("--setting", setting, SETTINGS)
   scenes = _checks.check_static_int("scenes", scenes, minimum=1)
   meshes = list(meshes) if meshes else None
   for mesh in meshes or ():

@@ -31,6 +31,7 @@ import trimesh
 from trimesh.visual import TextureVisuals
 from trimesh.visual.material import PBRMaterial
 
+from matisse_jax import _checks
 from matisse_jax.sim.io import atomic_write
 from matisse_jax.candidates import cameras_looking_at
 from matisse_jax.sim.scene import Scene
@@ -105,8 +106,7 @@ def scene_glb(path, scene: Scene, views_by_planner=None, *, positions=None,
   path = pathlib.Path(path)
   if path.suffix.lower() != ".glb":
     raise ValueError(f"path must end with .glb, got {str(path)!r}")
-  if not isinstance(scene, Scene):
-    raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+  _checks.check_type("scene", scene, Scene)
   views = _check_views(views_by_planner, scene.num_candidates)
   refined = _check_positions(positions)
   if frustum_depth is not None:
@@ -205,8 +205,7 @@ def _slug(name: str) -> str:
 def _check_views(views_by_planner, num_candidates: int) -> dict[str, np.ndarray]:
   if views_by_planner is None:
     return {}
-  if not isinstance(views_by_planner, Mapping):
-    raise ValueError(f"views_by_planner must be a dict, got {type(views_by_planner).__name__}")
+  _checks.check_type("views_by_planner", views_by_planner, Mapping)
   checked = {}
   for planner, views in views_by_planner.items():
     if not isinstance(planner, str) or not planner or "/" in planner:

@@ -84,8 +84,7 @@ class CubeGeometry:
 
 def cube_geometry(scene: Scene) -> CubeGeometry:
   """The :class:`CubeGeometry` of ``scene`` (as stored in its SceneArrays)."""
-  if not isinstance(scene, Scene):
-    raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+  _checks.check_type("scene", scene, Scene)
   objects = scene.objects
   grid = scene.grid_size
   cell_size = np.array([obj.edge / grid for obj in objects], np.float32)
@@ -124,8 +123,7 @@ def observe(scene: Scene, camera: Camera, samples, *,
   Returns:
     The view's :class:`ViewObservation`.
   """
-  if not isinstance(scene, Scene):
-    raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+  _checks.check_type("scene", scene, Scene)
   if not isinstance(camera, Camera) or camera.batch_shape != ():
     raise ValueError("camera must be an unbatched Camera")
   if (camera.width, camera.height) != (scene.width, scene.height):

@@ -77,8 +77,7 @@ def precompute(scene: Scene, *, num_samples: int = DEFAULT_NUM_SAMPLES,
   Returns:
     The scene's :class:`SceneArrays`.
   """
-  if not isinstance(scene, Scene):
-    raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+  _checks.check_type("scene", scene, Scene)
   num_samples = _checks.check_static_int("num_samples", num_samples, minimum=1)
   if not reference_distance > 0:
     raise ValueError(f"reference_distance must be > 0, got {reference_distance}")

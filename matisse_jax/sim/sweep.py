@@ -61,6 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from matisse_jax import _checks
 from matisse_jax.sim import checkpoint as checkpoint_lib
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import PLANNERS, run_episode
@@ -373,8 +374,7 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
                        "(valid of shape [S, N])")
   else:
     stacked = stack_scenes(scenes)
-  if not isinstance(configs, PlannerConfig):
-    raise ValueError(f"configs must be a PlannerConfig, got {type(configs).__name__}")
+  _checks.check_type("configs", configs, PlannerConfig)
   if configs.batch_shape == ():
     configs = jax.tree_util.tree_map(lambda leaf: jnp.reshape(leaf, (1,)), configs)
   if len(configs.batch_shape) != 1:
@@ -386,8 +386,7 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
   seeds = tuple(seeds)
   if not seeds:
     raise ValueError("seeds must be a non-empty sequence of non-negative ints")
-  if method not in METHODS:
-    raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+  _checks.check_choice("method", method, METHODS)
   if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
       or chunk_size < 1:
     raise ValueError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
