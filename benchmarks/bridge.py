@@ -144,7 +144,7 @@ def measure() -> list[dict]:
     memory = mj.memory_init(NUM_TOKENS, 5)
     for row in range(NUM_VIEWS):
       memory = mj.memory_update(memory, evidence[row:row + 1], frames[row:row + 1])
-    uncertainty = mj.evidential_uncertainty(mj.total_evidence(memory), 1.0)
+    uncertainty = mj.evidential_uncertainty(mj.accumulated_evidence(memory), 1.0)
     return uncertainty, planner.pool_occupancy(occupancy_logits > 0, TOKEN_GRID)
 
   memory_s = time_steady(memory_step, repeats=10)

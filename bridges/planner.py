@@ -10,7 +10,7 @@ acquired views --render_view--> images [V, 3, H, W]   (torch)
                             [V, Q, C], occupancy logits [G, G, G]
   -> to_jax (zero-copy)      (evidence from logits in JAX or torch)
   -> memory: memory_init + memory_update of the V views        (JAX)
-  -> U = evidential_uncertainty(total_evidence(memory), alpha)
+  -> U = evidential_uncertainty(accumulated_evidence(memory), alpha)
   -> occupancy = logits > 0; tokens = any over each (G/T)^3 block
   -> stop when is_stable(previous, current) or V == budget
   -> gains = scene_gains(candidates, token centres, tokens, U)  (visibility)
@@ -334,7 +334,7 @@ def plan_with_generator(generator: SparseStructureGenerator,
     memory = mj.memory_init(num_tokens, config.memory_depth)
     for row, frame in enumerate(selected):
       memory = mj.memory_update(memory, evidence[row:row + 1], jnp.array([frame], jnp.int32))
-    uncertainty = mj.evidential_uncertainty(mj.total_evidence(memory), config.alpha)
+    uncertainty = mj.evidential_uncertainty(mj.accumulated_evidence(memory), config.alpha)
     occupancy = occupancy_logits > 0
     token_occupancy = pool_occupancy(occupancy, token_grid)
     jax.block_until_ready((uncertainty, token_occupancy))

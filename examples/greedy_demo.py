@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> None:
   @jax.jit
   def plan_step(memory, acquired_mask):
     """Scores [N] of every candidate and the greedy choice, given the memory."""
-    accumulated = mj.total_evidence(memory)
+    accumulated = mj.accumulated_evidence(memory)
     uncertainty = mj.evidential_uncertainty(accumulated, args.alpha)
     gains = mj.scene_gains(cameras, centers[None], occupied[None], uncertainty[None],
                            jnp.ones(1, bool), token_size=obj.token_size,
@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> None:
       break
     memory = mj.memory_update(memory, evidence[choice][None], jnp.array([choice]))
     acquired = acquired.at[choice].set(True)
-    seen = int(jnp.sum((mj.total_evidence(memory) > 0) & occluders))
+    seen = int(jnp.sum((mj.accumulated_evidence(memory) > 0) & occluders))
     offset = np.asarray(positions[choice] - obj.center)
     chosen_by = ("initial view".rjust(22) if step == 0 else
                  f"{gain:7.4f} {factor:6.3f} {score:7.4f}")

@@ -122,11 +122,14 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> jax.Array:
     up: [..., 3] world up direction.
 
   Returns:
-    [..., 4, 4] float32 rigid transforms.
+    [..., 4, 4] rigid transforms, float32 (or the dtype of a float64 ``eye``
+    when x64 is enabled). Differentiable in ``eye`` and ``target`` (also at
+    the up-vector fallback).
   """
-  eye = jnp.asarray(eye, jnp.float32)
-  target = jnp.asarray(target, jnp.float32)
-  up = jnp.asarray(up, jnp.float32)
+  dtype = jnp.float64 if jnp.result_type(eye) == jnp.float64 else jnp.float32
+  eye = jnp.asarray(eye, dtype)
+  target = jnp.asarray(target, dtype)
+  up = jnp.asarray(up, dtype)
   for name, value in (("eye", eye), ("target", target), ("up", up)):
     if jnp.ndim(value) < 1 or jnp.shape(value)[-1] != 3:
       raise ValueError(f"{name} must have shape [..., 3], got {jnp.shape(value)}")
@@ -134,14 +137,19 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> jax.Array:
   if _checks.is_concrete(eye, target):
     if bool(jnp.any(jnp.linalg.norm(target - eye, axis=-1) <= 0)):
       raise ValueError("eye and target must differ")
-  eye, target, up = jnp.broadcast_arrays(eye, target, up)
+  return _look_at(*jnp.broadcast_arrays(eye, target, up))
 
+
+def _look_at(eye, target, up) -> jax.Array:
+  """:func:`look_at` without checks, on broadcast [..., 3] arrays of one dtype."""
+  dtype = eye.dtype
   forward = _normalize(target - eye)
   right = jnp.cross(forward, up)
   # Fall back to another up axis where `up` is (anti)parallel to `forward`.
-  fallback = jnp.cross(forward, jnp.broadcast_to(jnp.array([0.0, 1.0, 0.0]), forward.shape))
+  fallback = jnp.cross(forward, jnp.broadcast_to(jnp.array([0.0, 1.0, 0.0], dtype),
+                                                 forward.shape))
   fallback = jnp.where(jnp.linalg.norm(fallback, axis=-1, keepdims=True) < 1e-6,
-                       jnp.cross(forward, jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0]),
+                       jnp.cross(forward, jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0], dtype),
                                                            forward.shape)),
                        fallback)
   degenerate = jnp.linalg.norm(right, axis=-1, keepdims=True) < 1e-6
@@ -149,8 +157,7 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> jax.Array:
   down = jnp.cross(forward, right)
   rotation = jnp.stack([right, down, forward], axis=-1)
   top = jnp.concatenate([rotation, eye[..., None]], axis=-1)
-  bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], jnp.float32),
-                            top.shape[:-2] + (1, 4))
+  bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype), top.shape[:-2] + (1, 4))
   return jnp.concatenate([top, bottom], axis=-2)
 
 
@@ -177,5 +184,7 @@ def project(camera: Camera, points: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def _normalize(v: jax.Array) -> jax.Array:
-  norm = jnp.linalg.norm(v, axis=-1, keepdims=True)
-  return v / jnp.where(norm > 0, norm, 1.0)
+  # The double where keeps the gradient finite at v = 0 (a plain norm's is NaN there).
+  squared = jnp.sum(v * v, axis=-1, keepdims=True)
+  safe = jnp.where(squared > 0, squared, 1.0)
+  return v / jnp.where(squared > 0, jnp.sqrt(safe), 1.0)

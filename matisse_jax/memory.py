@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -384,22 +385,26 @@ def _select_by_passes(votes, total, group_frame, k):
   return chosen
 
 
-def accumulated_evidence(memory: EvidenceMemory, frames) -> jax.Array:
-  """Accumulated evidence E[q] of a set of frames, from the retained slots.
+def accumulated_evidence(memory: EvidenceMemory, frames=None) -> jax.Array:
+  """Accumulated evidence E[q] of a set of frames, from the retained slots (Eq. 3).
 
   Sums, per token, the retained scores of the slots whose frame is in
-  ``frames``. A frame that did not make a token's D best contributes nothing
-  to that token. Works on batched memories too (leading axes broadcast
-  against those of ``frames``).
+  ``frames`` (the paper's voted views); ``frames=None`` sums every retained
+  slot (every view the memory kept). A frame that did not make a token's D
+  best contributes nothing to that token. Works on batched memories too
+  (leading axes broadcast against those of ``frames``).
 
   Args:
     memory: an :class:`EvidenceMemory` with fields [..., Q, D].
-    frames: [..., S] int selected frames; ``EMPTY`` (-1) entries are ignored.
+    frames: optional [..., S] int selected frames; ``EMPTY`` (-1) entries are
+      ignored.
 
   Returns:
     [..., Q] float32 accumulated evidence.
   """
   _checks.check_type("memory", memory, EvidenceMemory)
+  if frames is None:
+    return _retained(memory)
   frames = _as_array(frames)
   _checks.check_integer("frames", frames)
   if jnp.ndim(frames) < 1:
@@ -418,10 +423,19 @@ def _accumulated(memory: EvidenceMemory, frames: jax.Array) -> jax.Array:
   return jnp.sum(jnp.where(hit, memory.evidence, 0), axis=-1)
 
 
-def total_evidence(memory: EvidenceMemory) -> jax.Array:
-  """Per-token sum of all filled slots, [..., Q] float32."""
-  _checks.check_type("memory", memory, EvidenceMemory)
+def _retained(memory: EvidenceMemory) -> jax.Array:
+  """[..., Q] per-token sum of all filled slots (no checks)."""
   return jnp.sum(jnp.where(memory.filled, memory.evidence, 0), axis=-1)
+
+
+def total_evidence(memory: EvidenceMemory) -> jax.Array:
+  """Deprecated alias of ``accumulated_evidence(memory)`` (every retained slot).
+
+  Removed in the next release.
+  """
+  warnings.warn("matisse_jax.total_evidence(memory) is deprecated: use "
+                "matisse_jax.accumulated_evidence(memory)", DeprecationWarning, stacklevel=2)
+  return accumulated_evidence(memory)
 
 
 def _check_weights_features(weights, features) -> tuple[jax.Array, jax.Array]:

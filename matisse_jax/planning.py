@@ -53,7 +53,7 @@ from matisse_jax.config import PlannerConfig
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.memory import _update as _memory_update
 from matisse_jax.memory import memory_init
-from matisse_jax.memory import total_evidence
+from matisse_jax.memory import _retained as retained_evidence
 from matisse_jax.uncertainty import evidential_uncertainty
 from matisse_jax.visibility import exposed_tokens
 
@@ -281,12 +281,12 @@ def token_occupancy(state: PlannerState, scene: PlanningScene) -> jax.Array:
 
 def evidential_token_uncertainty(state: PlannerState, config: PlannerConfig) -> jax.Array:
   """[O, Q] evidential uncertainty ``U = 1 / (1 + E / alpha)`` of the memories (Eq. 6)."""
-  return evidential_uncertainty(total_evidence(state.memory), config.alpha)
+  return evidential_uncertainty(retained_evidence(state.memory), config.alpha)
 
 
 def unobserved_tokens(state: PlannerState) -> jax.Array:
   """[O, Q] float32 1 on tokens without evidence yet, 0 elsewhere (occupancy planners)."""
-  return (total_evidence(state.memory) <= 0).astype(jnp.float32)
+  return (retained_evidence(state.memory) <= 0).astype(jnp.float32)
 
 
 def visible_uncertainty_gains(scene: PlanningScene, occupied, uncertainty, active, *,

@@ -58,12 +58,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
+from matisse_jax import camera as camera_lib
 from matisse_jax import visibility
 from matisse_jax.camera import Camera
 from matisse_jax.candidates import cameras_looking_at, valid_positions
@@ -217,31 +219,10 @@ def _normalize(v):
 
 
 def look_at_pose(eye, target, up=(0.0, 0.0, 1.0)) -> jax.Array:
-  """Camera-to-world pose [4, 4] like :func:`~matisse_jax.look_at`, in the dtype of ``eye``.
-
-  Differentiable (safe norms), so float64 gradients can be checked.
-
-  Args:
-    eye: [3] camera centre.
-    target: [3] point to look at.
-    up: [3] world up.
-
-  Returns:
-    [4, 4] rigid transform with OpenCV axes.
-  """
-  dtype = eye.dtype
-  target = jnp.asarray(target, dtype)
-  up = jnp.asarray(up, dtype)
-  forward = _normalize(target - eye)
-  right = jnp.cross(forward, up)
-  fallback = jnp.cross(forward, jnp.array([0.0, 1.0, 0.0], dtype))
-  fallback = jnp.where(jnp.sum(fallback * fallback) < 1e-12,
-                       jnp.cross(forward, jnp.array([1.0, 0.0, 0.0], dtype)), fallback)
-  right = _normalize(jnp.where(jnp.sum(right * right) < 1e-12, fallback, right))
-  down = jnp.cross(forward, right)
-  rotation = jnp.stack([right, down, forward], axis=-1)
-  top = jnp.concatenate([rotation, eye[:, None]], axis=-1)
-  return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]], dtype)], axis=0)
+  """Deprecated alias of :func:`~matisse_jax.look_at` (removed in the next release)."""
+  warnings.warn("matisse_jax.refine.look_at_pose is deprecated: use matisse_jax.look_at",
+                DeprecationWarning, stacklevel=2)
+  return camera_lib.look_at(eye, target, up)
 
 
 def _occluders(occupied, token_grid):
@@ -334,8 +315,10 @@ def _surrogate(position, intrinsics, target, token_centers, token_size, occupied
                uncertainty, active, *, width, height, depth_temperature, depth_offset,
                pixel_temperature, max_occupied, buffer_size, splats, footprint_scale):
   dtype = position.dtype
-  camera = Camera(intrinsics=intrinsics.astype(dtype),
-                  world_from_camera=look_at_pose(position, target), width=width, height=height)
+  pose = camera_lib._look_at(position, jnp.asarray(target, dtype),
+                             jnp.asarray((0.0, 0.0, 1.0), dtype))
+  camera = Camera(intrinsics=intrinsics.astype(dtype), world_from_camera=pose, width=width,
+                  height=height)
   num_objects, num_tokens = occupied.shape
   points = token_centers.reshape(-1, 3).astype(dtype)
   in_buffer = (occluders & occupied).reshape(-1)

@@ -301,15 +301,20 @@ def visible_tokens(camera: Camera, points, occupied, *, token_size,
                    buffer_size: int = DEFAULT_BUFFER_SIZE,
                    splats: int = DEFAULT_SPLATS,
                    footprint_scale: float = DEFAULT_FOOTPRINT_SCALE) -> jax.Array:
-  """Visibility of the tokens from one camera (vmap it over a batched camera).
+  """Visibility of the tokens from one camera, or from N cameras at once.
 
-  See the module docstring for the algorithm and :func:`visible_tokens_batched`
-  for the arguments; ``camera`` here is unbatched.
+  See the module docstring for the algorithm. With a batched camera (batch
+  shape [N]) this is :func:`visible_tokens_batched`, with the same arguments.
 
   Returns:
-    [P] bool, True where the occupied token is the first one seen by at least
-    one cell of the depth buffer.
+    [P] bool for an unbatched camera ([N, P] for a batched one), True where
+    the occupied token is the first one seen by at least one cell of the
+    depth buffer.
   """
+  if isinstance(camera, Camera) and len(camera.batch_shape) == 1:
+    return visible_tokens_batched(camera, points, occupied, token_size=token_size,
+                                  max_occupied=max_occupied, buffer_size=buffer_size,
+                                  splats=splats, footprint_scale=footprint_scale)
   check_camera(camera, 0)
   points = jnp.asarray(points)
   occupied = jnp.asarray(occupied)

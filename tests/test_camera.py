@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 from hypothesis import given
 
+import matisse_jax as mj
 from matisse_jax import Camera, look_at, make_camera, pinhole_intrinsics, project
+from matisse_jax import refine
 
 vectors = st.tuples(*[st.floats(-2.0, 2.0)] * 3)
 
@@ -109,3 +111,14 @@ def test_bad_camera_inputs_raise():
   # Under jit the value checks are skipped and a result is still defined.
   pose = jax.jit(look_at)(jnp.zeros(3), jnp.zeros(3))
   assert pose.shape == (4, 4)
+
+
+def test_look_at_is_differentiable_and_the_old_name_is_a_deprecated_alias():
+  eye, target = jnp.array([0.3, -0.2, 0.9]), jnp.zeros(3)
+  grad = jax.jacfwd(lambda e: mj.look_at(e, target))(eye)
+  assert np.all(np.isfinite(np.asarray(grad)))
+  above = jax.jacfwd(lambda e: mj.look_at(e, target))(jnp.array([0.0, 0.0, 1.0]))  # fallback up
+  assert np.all(np.isfinite(np.asarray(above)))
+  with pytest.warns(DeprecationWarning, match="look_at"):
+    old = refine.look_at_pose(eye, target)
+  np.testing.assert_array_equal(old, mj.look_at(eye, target))

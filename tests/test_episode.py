@@ -50,7 +50,7 @@ def test_greedy_first_choice_matches_the_public_api():
       arrays.evidence[first])
   carved = carve_view(initial_reconstruction(arrays), arrays, first)
   occupied = reconstruction_tokens(carved, arrays)
-  uncertainty = mj.evidential_uncertainty(mj.total_evidence(memory), config.alpha)
+  uncertainty = mj.evidential_uncertainty(mj.accumulated_evidence(memory), config.alpha)
   t = arrays.token_grid
   occluders = mj.exposed_tokens(occupied.reshape(-1, t, t, t)).reshape(occupied.shape)
   active = jnp.ones(arrays.num_objects, bool)
@@ -152,7 +152,7 @@ def test_occupancy_rh_searches_the_never_observed_gains():
       arrays.evidence[first])
   occupied = reconstruction_tokens(carve_view(initial_reconstruction(arrays), arrays, first),
                                    arrays)
-  never_observed = (mj.total_evidence(memory) <= 0).astype(jnp.float32)
+  never_observed = (mj.accumulated_evidence(memory) <= 0).astype(jnp.float32)
   t = arrays.token_grid
   occluders = mj.exposed_tokens(occupied.reshape(-1, t, t, t)).reshape(occupied.shape)
   gains = mj.scene_gains(arrays.cameras, arrays.token_centers, occupied, never_observed,

@@ -10,10 +10,10 @@ from hypothesis.extra import numpy as hnp
 
 from tests.reference.memory import (reference_accumulated, reference_update,
                                     reference_vote)
+import matisse_jax as mj
 from matisse_jax import memory as memory_module
 from matisse_jax.memory import (EvidenceMemory, accumulated_evidence, fuse_features,
-                                memory_init, memory_update, memory_vote, posterior,
-                                total_evidence)
+                                memory_init, memory_update, memory_vote, posterior)
 
 EMPTY = EvidenceMemory.EMPTY
 # Few distinct values, so that ties and zeros are frequent; all are exact in
@@ -76,7 +76,7 @@ def test_init_is_empty_with_requested_sizes():
   assert memory.evidence.shape == (7, 3) and memory.evidence.dtype == jnp.float32
   assert memory.frames.dtype == jnp.int32
   assert not np.asarray(memory.filled).any()
-  np.testing.assert_array_equal(np.asarray(total_evidence(memory)), np.zeros(7))
+  np.testing.assert_array_equal(np.asarray(accumulated_evidence(memory)), np.zeros(7))
 
 
 @pytest.mark.parametrize("num_tokens,depth,name", [(0, 5, "num_tokens"), (4, 0, "depth"),
@@ -419,7 +419,7 @@ def test_accumulated_evidence_matches_loop(ties):
                                rtol=1e-6)
     everything = reference_accumulated(np.asarray(memory.evidence),
                                        np.asarray(memory.frames), np.arange(8))
-    np.testing.assert_allclose(np.asarray(total_evidence(memory)), everything, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(accumulated_evidence(memory)), everything, rtol=1e-6)
 
 
 def test_accumulated_evidence_of_no_frames_is_zero():
@@ -573,3 +573,11 @@ def test_posterior_rejects_a_prior_mean_of_the_wrong_shape():
     posterior(weights, features, prior_mean=np.zeros((2,) + features.shape[1:]), alpha=1.0)
   with pytest.raises(ValueError, match="alpha"):
     posterior(weights, features, prior_mean=0.0, alpha=np.ones(3))
+
+
+def test_total_evidence_is_a_deprecated_alias_of_accumulated_evidence():
+  memory = memory_update(memory_init(4, 2), jnp.array([[0.5, 0.0, 1.0, 2.0]]), jnp.array([3]))
+  with pytest.warns(DeprecationWarning, match="accumulated_evidence"):
+    total = mj.total_evidence(memory)
+  np.testing.assert_array_equal(total, accumulated_evidence(memory))
+  np.testing.assert_array_equal(accumulated_evidence(memory), [0.5, 0.0, 1.0, 2.0])

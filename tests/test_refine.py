@@ -44,7 +44,7 @@ def _state(arrays, first, uncertainty_seed=None):
       arrays.evidence[first])
   occupied = reconstruction_tokens(carve_view(initial_reconstruction(arrays), arrays, first),
                                    arrays)
-  uncertainty = mj.evidential_uncertainty(mj.total_evidence(memory), 1.0)
+  uncertainty = mj.evidential_uncertainty(mj.accumulated_evidence(memory), 1.0)
   if uncertainty_seed is not None:
     rng = np.random.default_rng(uncertainty_seed)
     uncertainty = jnp.asarray(rng.uniform(0.05, 1.0, uncertainty.shape), jnp.float32)

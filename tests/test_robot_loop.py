@@ -95,7 +95,7 @@ def test_first_goal_maximizes_the_travel_penalized_score():
   occluders = mj.exposed_tokens(occupied.reshape(-1, 8, 8, 8)).reshape(occupied.shape)
   gains = np.asarray(mj.scene_gains(
       arrays.cameras, arrays.token_centers, occupied,
-      mj.evidential_uncertainty(mj.total_evidence(memory), config.alpha),
+      mj.evidential_uncertainty(mj.accumulated_evidence(memory), config.alpha),
       jnp.ones(1, bool), token_size=arrays.token_size, occluders=occluders))
   acquired = np.zeros(arrays.num_candidates, bool)
   acquired[first] = True

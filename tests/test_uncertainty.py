@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from matisse_jax.memory import memory_init, memory_update, total_evidence
+from matisse_jax.memory import accumulated_evidence, memory_init, memory_update
 from matisse_jax.uncertainty import (evidential_uncertainty, token_information_gain,
                                      view_information_gain)
 
@@ -54,11 +54,11 @@ def test_uncertainty_broadcasts_over_alpha_and_vmaps():
 def test_uncertainty_of_the_memory_never_grows():
   rng = np.random.default_rng(0)
   memory = memory_init(32, 3)
-  previous = np.asarray(evidential_uncertainty(total_evidence(memory), 1.0))
+  previous = np.asarray(evidential_uncertainty(accumulated_evidence(memory), 1.0))
   for step in range(6):
     evidence = rng.random((4, 32), np.float32) * (rng.random((4, 32)) < 0.5)
     memory = memory_update(memory, evidence, rng.integers(0, 10, 4))
-    current = np.asarray(evidential_uncertainty(total_evidence(memory), 1.0))
+    current = np.asarray(evidential_uncertainty(accumulated_evidence(memory), 1.0))
     assert np.all(current <= previous), step
     previous = current
   assert np.any(previous < 1)

@@ -98,6 +98,9 @@ def test_max_occupied_compaction_gives_the_same_result():
                                    token_size=obj.token_size,
                                    max_occupied=int(occupied.sum()) + 3)
   np.testing.assert_array_equal(full, compact)
+  # visible_tokens takes a batched camera too, with the same result.
+  np.testing.assert_array_equal(
+      visible_tokens(cameras, obj.token_centers, occupied, token_size=obj.token_size), full)
 
 
 def test_max_occupied_smaller_than_count_is_rejected():
