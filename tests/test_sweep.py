@@ -207,8 +207,6 @@ def test_bad_arguments_raise():
   scenes, configs = _scenes(), _base()
   with pytest.raises(ValueError, match="planners"):
     sweep_lib.sweep(scenes, configs, planners=("greedy",))
-  with pytest.raises(ValueError, match="grid_size"):
-    sweep_lib.sweep(scenes, mj.planner_config(), planners=("matisse-g",))
   with pytest.raises(ValueError, match="chunk_size"):
     sweep_lib.sweep(scenes, configs, chunk_size=0)
   with pytest.raises(ValueError, match="checkpoint_dir"):

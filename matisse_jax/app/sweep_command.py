@@ -196,8 +196,7 @@ def _check_grid_values(args, grid) -> None:
   from matisse_jax.config import planner_config  # noqa: PLC0415
 
   try:
-    base = planner_config(grid_size=args.grid_size, token_grid=args.token_grid,
-                          budget=args.budget, horizon=args.horizon)
+    base = planner_config(budget=args.budget, horizon=args.horizon)
     sweep_lib.config_grid(base, **grid)
   except ValueError as error:
     raise UsageError(f"--grid: {error}") from None

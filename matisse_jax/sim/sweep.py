@@ -54,6 +54,7 @@ import itertools
 import json
 import os
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 from pathlib import Path
 
 import jax
@@ -367,6 +368,44 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
   Returns:
     A :class:`SweepResult`.
   """
+  stacked, configs, planners, seeds = _check_sweep(scenes, configs, planners, seeds, method,
+                                                   chunk_size, resume, checkpoint_dir)
+  mesh = _mesh(devices)
+  max_occupied, fallback_bound = _occluder_bounds(stacked, max_occupied)
+  plan = _episode_plan(stacked, configs, seeds, len(planners), chunk_size, mesh.devices.size)
+  results = _empty_results(configs, len(planners), plan.num_episodes, stacked, keep_memory)
+  options = dict(chunk=plan.chunk, keep_memory=bool(keep_memory),
+                 max_occupied=int(max_occupied), fallback=fallback_bound, method=method,
+                 max_points=max_points)
+  store, completed = None, 0
+  if checkpoint_dir is not None:
+    store, completed, results = _open_checkpoint(
+        checkpoint_dir, stacked, configs, planners, seeds, options, plan, results, resume,
+        max_to_keep, scene_names, progress)
+  replicated = PartitionSpec()
+  on_mesh = [jax.tree_util.tree_map(lambda leaf: _put(mesh, np.asarray(leaf), replicated), tree)
+             for tree in (stacked, configs)]
+  fallback_chunks = 0
+  try:
+    for step in range(completed, plan.total_chunks):
+      reran, done = _run_chunk(step, mesh, on_mesh, plan, planners, results,
+                               max_occupied=max_occupied, fallback_bound=fallback_bound,
+                               method=method, keep_memory=bool(keep_memory),
+                               max_points=max_points)
+      fallback_chunks += reran
+      if store is not None:
+        store.save(step + 1, results, total_chunks=plan.total_chunks)
+      if progress is not None:
+        progress(done)
+  finally:
+    if store is not None:
+      store.close()
+  return _result(results, planners, seeds, plan.starts, np.asarray(stacked.real_objects),
+                 (configs.batch_shape[0], plan.starts.shape[0], len(seeds)), fallback_chunks)
+
+
+def _check_sweep(scenes, configs, planners, seeds, method, chunk_size, resume, checkpoint_dir):
+  """The checked, stacked scenes, [C] configurations, planners and seeds of a sweep."""
   if isinstance(scenes, SceneArrays):
     stacked = scenes
     if np.ndim(stacked.valid) != 2:
@@ -392,38 +431,66 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
     raise ValueError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
   if resume and checkpoint_dir is None:
     raise ValueError("resume=True needs a checkpoint_dir")
-  mesh = _mesh(devices)
-  num_devices = mesh.devices.size
+  return stacked, configs, planners, seeds
 
+
+def _occluder_bounds(stacked: SceneArrays, max_occupied) -> tuple[int, int | None]:
+  """The depth buffer's bound and, for ``"auto"``, the full bound to fall back to."""
   object_mask = np.asarray(stacked.real_objects)
-  num_configs, (num_scenes, num_objects) = configs.batch_shape[0], object_mask.shape
-  num_tokens = stacked.num_tokens
-  full_bound = int(object_mask.sum(axis=1).max()) * num_tokens
-  fallback_bound = None
+  full_bound = int(object_mask.sum(axis=1).max()) * stacked.num_tokens
   if max_occupied is None:
-    max_occupied = full_bound
-  elif max_occupied == "auto":
-    per_object = -(-int(AUTO_OCCLUDER_SHARE * num_tokens) // 64) * 64
-    max_occupied = min(full_bound, per_object * int(object_mask.sum(axis=1).max()))
-    fallback_bound = full_bound if max_occupied < full_bound else None
-  elif isinstance(max_occupied, bool) or not isinstance(max_occupied, (int, np.integer)) \
+    return full_bound, None
+  if max_occupied == "auto":
+    per_object = -(-int(AUTO_OCCLUDER_SHARE * stacked.num_tokens) // 64) * 64
+    bound = min(full_bound, per_object * int(object_mask.sum(axis=1).max()))
+    return bound, (full_bound if bound < full_bound else None)
+  if isinstance(max_occupied, bool) or not isinstance(max_occupied, (int, np.integer)) \
       or max_occupied < 1:
     raise ValueError(f"max_occupied must be None, 'auto' or an int >= 1, got {max_occupied!r}")
+  return int(max_occupied), None
+
+
+class _EpisodePlan(NamedTuple):
+  """Which episodes run in which chunk. E episodes per planner, K seeds, S scenes."""
+
+  config_index: np.ndarray  # [E] int32
+  scene_index: np.ndarray  # [E] int32
+  seed_index: np.ndarray  # [E] int32
+  starts: np.ndarray  # [S, K] int32 initial views
+  keys: np.ndarray  # [K, 2] PRNG keys
+  chunk: int  # episodes per compiled call (a multiple of the device count)
+  chunks_per_planner: int
+  metrics_batch: int  # reconstructions per call of the metrics program
+  total_chunks: int
+
+  @property
+  def num_episodes(self) -> int:
+    return self.config_index.size
+
+
+def _episode_plan(stacked, configs, seeds, num_planners, chunk_size, num_devices):
+  """The (configuration, scene, seed) episodes in C order, and their chunks."""
+  num_configs, num_scenes = configs.batch_shape[0], np.asarray(stacked.real_objects).shape[0]
   starts = np.asarray([[initial_view(scene_at(stacked, s), seed) for seed in seeds]
                        for s in range(num_scenes)], np.int32)  # [S, K]
   keys = np.stack([np.asarray(jax.random.PRNGKey(seed)) for seed in seeds])  # [K, 2]
-
-  grid_c, grid_s, grid_k = np.meshgrid(np.arange(num_configs), np.arange(num_scenes),
-                                       np.arange(len(seeds)), indexing="ij")
-  config_index, scene_index, seed_index = (g.reshape(-1).astype(np.int32)
-                                           for g in (grid_c, grid_s, grid_k))
-  num_episodes = config_index.size
-  chunk = min(int(chunk_size), num_episodes)
+  grid = np.meshgrid(np.arange(num_configs), np.arange(num_scenes), np.arange(len(seeds)),
+                     indexing="ij")
+  config_index, scene_index, seed_index = (g.reshape(-1).astype(np.int32) for g in grid)
+  chunk = min(int(chunk_size), config_index.size)
   chunk = -(-chunk // num_devices) * num_devices
-  chunks_per_planner = -(-num_episodes // chunk)
-  metrics_batch = min(chunk, -(-METRICS_BATCH // num_devices) * num_devices)
-  total_chunks = chunks_per_planner * len(planners)
+  chunks_per_planner = -(-config_index.size // chunk)
+  return _EpisodePlan(
+      config_index=config_index, scene_index=scene_index, seed_index=seed_index,
+      starts=starts, keys=keys, chunk=chunk, chunks_per_planner=chunks_per_planner,
+      metrics_batch=min(chunk, -(-METRICS_BATCH // num_devices) * num_devices),
+      total_chunks=chunks_per_planner * num_planners)
 
+
+def _empty_results(configs, num_planners, num_episodes, stacked, keep_memory) -> dict:
+  """The result arrays [P, E, ...] a sweep fills (and checkpoints), zeros."""
+  # A stacked SceneArrays: every leaf has a leading scene axis, [S, O] object mask.
+  num_objects, num_tokens = np.shape(stacked.real_objects)[1], stacked.num_tokens
   budget, depth = configs.budget, configs.memory_depth
   shapes = dict(views=((budget,), np.int32), num_views=((), np.int32),
                 chamfer_mm=((num_objects,), np.float32), iou=((num_objects,), np.float32),
@@ -431,71 +498,68 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
   if keep_memory:
     shapes.update(memory_evidence=((num_objects, num_tokens, depth), np.float32),
                   memory_frames=((num_objects, num_tokens, depth), np.int32))
-  results = {name: np.zeros((len(planners), num_episodes) + shape, dtype)
-             for name, (shape, dtype) in shapes.items()}
+  return {name: np.zeros((num_planners, num_episodes) + shape, dtype)
+          for name, (shape, dtype) in shapes.items()}
 
-  options = dict(chunk=chunk, keep_memory=bool(keep_memory), max_occupied=int(max_occupied),
-                 fallback=fallback_bound, method=method, max_points=max_points)
-  completed = 0
-  fallback_chunks = 0
-  store = None
-  if checkpoint_dir is not None:
-    description = dict(planners=list(planners), seeds=list(seeds), configs=num_configs,
-                       scenes=list(scene_names) if scene_names is not None else num_scenes,
-                       chunk=chunk, episodes=num_episodes)
-    store = checkpoint_lib.SweepCheckpoint(
-        checkpoint_dir, fingerprint=_fingerprint(stacked, configs, planners, seeds, options),
-        description=description, max_to_keep=max_to_keep)
-    if store.steps() and not resume:
-      raise ValueError(f"checkpoint_dir {store.directory} already holds checkpoints "
-                       f"{store.steps()}: pass resume=True or choose an empty directory")
-    restored = store.restore_latest(results) if resume else None
-    if restored is not None:
-      completed, results = restored
-      if progress is not None:
-        progress(sum(min(chunk, num_episodes - (step % chunks_per_planner) * chunk)
-                     for step in range(completed)))
 
-  replicated = PartitionSpec()
-  stacked_on_mesh = jax.tree_util.tree_map(
-      lambda leaf: _put(mesh, np.asarray(leaf), replicated), stacked)
-  configs_on_mesh = jax.tree_util.tree_map(
-      lambda leaf: _put(mesh, np.asarray(leaf), replicated), configs)
+def _open_checkpoint(checkpoint_dir, stacked, configs, planners, seeds, options,
+                     plan: _EpisodePlan, results, resume, max_to_keep, scene_names, progress):
+  """The checkpoint store, the chunks already done and the results restored from it."""
+  num_scenes = plan.starts.shape[0]
+  description = dict(planners=list(planners), seeds=list(seeds),
+                     configs=configs.batch_shape[0],
+                     scenes=list(scene_names) if scene_names is not None else num_scenes,
+                     chunk=plan.chunk, episodes=plan.num_episodes)
+  store = checkpoint_lib.SweepCheckpoint(
+      checkpoint_dir, fingerprint=_fingerprint(stacked, configs, planners, seeds, options),
+      description=description, max_to_keep=max_to_keep)
+  if store.steps() and not resume:
+    store.close()
+    raise ValueError(f"checkpoint_dir {store.directory} already holds checkpoints "
+                     f"{store.steps()}: pass resume=True or choose an empty directory")
+  restored = store.restore_latest(results) if resume else None
+  if restored is None:
+    return store, 0, results
+  completed, results = restored
+  if progress is not None:
+    chunk, per_planner = plan.chunk, plan.chunks_per_planner
+    progress(sum(min(chunk, plan.num_episodes - (step % per_planner) * chunk)
+                 for step in range(completed)))
+  return store, completed, results
+
+
+def _run_chunk(step: int, mesh, on_mesh, plan: _EpisodePlan, planners, results, *,
+               max_occupied, fallback_bound, method, keep_memory,
+               max_points) -> tuple[int, int]:
+  """Plays chunk ``step`` and writes its views and metrics into ``results``.
+
+  Returns:
+    ``(reran, episodes)``: 1 when ``max_occupied="auto"`` had to rerun the chunk
+    with the full buffer (else 0), and the number of real episodes it played.
+  """
+  stacked_on_mesh, configs_on_mesh = on_mesh
+  p, j = divmod(step, plan.chunks_per_planner)
+  episodes = np.arange(j * plan.chunk, (j + 1) * plan.chunk)
+  real = episodes < plan.num_episodes
+  episodes = np.where(real, episodes, 0)
   batch = PartitionSpec(BATCH_AXIS)
-  try:
-    for step in range(completed, total_chunks):
-      p, j = divmod(step, chunks_per_planner)
-      begin = j * chunk
-      episodes = np.arange(begin, begin + chunk)
-      real = episodes < num_episodes
-      episodes = np.where(real, episodes, 0)
-      inputs = (stacked_on_mesh, configs_on_mesh,
-                _put(mesh, config_index[episodes], batch),
-                _put(mesh, scene_index[episodes], batch),
-                _put(mesh, starts[scene_index[episodes], seed_index[episodes]], batch),
-                _put(mesh, keys[seed_index[episodes]], batch))
-      plan = _compiled_plan(mesh, planners[p], max_occupied, method, bool(keep_memory))
-      out = _get(plan(*inputs))
-      if fallback_bound is not None and np.any(out["max_occluders"][real] > max_occupied):
-        plan = _compiled_plan(mesh, planners[p], fallback_bound, method, bool(keep_memory))
-        out = _get(plan(*inputs))
-        fallback_chunks += 1
-      out.pop("max_occluders")
-      carved, acquired = out.pop("carved")[real], out.pop("acquired")[real]
-      out.update(_chunk_metrics(mesh, stacked_on_mesh, scene_index[episodes[real]], carved,
-                                acquired, max_points, metrics_batch))
-      for name in results:
-        values = out[name]
-        results[name][p, episodes[real]] = values if name in _METRIC_NAMES else values[real]
-      if store is not None:
-        store.save(step + 1, results, total_chunks=total_chunks)
-      if progress is not None:
-        progress(int(real.sum()))
-  finally:
-    if store is not None:
-      store.close()
-  return _result(results, planners, seeds, starts, object_mask,
-                 (num_configs, num_scenes, len(seeds)), fallback_chunks)
+  scenes, seeds = plan.scene_index[episodes], plan.seed_index[episodes]
+  inputs = (stacked_on_mesh, configs_on_mesh, _put(mesh, plan.config_index[episodes], batch),
+            _put(mesh, scenes, batch), _put(mesh, plan.starts[scenes, seeds], batch),
+            _put(mesh, plan.keys[seeds], batch))
+  out = _get(_compiled_plan(mesh, planners[p], max_occupied, method, keep_memory)(*inputs))
+  reran = 0
+  if fallback_bound is not None and np.any(out["max_occluders"][real] > max_occupied):
+    out = _get(_compiled_plan(mesh, planners[p], fallback_bound, method, keep_memory)(*inputs))
+    reran = 1
+  out.pop("max_occluders")
+  carved, acquired = out.pop("carved")[real], out.pop("acquired")[real]
+  out.update(_chunk_metrics(mesh, stacked_on_mesh, scenes[real], carved, acquired, max_points,
+                            plan.metrics_batch))
+  for name in results:
+    values = out[name]
+    results[name][p, episodes[real]] = values if name in _METRIC_NAMES else values[real]
+  return reran, int(real.sum())
 
 
 def _result(results, planners, seeds, starts, object_mask, grid,
