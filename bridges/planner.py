@@ -40,6 +40,7 @@ import functools
 import time
 import warnings
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -250,22 +251,74 @@ def plan_with_generator(generator: SparseStructureGenerator,
   if not isinstance(generator, SparseStructureGenerator):
     raise ValueError("generator must be callable and have token_grid and grid_size "
                      "(bridges.SparseStructureGenerator)")
+  config, scene, canonical, first, visibility, device = _check_plan_inputs(
+      generator, render_view, cameras, cube_center, cube_edge, config, first, valid, metric,
+      center, evidence_backend, device, visibility, budget, memory_depth,
+      dict(alpha=alpha, lam=lam, ell=ell, tau_occ=tau_occ))
+  selected, images, masks, steps, previous = [first], [], [], [], None
+  render_s = _render(render_view, first, images, masks)
+  while True:
+    timings = dict(render=render_s)
+    outputs, copies = _generate(generator, selected, images, masks, canonical, scene, config,
+                                device, evidence_backend, on_copy, timings)
+    evidence, features, memory, uncertainty, occupancy, token_occupancy = outputs
+    change = stable = None
+    if previous is not None:
+      change = float(mj.occupancy_change(previous, occupancy))
+      stable = bool(mj.is_stable(previous, occupancy, tau_occ=config.tau_occ,
+                                 has_previous=True))
+    previous = occupancy
+    stop = "stable" if stable else "budget" if len(selected) >= config.budget else None
+    gains = factor = scores = np.full((scene.num_candidates,), np.nan, np.float32)
+    choice, timings["plan"] = -1, 0.0
+    if stop is None:
+      start = time.perf_counter()
+      gains, factor, scores, choice = _score_step(
+          _planning_state(scene, selected, config.budget), scene, config, token_occupancy,
+          uncertainty, visibility=visibility)
+      choice = int(choice)
+      timings["plan"] = time.perf_counter() - start
+      gains, factor, scores = (np.asarray(x) for x in (gains, factor, scores))
+      if choice < 0:
+        stop = "no_candidates"
+    steps.append(PlanStep(views=tuple(selected), choice=choice if stop is None else -1,
+                          scores=scores, gains=gains, exploration=factor,
+                          occupancy_change=change, stable=bool(stable), timings=timings,
+                          copies=copies))
+    if stop is not None:
+      break
+    selected.append(choice)
+    render_s = _render(render_view, choice, images, masks)
+  return PlanResult(selected=tuple(selected), stop_reason=stop, steps=tuple(steps),
+                    memory=memory, evidence=evidence, uncertainty=uncertainty,
+                    occupancy=occupancy, token_occupancy=token_occupancy,
+                    fused_features=mj.fuse_features(evidence, features))
+
+
+class _CanonicalCameras(NamedTuple):
+  """The candidates in the generator's canonical frame (torch, on its device)."""
+
+  world_from_camera: torch.Tensor  # [N, 4, 4], the cube is [-0.5, 0.5]^3
+  intrinsics: torch.Tensor  # [N, 3, 3]
+
+
+def _check_plan_inputs(generator, render_view, cameras, cube_center, cube_edge, config, first,
+                       valid, metric, center, evidence_backend, device, visibility, budget,
+                       memory_depth, loose):
+  """The checked configuration, the :class:`~matisse_jax.PlanningScene` of the
+  candidates, their canonical poses, the first view, the depth-buffer options
+  and the generator's device."""
   if not callable(render_view):
     raise ValueError("render_view must be callable")
   if not isinstance(cameras, mj.Camera) or len(cameras.batch_shape) != 1:
     raise ValueError("cameras must be a matisse_jax.Camera with batch shape [N]")
-  if evidence_backend not in EVIDENCE_BACKENDS:
-    raise ValueError(f"evidence_backend must be one of {EVIDENCE_BACKENDS}, got "
-                     f"{evidence_backend!r}")
+  _checks.check_choice("evidence_backend", evidence_backend, EVIDENCE_BACKENDS)
   num_candidates = cameras.batch_shape[0]
-  token_grid = int(generator.token_grid)
-  grid_size = int(generator.grid_size)
+  token_grid, grid_size = int(generator.token_grid), int(generator.grid_size)
   if token_grid < 1 or grid_size % token_grid:
     raise ValueError(f"generator.grid_size ({grid_size}) must be a multiple of "
                      f"generator.token_grid ({token_grid})")
-  config = _loose_config(config, budget, memory_depth,
-                         dict(alpha=alpha, lam=lam, ell=ell, tau_occ=tau_occ))
-  budget = config.budget
+  config = _loose_config(config, budget, memory_depth, loose)
   _checks.check_choice("metric", metric, mj.scoring.METRICS)
   first = _checks.check_static_int("first", first, minimum=0)
   if first >= num_candidates:
@@ -273,110 +326,72 @@ def plan_with_generator(generator: SparseStructureGenerator,
   cube_edge = float(cube_edge)
   if not cube_edge > 0:
     raise ValueError(f"cube_edge must be > 0, got {cube_edge}")
-  cube_center_np = np.asarray(cube_center, np.float32)
-  if cube_center_np.shape != (3,):
-    raise ValueError(f"cube_center must have shape (3,), got {cube_center_np.shape}")
-  valid = (jnp.ones((num_candidates,), bool) if valid is None
-           else jnp.asarray(valid))
+  cube_center = np.asarray(cube_center, np.float32)
+  if cube_center.shape != (3,):
+    raise ValueError(f"cube_center must have shape (3,), got {cube_center.shape}")
+  valid = jnp.ones((num_candidates,), bool) if valid is None else jnp.asarray(valid)
   _checks.check_bool("valid", valid)
   _checks.check_shape("valid", valid, (num_candidates,))
-  visibility = tuple(sorted((visibility or {}).items()))
   device = _generator_device(generator) if device is None else torch.device(device)
-  num_tokens = token_grid ** 3
-  token_size = cube_edge / token_grid
-  centers = world_token_centers(cube_center=cube_center_np, cube_edge=cube_edge,
+  centers = world_token_centers(cube_center=cube_center, cube_edge=cube_edge,
                                 token_grid=token_grid)
-  center_j = jnp.zeros(3, jnp.float32) if center is None else jnp.asarray(center, jnp.float32)
   scene = mj.PlanningScene(
       positions=cameras.center, cameras=cameras, valid=valid, token_centers=centers[None],
-      token_size=jnp.full((1,), token_size, jnp.float32), target=center_j, metric=metric,
-      grid_size=grid_size, token_grid=token_grid)
-
+      token_size=jnp.full((1,), cube_edge / token_grid, jnp.float32),
+      target=jnp.zeros(3, jnp.float32) if center is None else jnp.asarray(center, jnp.float32),
+      metric=metric, grid_size=grid_size, token_grid=token_grid)
   # Candidate poses in the generator's canonical frame, once (zero-copy out).
   poses = to_torch(cameras.world_from_camera, on_copy="allow").clone()
-  poses[:, :3, 3] = (poses[:, :3, 3] - torch.from_numpy(cube_center_np)) / cube_edge
-  poses = poses.to(device)
-  intrinsics = to_torch(cameras.intrinsics, on_copy="allow").to(device)
+  poses[:, :3, 3] = (poses[:, :3, 3] - torch.from_numpy(cube_center)) / cube_edge
+  canonical = _CanonicalCameras(poses.to(device),
+                                to_torch(cameras.intrinsics, on_copy="allow").to(device))
+  return (config, scene, canonical, first, tuple(sorted((visibility or {}).items())), device)
 
-  selected = [first]
-  images, masks = [], []
-  steps = []
-  previous = None
-  render_s = _render(render_view, first, images, masks)
-  while True:
-    timings = dict(render=render_s)
-    copies = 0
-    frames = torch.tensor(selected, dtype=torch.int64)
-    index = frames.to(device)
-    views = ViewBatch(
-        images=torch.stack(images).to(device), world_from_camera=poses[index],
-        intrinsics=intrinsics[index],
-        masks=None if any(m is None for m in masks) else torch.stack(masks).to(device),
-        frames=frames)
-    start = time.perf_counter()
-    with torch.no_grad():
-      output = generator(views)
-    _synchronize(device)
-    timings["generator"] = time.perf_counter() - start
-    check_generator_output(output, num_views=len(selected), token_grid=token_grid,
-                           grid_size=grid_size)
 
-    start = time.perf_counter()
-    evidence, features, occupancy_logits, step_copies = _outputs_to_jax(
-        output, evidence_backend=evidence_backend, on_copy=on_copy)
-    copies += step_copies
-    jax.block_until_ready((evidence, features, occupancy_logits))
-    timings["transfer"] = time.perf_counter() - start
+def _generate(generator, selected, images, masks, canonical: _CanonicalCameras, scene,
+              config, device, evidence_backend, on_copy, timings):
+  """The generator on every view so far, its outputs in JAX, the memory and occupancy.
 
-    start = time.perf_counter()
-    # The generator re-reads every view, so each step rebuilds the memory
-    # from all views' current evidence.
-    memory = mj.memory_init(num_tokens, config.memory_depth)
-    for row, frame in enumerate(selected):
-      memory = mj.memory_update(memory, evidence[row:row + 1], jnp.array([frame], jnp.int32))
-    uncertainty = mj.evidential_uncertainty(mj.accumulated_evidence(memory), config.alpha)
-    occupancy = occupancy_logits > 0
-    token_occupancy = pool_occupancy(occupancy, token_grid)
-    jax.block_until_ready((uncertainty, token_occupancy))
-    timings["memory"] = time.perf_counter() - start
+  The generator re-reads every view, so each step rebuilds the memory from
+  all views' current evidence. Fills ``timings`` (generator, transfer,
+  memory).
 
-    change, stable = None, False
-    if previous is not None:
-      change = float(mj.occupancy_change(previous, occupancy))
-      stable = bool(mj.is_stable(previous, occupancy, tau_occ=config.tau_occ,
-                                 has_previous=True))
-    previous = occupancy
+  Returns:
+    ``((evidence [V, Q], features [V, Q, C], memory, uncertainty [Q],
+    occupancy [G, G, G], token occupancy [Q]), copies)``.
+  """
+  frames = torch.tensor(selected, dtype=torch.int64)
+  index = frames.to(device)
+  views = ViewBatch(
+      images=torch.stack(images).to(device),
+      world_from_camera=canonical.world_from_camera[index],
+      intrinsics=canonical.intrinsics[index],
+      masks=None if any(m is None for m in masks) else torch.stack(masks).to(device),
+      frames=frames)
+  start = time.perf_counter()
+  with torch.no_grad():
+    output = generator(views)
+  _synchronize(device)
+  timings["generator"] = time.perf_counter() - start
+  check_generator_output(output, num_views=len(selected), token_grid=scene.token_grid,
+                         grid_size=scene.grid_size)
 
-    nan = np.full((num_candidates,), np.nan, np.float32)
-    stop = "stable" if stable else "budget" if len(selected) >= budget else None
-    if stop is None:
-      start = time.perf_counter()
-      state = _planning_state(scene, selected, budget)
-      gains, factor, scores, choice = _score_step(state, scene, config, token_occupancy,
-                                                  uncertainty, visibility=visibility)
-      choice = int(choice)
-      timings["plan"] = time.perf_counter() - start
-      gains, factor, scores = (np.asarray(x) for x in (gains, factor, scores))
-      if choice < 0:
-        stop = "no_candidates"
-    else:
-      gains = factor = scores = nan
-      choice = -1
-      timings["plan"] = 0.0
-    steps.append(PlanStep(views=tuple(selected), choice=choice if stop is None else -1,
-                          scores=scores, gains=gains, exploration=factor,
-                          occupancy_change=change, stable=stable, timings=timings,
-                          copies=copies))
-    if stop is not None:
-      break
-    selected.append(choice)
-    render_s = _render(render_view, choice, images, masks)
+  start = time.perf_counter()
+  evidence, features, occupancy_logits, copies = _outputs_to_jax(
+      output, evidence_backend=evidence_backend, on_copy=on_copy)
+  jax.block_until_ready((evidence, features, occupancy_logits))
+  timings["transfer"] = time.perf_counter() - start
 
-  fused = mj.fuse_features(evidence, features)
-  return PlanResult(selected=tuple(selected), stop_reason=stop, steps=tuple(steps),
-                    memory=memory, evidence=evidence, uncertainty=uncertainty,
-                    occupancy=occupancy, token_occupancy=token_occupancy,
-                    fused_features=fused)
+  start = time.perf_counter()
+  memory = mj.memory_init(scene.num_tokens, config.memory_depth)
+  for row, frame in enumerate(selected):
+    memory = mj.memory_update(memory, evidence[row:row + 1], jnp.array([frame], jnp.int32))
+  uncertainty = mj.evidential_uncertainty(mj.accumulated_evidence(memory), config.alpha)
+  occupancy = occupancy_logits > 0
+  token_occupancy = pool_occupancy(occupancy, scene.token_grid)
+  jax.block_until_ready((uncertainty, token_occupancy))
+  timings["memory"] = time.perf_counter() - start
+  return (evidence, features, memory, uncertainty, occupancy, token_occupancy), copies
 
 
 def _planning_state(scene: mj.PlanningScene, selected, budget: int) -> mj.PlannerState:
