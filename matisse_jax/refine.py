@@ -66,6 +66,7 @@ import numpy as np
 
 from matisse_jax import _checks
 from matisse_jax import camera as camera_lib
+from matisse_jax import planning
 from matisse_jax import visibility
 from matisse_jax.camera import Camera
 from matisse_jax.candidates import cameras_looking_at, valid_positions
@@ -640,9 +641,10 @@ def _refine_view(arrays, occupied, uncertainty, active, acquired, acquired_mask,
   trajectory = jnp.concatenate([start[None], path])  # [steps + 1, 3]
   cameras = cameras_looking_at(trajectory, arrays.target, intrinsics=intrinsics, width=width,
                                height=height)
-  gains = scene_gains(cameras, arrays.token_centers, occupied, uncertainty, active,
-                      token_size=arrays.token_size, occluders=occluders,
-                      max_occupied=max_occupied)
+  iterates = dataclasses.replace(arrays.planning_scene, positions=trajectory, cameras=cameras,
+                                 valid=jnp.ones(steps + 1, bool))
+  gains, _ = planning.visible_uncertainty_gains(iterates, occupied, uncertainty, active,
+                                                max_occupied=max_occupied)
   factors = exploration_factor(trajectory, acquired, acquired_mask, lam=config.lam,
                                ell=config.ell, metric=arrays.metric, center=arrays.target)
   scores = gains * factors  # [steps + 1]
