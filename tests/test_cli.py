@@ -1,6 +1,7 @@
 """The ``matisse`` command: both demo generators run and report; the core stays torch-free."""
 
 import json
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +19,19 @@ ROOT = Path(__file__).resolve().parents[1]
 def _matisse(*args, timeout=300):
   return subprocess.run([sys.executable, "-m", "matisse_jax.cli", *args], cwd=ROOT,
                         capture_output=True, text=True, timeout=timeout, check=False)
+
+
+def _run_example(monkeypatch, capsys, module, *args):
+  """Runs ``python -m module args`` in this process; returns its stdout.
+
+  In-process, the script skips a fresh interpreter's imports and shares the
+  programs this session has compiled; it still runs as ``__main__``.
+  """
+  monkeypatch.chdir(ROOT)
+  monkeypatch.setattr(sys, "argv", [module, *args])
+  capsys.readouterr()
+  runpy.run_module(module, run_name="__main__")
+  return capsys.readouterr().out
 
 
 def test_demo_with_the_geometric_stand_in_writes_its_outputs(tmp_path):
@@ -42,40 +56,44 @@ def test_demo_with_the_geometric_stand_in_writes_its_outputs(tmp_path):
     assert run["metrics"]["chamfer_mm"] == run["metrics_per_view"]["chamfer_mm"][-1]
 
 
-def test_demo_with_the_torch_reference_generator():
+def test_demo_with_the_torch_reference_generator(capsys):
+  # In-process: test_torch_bridge_demo_example_runs reuses its compiled programs.
   pytest.importorskip("torch")
-  result = _matisse("demo", "--generator", "torch-reference", "--budget", "2")
-  assert result.returncode == 0, result.stderr
-  assert "transfers:" in result.stdout and "copies: 0" in result.stdout
-  assert "selected [" in result.stdout
+  capsys.readouterr()
+  assert cli.main(["demo", "--generator", "torch-reference", "--budget", "2"]) == 0
+  out = capsys.readouterr().out
+  assert "transfers:" in out and "copies: 0" in out
+  assert "selected [" in out
 
 
-def test_bad_arguments_exit_with_usage():
+def test_bad_arguments_exit_with_usage(capsys):
+  # The one run of ``python -m matisse_jax.cli`` as a process (its exit code).
   result = _matisse("demo", "--generator", "sam3d")
   assert result.returncode == 2
   assert "invalid choice" in result.stderr
-  result = _matisse("demo", "--object", "no_such_object", "--budget", "1")
-  assert result.returncode == 2
-  assert "matisse: error" in result.stderr and "no_such_object" in result.stderr
-  assert "Traceback" not in result.stderr
+  with pytest.raises(SystemExit) as raised:
+    cli.main(["demo", "--object", "no_such_object", "--budget", "1"])
+  assert raised.value.code == 2
+  err = capsys.readouterr().err
+  assert "matisse: error" in err and "no_such_object" in err
+  assert "Traceback" not in err
 
 
-def test_episode_example_runs_each_planner():
-  result = subprocess.run([sys.executable, "-m", "examples.episode", "--object", "030_fork",
-                           "--planners", "matisse-g,oracle"], cwd=ROOT, capture_output=True,
-                          text=True, timeout=300, check=False)
-  assert result.returncode == 0, result.stderr
-  rows = [line.split() for line in result.stdout.splitlines()
+def test_episode_example_runs_each_planner(monkeypatch, capsys):
+  out = _run_example(monkeypatch, capsys, "examples.episode", "--object", "030_fork",
+                     "--planners", "matisse-g,oracle")
+  rows = [line.split() for line in out.splitlines()
           if line.strip().startswith(("matisse-g", "oracle"))]
   assert [row[0] for row in rows] == ["matisse-g", "oracle"]
-  assert "stand-in" in result.stdout
+  assert "stand-in" in out
 
 
-def test_evaluate_writes_runs_and_summary(tmp_path):
+def test_evaluate_writes_runs_and_summary(tmp_path, capsys):
   out = tmp_path / "eval.json"
-  result = _matisse("evaluate", "--setting", "object", "--mesh", "030_fork", "--planners",
-                    "random,matisse-g", "--seeds", "0,1", "--json", str(out), "--no-progress")
-  assert result.returncode == 0, result.stderr
+  assert cli.main(["evaluate", "--setting", "object", "--mesh", "030_fork", "--planners",
+                   "random,matisse-g", "--seeds", "0,1", "--json", str(out),
+                   "--no-progress"]) == 0
+  stdout = capsys.readouterr().out
   payload = json.loads(out.read_text())
   runs = payload["runs"]
   assert [(r["planner"], r["seed"]) for r in runs] == [
@@ -91,7 +109,7 @@ def test_evaluate_writes_runs_and_summary(tmp_path):
     for metric in ("chamfer_mm", "iou", "coverage"):
       expected = np.mean([r["metrics"][metric] for r in mine])
       assert payload["summary"][planner][metric] == pytest.approx(expected)
-  assert "matisse-g" in result.stdout and "stand-in" in result.stdout
+  assert "matisse-g" in stdout and "stand-in" in stdout
 
 
 def _fails_with(argv, capsys, *needles):
@@ -141,21 +159,19 @@ def test_keyframes_writes_both_curves_and_a_plot(tmp_path, capsys):
   assert "views to plateau" in capsys.readouterr().out
 
 
-def test_greedy_demo_example_prints_each_step():
-  result = subprocess.run([sys.executable, "-m", "examples.greedy_demo", "--object", "030_fork",
-                           "--budget", "3"], cwd=ROOT, capture_output=True, text=True,
-                          timeout=300, check=False)
-  assert result.returncode == 0, result.stderr
-  steps = [line.split() for line in result.stdout.splitlines()
-           if line.strip()[:1].isdigit()]
+def test_greedy_demo_example_prints_each_step(monkeypatch, capsys):
+  # Also the run of test_planning_step (the same command, run once for both).
+  out = _run_example(monkeypatch, capsys, "examples.greedy_demo", "--object", "030_fork",
+                     "--budget", "3")
+  lines = out.splitlines()
+  assert any("stand-in" in line for line in lines)
+  steps = [line.split() for line in lines if line.strip()[:1].isdigit()]
   assert [int(row[0]) for row in steps] == [0, 1, 2]
   chosen = [int(row[1]) for row in steps]
-  assert len(set(chosen)) == 3 and f"views chosen: {sorted(chosen)}" in result.stdout
+  assert len(set(chosen)) == 3 and f"views chosen: {sorted(chosen)}" in out
 
 
-def test_torch_bridge_demo_example_runs():
+def test_torch_bridge_demo_example_runs(monkeypatch, capsys):
   pytest.importorskip("torch")
-  result = subprocess.run([sys.executable, "-m", "examples.torch_bridge_demo", "--budget", "2"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
-  assert result.returncode == 0, result.stderr
-  assert "copies: 0" in result.stdout and "selected [" in result.stdout
+  out = _run_example(monkeypatch, capsys, "examples.torch_bridge_demo", "--budget", "2")
+  assert "copies: 0" in out and "selected [" in out

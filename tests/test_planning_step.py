@@ -62,12 +62,6 @@ def test_planning_step_matches_a_numpy_pipeline_and_does_not_retrace():
   assert len(traces) == 1
 
 
-def test_greedy_demo_runs_and_reports_each_step():
-  result = subprocess.run([sys.executable, "-m", "examples.greedy_demo", "--object", "030_fork",
-                           "--budget", "3"], cwd=ROOT, capture_output=True, text=True,
-                          timeout=300, check=False)
-  assert result.returncode == 0, result.stderr
-  lines = result.stdout.splitlines()
-  assert any("stand-in" in line for line in lines)
-  chosen = [line for line in lines if "views chosen" in line]
-  assert chosen and chosen[0].count(",") == 2  # three distinct views
+# The greedy demo script (``python -m examples.greedy_demo --object 030_fork
+# --budget 3``) runs once, in tests/test_cli.py::test_greedy_demo_example_prints_each_step,
+# which checks this module's former assertions too (the stand-in note, three distinct views).

@@ -155,16 +155,11 @@ def test_advance_flies_at_most_one_step_and_reaches_the_goal(start, end, step):
   np.testing.assert_array_equal(np.asarray(position), end)
 
 
-def test_the_example_script_runs_and_respects_its_speed_limit():
-  import subprocess
-  import sys
-  from pathlib import Path
-
-  result = subprocess.run([sys.executable, "-m", "examples.robot_loop", "--object", "030_fork",
-                           "--resolution", "64", "--control-steps", "120"],
-                          cwd=Path(__file__).resolve().parents[1], capture_output=True,
-                          text=True, timeout=300, check=False)
-  assert result.returncode == 0, result.stderr
-  assert "Stand-in" in result.stdout
-  fastest = float(result.stdout.split("fastest step ")[1].split(" m/s")[0])
+def test_the_example_script_runs_and_respects_its_speed_limit(capsys):
+  # The script's main() in this process: no fresh interpreter to import JAX into.
+  capsys.readouterr()
+  robot_loop.main(["--object", "030_fork", "--resolution", "64", "--control-steps", "120"])
+  out = capsys.readouterr().out
+  assert "Stand-in" in out
+  fastest = float(out.split("fastest step ")[1].split(" m/s")[0])
   assert 0 < fastest <= 0.5 + 1e-3
