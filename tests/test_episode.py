@@ -16,14 +16,13 @@ from matisse_jax import episode as episode_lib
 from matisse_jax.episode import EpisodeResult, PLANNERS, episode_metrics, run_episode
 from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
                              reconstruction_tokens, tabletop_scene)
+from tests._fixtures import object_case, tabletop_case
 
 BUDGET = 4
 
 
-@functools.lru_cache(maxsize=None)
 def _arrays():
-  scene = object_scene("030_fork", width=64, height=64, grid_size=32, token_grid=8)
-  return precompute(scene, num_samples=256, progress=False)
+  return object_case()[1]  # the session's fork scene (tests/_fixtures.py)
 
 
 def _config(**overrides):
@@ -204,16 +203,14 @@ def test_bad_arguments_raise():
       run_episode(arrays, _config(), initial_view=int(invalid[0]), planner="matisse-g")
 
 
-@functools.lru_cache(maxsize=None)
 def _tabletop():
-  scene = tabletop_scene(("025_mug", "011_banana"), seed=2, count=10, width=64, height=48,
-                         grid_size=32, token_grid=8)
-  return precompute(scene, num_samples=128, progress=False)
+  return tabletop_case()[1]
 
 
 def test_frozen_objects_keep_their_reconstruction():
   arrays = _tabletop()
-  options = dict(metric="angular", ell=float(arrays.ell), budget=6)
+  # budget 4, horizon 2: the program of test_sim_batch's tabletop episodes (compiled once).
+  options = dict(metric="angular", ell=float(arrays.ell), budget=4)
   first = int(np.flatnonzero(np.asarray(arrays.valid))[0])
   # tau_occ between the two objects' first Deltas: one object freezes, one goes on.
   probe = run_episode(arrays, _config(tau_occ=0.0, **options), initial_view=first,

@@ -15,16 +15,17 @@ import matisse_jax as mj
 from matisse_jax import evaluation, sim
 from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
                              reconstruction_metrics, tabletop_scene)
+from tests._fixtures import object_case, tabletop_case
 
 
-@functools.lru_cache(maxsize=None)
 def _arrays():
-  scene = object_scene("030_fork", width=64, height=64, grid_size=32, token_grid=8)
-  return precompute(scene, num_samples=256, progress=False)
+  return object_case()[1]  # the session's fork scene (tests/_fixtures.py)
 
 
 def _config():
-  return evaluation.scene_config(_arrays(), budget=4, tau_occ=0.0)
+  # horizon 2, budget 4: the static sizes of the other modules' fork episodes, so that
+  # the compiled episode and refinement programs are shared (test_episode, test_sim_live).
+  return evaluation.scene_config(_arrays(), budget=4, horizon=2, tau_occ=0.0)
 
 
 @given(st.integers(0, 10_000))
@@ -129,7 +130,7 @@ def test_write_json_is_atomic(tmp_path):
 
 def test_refined_planner_runs_from_the_seeded_view():
   arrays, config = _arrays(), _config()
-  scene = object_scene("030_fork", width=64, height=64, grid_size=32, token_grid=8)
+  scene = object_case()[0]
   with pytest.raises(ValueError, match="scene"):
     evaluation.run_planner(arrays, evaluation.REFINED_PLANNER, [0], config=config)
   (run,) = evaluation.run_planner(arrays, evaluation.REFINED_PLANNER, [2], config=config,
@@ -145,21 +146,19 @@ def test_refined_planner_runs_from_the_seeded_view():
     assert all(np.isfinite(run["metrics_per_view"][name]))
 
 
-@functools.lru_cache(maxsize=None)
 def _tabletop():
-  scene = tabletop_scene(("025_mug", "011_banana"), seed=2, count=10, width=64, height=48,
-                         grid_size=32, token_grid=8)
-  return precompute(scene, num_samples=128, progress=False)
+  return tabletop_case()[1]
 
 
 def test_metrics_per_view_leave_frozen_objects_uncarved():
   arrays = _tabletop()
   first = evaluation.initial_view(arrays, 0)
-  config = evaluation.scene_config(arrays, budget=5, tau_occ=0.0)
+  # budget 4, horizon 2: the program of test_sim_batch's tabletop episodes (compiled once).
+  config = evaluation.scene_config(arrays, budget=4, horizon=2, tau_occ=0.0)
   probe = mj.run_episode(arrays, config, initial_view=first, planner="matisse-g")
   # tau_occ between the two objects' first Deltas: one object freezes after view 2.
   tau = float(np.mean(np.asarray(probe.deltas[1])))
-  config = evaluation.scene_config(arrays, budget=5, tau_occ=tau)
+  config = evaluation.scene_config(arrays, budget=4, horizon=2, tau_occ=tau)
   result = mj.run_episode(arrays, config, initial_view=first, planner="matisse-g")
   updated = np.asarray(result.updated)
   count = int(result.num_views)
@@ -179,7 +178,7 @@ def test_metrics_per_view_ignore_padded_objects():
   arrays = _tabletop()
   padded = sim.pad_objects(arrays, arrays.num_objects + 2)
   valid = np.flatnonzero(np.asarray(arrays.valid))
-  views = np.array([valid[0], valid[3], -1])
+  views = np.array([valid[0], valid[3], -1, -1])  # 4 views: the frozen test's program
   plain = evaluation.metrics_per_view(arrays, views)
   extra = evaluation.metrics_per_view(padded, views)
   for name in evaluation.METRIC_NAMES:

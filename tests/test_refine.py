@@ -16,26 +16,24 @@ import matisse_jax as mj
 from matisse_jax import refine, visibility
 from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
                              reconstruction_tokens, tabletop_scene)
+from tests._fixtures import object_case, tabletop_case
 
 STEPS = 8  # few Adam steps keep the tests fast; the constraints hold after any number
 
 
-@functools.lru_cache(maxsize=None)
 def _object():
-  scene = object_scene("030_fork", width=64, height=64, grid_size=32, token_grid=8)
-  return scene, precompute(scene, num_samples=256, progress=False)
+  return object_case()  # the session's scenes (tests/_fixtures.py)
 
 
-@functools.lru_cache(maxsize=None)
 def _tabletop():
-  scene = tabletop_scene(("025_mug", "011_banana"), seed=2, count=10, width=64, height=48,
-                         grid_size=32, token_grid=8)
-  return scene, precompute(scene, num_samples=128, progress=False)
+  return tabletop_case()
 
 
 def _config(arrays, lam=0.5):
+  # horizon 2, budget 4: the static sizes of test_sim_live's episodes (the config's static
+  # fields key the compiled refinement program, so both modules share it).
   return mj.planner_config(grid_size=32, token_grid=8, metric=arrays.metric,
-                           ell=float(arrays.ell), lam=lam)
+                           ell=float(arrays.ell), lam=lam, horizon=2, budget=4)
 
 
 def _state(arrays, first, uncertainty_seed=None):

@@ -13,15 +13,14 @@ from hypothesis import given, settings, strategies as st
 import matisse_jax as mj
 from examples import robot_loop
 from matisse_jax import sim
+from tests._fixtures import object_case
 
 BUDGET = 4
 CONTROL_STEPS = 90
 
 
-@functools.lru_cache(maxsize=None)
 def _arrays():
-  scene = sim.object_scene("030_fork", width=64, height=64, grid_size=32, token_grid=8)
-  return sim.precompute(scene, num_samples=256, progress=False)
+  return object_case()[1]  # the session's fork scene (tests/_fixtures.py)
 
 
 def _config():

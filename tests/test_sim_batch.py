@@ -15,15 +15,13 @@ from matisse_jax.episode import episode_metrics, run_episode
 from matisse_jax.sim import initial_reconstruction, tabletop_scene
 from matisse_jax.sim import precompute
 from matisse_jax.sim.batch import num_scenes, pad_objects, scene_at, stack_scenes
+from tests._fixtures import tabletop_case
 
 PADDED = 4
 
 
-@functools.lru_cache(maxsize=None)
 def _tabletop(names=("025_mug", "011_banana"), seed=2):
-  scene = tabletop_scene(names, seed=seed, count=10, width=64, height=48, grid_size=32,
-                         token_grid=8)
-  return precompute(scene, num_samples=128, progress=False)
+  return tabletop_case(names, seed)[1]  # the session's scenes (tests/_fixtures.py)
 
 
 def _config(arrays, **overrides):

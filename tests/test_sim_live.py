@@ -17,22 +17,19 @@ from matisse_jax.episode import episode_metrics, run_episode
 from matisse_jax.sim import (carve_view, carving, initial_reconstruction, object_scene,
                              precompute, reconstruction_metrics)
 from matisse_jax.sim import live
+from tests._fixtures import object_case
 
 BUDGET = 4
 
 
-@functools.lru_cache(maxsize=None)
 def _scene():
-  scene = object_scene("030_fork", width=64, height=64, grid_size=32, token_grid=8)
-  return scene, precompute(scene, num_samples=256, progress=False)
+  return object_case()  # the session's scenes (tests/_fixtures.py)
 
 
-@functools.lru_cache(maxsize=None)
 def _solid():
   # A solid, round object: a thin one (the fork) has parts between the rays
   # at 64x64, which carving cannot keep (see matisse_jax.sim.carving).
-  scene = object_scene("013_apple", width=64, height=64, grid_size=32, token_grid=8)
-  return scene, precompute(scene, num_samples=256, progress=False)
+  return object_case("013_apple")
 
 
 def test_live_observation_of_a_candidate_equals_its_precomputed_row():

@@ -22,6 +22,7 @@ from matisse_jax import sweep as sweep_lib
 from matisse_jax import sweep_command
 from matisse_jax.episode import episode_metrics, run_episode
 from matisse_jax.sim import object_scene, precompute
+from tests._fixtures import object_case
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OBJECTS = ("030_fork", "013_apple")
@@ -32,10 +33,8 @@ SEEDS = (0, 1)
 METRICS = ("chamfer_mm", "iou", "coverage")
 
 
-@functools.lru_cache(maxsize=None)
 def _object(name):
-  return precompute(object_scene(name, width=64, height=64, **TINY), num_samples=256,
-                    progress=False)
+  return object_case(name)[1]  # the session's scenes (tests/_fixtures.py), TINY sizes
 
 
 def _scenes():
