@@ -146,7 +146,8 @@ def test_beam_is_feasible_and_its_certificate_is_never_wrong(seed, horizon, allo
   problem, params = _problem(seed)
   options = dict(horizon=horizon, allow_repeats=allow_repeats)
   best, _, _ = _brute(problem, params, **options)
-  result = _search(problem, params, method="beam", width=3, **options)
+  # width 2: the beam of the other tests (ties, padding, vmap), so their programs are shared.
+  result = _search(problem, params, method="beam", width=2, **options)
   _check_branch(result, problem, params, **options)
   assert float(result.score) <= best + RTOL * max(1.0, best)
   assert float(result.upper_bound) >= best - RTOL * max(1.0, best)
@@ -290,12 +291,13 @@ def test_vmap_over_problems_and_configurations_equals_a_loop(method, options):
   gammas, lams, ells = (np.array([p[1][k] for p in batch], np.float32)
                         for k in ("gamma", "lam", "ell"))
 
+  # horizon 4: the unbatched calls below reuse the other tests' compiled searches.
   def plan(gains, candidates, acquired, mask, valid, gamma, lam, ell):
-    return receding_horizon(gains, candidates, acquired, mask, valid, horizon=3, gamma=gamma,
+    return receding_horizon(gains, candidates, acquired, mask, valid, horizon=4, gamma=gamma,
                             lam=lam, ell=ell, method=method, **options)
 
   batched = jax.jit(jax.vmap(plan))(*stacked, gammas, lams, ells)
-  assert batched.branch.shape == (5, 3)
+  assert batched.branch.shape == (5, 4)
   for i, (problem, params) in enumerate(batch):
     params = {k: v for k, v in params.items() if k != "metric"}
     single = plan(*problem, params["gamma"], params["lam"], params["ell"])
