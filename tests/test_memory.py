@@ -97,9 +97,13 @@ def test_memory_is_a_pytree_with_two_leaves():
 # --- memory_update ----------------------------------------------------------------
 
 
+# Each (Q, D, V) compiles its own kernel: besides the degenerate (1, 1, 1), one
+# full block of V = 8 and V < D with an odd Q, these are the sizes of other
+# tests (order independence, the hypothesis invariants, the vote helper), whose
+# programs they share: D = 1 with V > D, V > D, and V < D with Q a multiple of 8.
 @pytest.mark.parametrize("ties", [True, False])
 @pytest.mark.parametrize("num_tokens,depth,num_views", [
-    (1, 1, 1), (5, 1, 4), (9, 3, 2), (17, 5, 8), (33, 2, 5), (64, 5, 3)])
+    (1, 1, 1), (5, 1, 6), (9, 3, 2), (17, 5, 8), (6, 2, 5), (40, 5, 4)])
 def test_update_matches_reference_loop(num_tokens, depth, num_views, ties):
   for seed in range(8):
     stream = _stream(seed, num_tokens=num_tokens, num_views=num_views,
@@ -349,18 +353,19 @@ def _random_memory(seed, *, num_tokens, depth, num_frames, ties, steps=3, num_vi
   return memory
 
 
+# The dense-table path gets a tight or a loose bound on the frames, alternately
+# per case (the bound is static: one per case keeps the compiled programs few).
 @pytest.mark.parametrize("ties", [True, False])
-@pytest.mark.parametrize("num_tokens,depth,num_frames,k", [
-    (1, 1, 3, 1), (6, 2, 5, 8), (20, 3, 12, 8), (40, 5, 30, 4), (3, 2, 4, 20),
-    (40, 5, 30, 24)])
-def test_vote_matches_brute_force_ranking(num_tokens, depth, num_frames, k, ties):
+@pytest.mark.parametrize("num_tokens,depth,num_frames,k,loose", [
+    (1, 1, 3, 1, False), (6, 2, 5, 8, True), (20, 3, 12, 8, False), (40, 5, 30, 4, True),
+    (3, 2, 4, 20, False), (40, 5, 30, 24, True)])
+def test_vote_matches_brute_force_ranking(num_tokens, depth, num_frames, k, loose, ties):
+  bound = num_frames + 7 * loose
   for seed in range(8):
     memory = _random_memory(seed, num_tokens=num_tokens, depth=depth,
                             num_frames=num_frames, ties=ties)
     expected = reference_vote(np.asarray(memory.evidence), np.asarray(memory.frames), k)
     np.testing.assert_array_equal(np.asarray(memory_vote(memory, k)), expected)
-    # The dense-table path, with a bound that is tight or loose.
-    bound = num_frames + seed % 2 * 7
     np.testing.assert_array_equal(np.asarray(memory_vote(memory, k, num_frames=bound)),
                                   expected)
 
@@ -381,8 +386,8 @@ def test_vote_handles_large_and_sparse_frame_indices():
   evidence = np.where(frames == EMPTY, 0.0, np.array([[1.0, 2.0], [3.0, 0.0], [9.0, 0.5]]))
   memory = EvidenceMemory(evidence=jnp.asarray(evidence, jnp.float32),
                           frames=jnp.asarray(frames))
-  expected = reference_vote(evidence, frames, 5)
-  np.testing.assert_array_equal(np.asarray(memory_vote(memory, 5)), expected)
+  expected = reference_vote(evidence, frames, 6)  # k = 6 and [3, 2]: the next test's program
+  np.testing.assert_array_equal(np.asarray(memory_vote(memory, 6)), expected)
 
 
 def test_vote_ranks_count_then_mean_then_frame():
@@ -395,7 +400,8 @@ def test_vote_ranks_count_then_mean_then_frame():
 
 
 def test_vote_of_an_empty_memory_is_all_empty():
-  np.testing.assert_array_equal(np.asarray(memory_vote(memory_init(4, 2), 3)), [EMPTY] * 3)
+  # [3, 2] and k = 6: the program of the two tests above.
+  np.testing.assert_array_equal(np.asarray(memory_vote(memory_init(3, 2), 6)), [EMPTY] * 6)
 
 
 @pytest.mark.parametrize("k", [0, -2, 1.5])
@@ -411,7 +417,8 @@ def test_vote_rejects_bad_k(k):
 def test_accumulated_evidence_matches_loop(ties):
   rng = np.random.default_rng(11)
   for seed in range(10):
-    memory = _random_memory(seed, num_tokens=15, depth=3, num_frames=8, ties=ties)
+    # Q = 20, D = 3: the update program of the vote test's (20, 3) memories.
+    memory = _random_memory(seed, num_tokens=20, depth=3, num_frames=8, ties=ties)
     selected = rng.integers(-1, 9, size=5).astype(np.int32)
     expected = reference_accumulated(np.asarray(memory.evidence), np.asarray(memory.frames),
                                      selected)
