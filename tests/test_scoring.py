@@ -68,7 +68,9 @@ def _random_scene(rng, objects, tokens, *, p_occupied=0.5, p_visible=0.5, p_acti
 # ---------------------------------------------------------------- scene gain
 
 
-@given(seed=st.integers(0, 2 ** 32 - 1), objects=st.integers(1, 5),
+# Object and token counts from small sets (one, a few, more): each new shape
+# compiles every eager op again.
+@given(seed=st.integers(0, 2 ** 32 - 1), objects=st.sampled_from([1, 2, 5]),
        tokens=st.sampled_from([1, 3, 8]), p_occupied=st.sampled_from([0.0, 0.2, 0.8, 1.0]))
 def test_scene_gain_matches_loops_and_lies_in_unit_interval(seed, objects, tokens, p_occupied):
   rng = np.random.default_rng(seed)
@@ -79,10 +81,10 @@ def test_scene_gain_matches_loops_and_lies_in_unit_interval(seed, objects, token
   np.testing.assert_allclose(got, reference_scene_gain(*scene), rtol=1e-5, atol=1e-7)
 
 
-@given(seed=st.integers(0, 2 ** 32 - 1), objects=st.integers(1, 5))
+@given(seed=st.integers(0, 2 ** 32 - 1), objects=st.sampled_from([1, 2, 3, 5]))
 def test_scene_gain_is_invariant_to_object_order(seed, objects):
   rng = np.random.default_rng(seed)
-  scene = _random_scene(rng, objects, 6)
+  scene = _random_scene(rng, objects, 8)  # 8 tokens: shapes of the test above
   order = rng.permutation(objects)
   permuted = (scene[0][order], scene[1][order], scene[2][order], scene[3][order])
   np.testing.assert_allclose(float(scoring.scene_information_gain(*permuted)),
@@ -92,7 +94,7 @@ def test_scene_gain_is_invariant_to_object_order(seed, objects):
 @given(seed=st.integers(0, 2 ** 32 - 1))
 def test_scene_gain_of_one_object_is_its_normalized_gain(seed):
   rng = np.random.default_rng(seed)
-  u, vis, occ, _ = _random_scene(rng, 1, 10)
+  u, vis, occ, _ = _random_scene(rng, 1, 8)
   got = float(scoring.scene_information_gain(u, vis, occ, np.array([True])))
   size = occ[0].sum()
   expected = 0.0 if size == 0 else float(np.sum(u[0][vis[0] & occ[0]], dtype=np.float64)) / size
@@ -211,7 +213,7 @@ def test_pose_distance_rejects_bad_input():
 # ---------------------------------------------------------------- exploration factor
 
 
-@given(seed=st.integers(0, 2 ** 32 - 1), acquired=st.integers(0, 5),
+@given(seed=st.integers(0, 2 ** 32 - 1), acquired=st.sampled_from([0, 1, 2, 5]),
        lam=st.floats(0.0, 1.0), ell=st.floats(0.05, 2.0),
        metric=st.sampled_from(["euclidean", "angular"]))
 def test_exploration_matches_loop_reference_and_bounds(seed, acquired, lam, ell, metric):
@@ -313,11 +315,12 @@ def test_exploration_rejects_bad_input(override, match):
 _SCORE_VALUES = st.sampled_from([0.0, 0.5, 1.0, -2.0, math.inf, -math.inf, math.nan])
 
 
-# XLA flushes float32 subnormals to zero on CPU, so they are left out here.
-@given(data=st.lists(st.tuples(_SCORE_VALUES | st.floats(-10, 10, width=32,
-                                                         allow_subnormal=False),
-                               st.booleans()),
-                     min_size=1, max_size=12))
+# XLA flushes float32 subnormals to zero on CPU, so they are left out here. The
+# lengths come from a few sizes (each new one compiles the eager ops again).
+@given(data=st.sampled_from([1, 2, 5, 12]).flatmap(lambda n: st.lists(
+    st.tuples(_SCORE_VALUES | st.floats(-10, 10, width=32, allow_subnormal=False),
+              st.booleans()),
+    min_size=n, max_size=n)))
 def test_greedy_matches_masked_argmax_reference(data):
   scores = np.array([s for s, _ in data], np.float32)
   valid = np.array([v for _, v in data])

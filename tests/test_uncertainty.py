@@ -12,7 +12,9 @@ from matisse_jax.memory import memory_init, memory_update, total_evidence
 from matisse_jax.uncertainty import (evidential_uncertainty, token_information_gain,
                                      view_information_gain)
 
-_shapes = hnp.array_shapes(min_dims=0, max_dims=2, max_side=4)
+# A scalar, a vector and a matrix (with a side of 1): every new shape compiles each
+# eager op again, so a few fixed shapes stand for the ranks 0 to 2.
+_shapes = st.sampled_from([(), (1,), (4,), (3, 1), (2, 4)])
 _evidence = st.floats(0.0, 1e4, width=32)
 _alphas = st.floats(1e-3, 1e3)
 
