@@ -100,8 +100,10 @@ def test_iou_matches_numpy(seed, shape):
     metrics.occupancy_iou(jnp.zeros(4, bool), jnp.zeros(5, bool))
 
 
-@given(st.integers(0, 2 ** 31), st.integers(1, 2), st.sampled_from([3, 6]))
-def test_surface_cells_match_scipy_erosion(seed, batch, grid):
+# (batch, grid) pairs rather than their product: each shape compiles every eager op.
+@given(st.integers(0, 2 ** 31), st.sampled_from([(1, 3), (2, 6)]))
+def test_surface_cells_match_scipy_erosion(seed, sizes):
+  batch, grid = sizes
   rng = np.random.default_rng(seed)
   occupancy = rng.uniform(size=(batch, grid, grid, grid)) < 0.7
   got = np.asarray(metrics.surface_cells(jnp.asarray(occupancy)))
