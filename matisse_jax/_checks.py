@@ -39,13 +39,17 @@ def check_rank(name: str, x, rank: int) -> None:
     raise ValueError(f"{name} must have rank {rank}, got shape {jnp.shape(x)}")
 
 
-def check_shape(name: str, x, shape: Sequence[int | None]) -> None:
-  """Checks ``x.shape`` against ``shape``; ``None`` entries match any size."""
+def check_shape(name: str, x, shape: Sequence[int | str | None]) -> None:
+  """Checks ``x.shape`` against ``shape``; ``None`` and named (str) entries match any size.
+
+  Named entries only label the axis in the message: ``("O", "Q", 3)`` reads
+  ``[O, Q, 3]``.
+  """
   actual = jnp.shape(x)
   if len(actual) != len(shape) or any(
-      want is not None and want != got for want, got in zip(shape, actual)):
-    spec = tuple("*" if s is None else s for s in shape)
-    raise ValueError(f"{name} must have shape {spec}, got {actual}")
+      isinstance(want, int) and want != got for want, got in zip(shape, actual)):
+    spec = ", ".join("*" if s is None else str(s) for s in shape)
+    raise ValueError(f"{name} must have shape [{spec}], got {tuple(actual)}")
 
 
 def check_floating(name: str, x) -> None:

@@ -32,7 +32,24 @@ class Camera:
 
   @property
   def batch_shape(self) -> tuple[int, ...]:
+    """The leading (batch) axes, ``()`` for one camera, ``(N,)`` for a candidate set."""
     return self.world_from_camera.shape[:-2]
+
+  def __len__(self) -> int:
+    if not self.batch_shape:
+      raise TypeError("len() of an unbatched Camera")
+    return self.batch_shape[0]
+
+  def __getitem__(self, index) -> "Camera":
+    """Indexes the batch axes like an array: ``cameras[3]``, ``cameras[mask]``, ``cameras[:8]``.
+
+    ``index`` may be traced (an int array), so ``cameras[view]`` works under ``jit``.
+    """
+    if not self.batch_shape:
+      raise TypeError("an unbatched Camera cannot be indexed; batch it first")
+    return Camera(intrinsics=self.intrinsics[index],
+                  world_from_camera=self.world_from_camera[index], width=self.width,
+                  height=self.height)
 
   @property
   def center(self) -> jax.Array:

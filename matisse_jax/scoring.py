@@ -255,7 +255,8 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
                 occluders=None, max_occupied: int | None = None,
                 buffer_size: int = visibility.DEFAULT_BUFFER_SIZE,
                 splats: int = visibility.DEFAULT_SPLATS,
-                footprint_scale: float = visibility.DEFAULT_FOOTPRINT_SCALE) -> jax.Array:
+                footprint_scale: float = visibility.DEFAULT_FOOTPRINT_SCALE,
+                return_overflow: bool = False):
   """Object-balanced information gain of N candidate cameras (visibility + IG).
 
   Equal to ``scene_information_gain(uncertainty, visible, occupied, active)``
@@ -277,19 +278,30 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
       (interior tokens are never seen first, so dropping them is exact and
       cheaper). Defaults to ``occupied``.
     max_occupied: static bound on the number of occluders (see
-      :func:`~matisse_jax.visible_tokens_batched`).
+      :func:`~matisse_jax.visible_tokens_batched`); default all ``O * Q``
+      tokens, which never drops one. A smaller bound is faster; under ``jit``
+      the occluders past it are dropped (ask for ``return_overflow``).
     buffer_size: static depth-buffer cells per axis.
     splats: static cells rasterized per footprint axis.
     footprint_scale: static scale of the footprint box.
+    return_overflow: static; also return ``overflow``, [] bool, True when the
+      occluders outnumber ``max_occupied`` (the gains then miss tokens).
 
   Returns:
-    [N] float32 scene gain of each camera, in [0, 1] when U is in (0, 1].
+    [N] float32 scene gain of each camera, in [0, 1] when U is in (0, 1]
+    (and ``overflow`` with ``return_overflow``).
+
+  Gradients: the hard visibility is piecewise constant in the camera pose, so
+  ``jax.grad`` of this gain with respect to the cameras is zero almost
+  everywhere (no error, no warning). To optimize a pose, differentiate
+  :func:`~matisse_jax.surrogate_gain` (soft depth and frustum tests) instead;
+  :func:`~matisse_jax.refine_view` does it.
   """
   token_centers = jnp.asarray(token_centers)
   occupied = jnp.asarray(occupied)
   uncertainty = jnp.asarray(uncertainty)
   active = jnp.asarray(active)
-  _checks.check_shape("token_centers", token_centers, (None, None, 3))
+  _checks.check_shape("token_centers", token_centers, ("O", "Q", 3))
   num_objects, num_tokens = token_centers.shape[:2]
   _checks.check_shape("occupied", occupied, (num_objects, num_tokens))
   _checks.check_bool("occupied", occupied)
@@ -310,9 +322,12 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
   visibility.check_camera(cameras, 1)
   visibility.check_visibility_inputs(points, in_buffer, per_point.reshape(-1))
   visibility.check_options(buffer_size, splats, footprint_scale, max_occupied, in_buffer)
-  return _scene_gains(cameras, points, in_buffer, per_point.reshape(-1), occupied,
-                      uncertainty, active, max_occupied=max_occupied,
-                      buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)
+  gains = _scene_gains(cameras, points, in_buffer, per_point.reshape(-1), occupied,
+                       uncertainty, active, max_occupied=max_occupied,
+                       buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)
+  if return_overflow:
+    return gains, visibility.buffer_overflow(in_buffer, max_occupied)
+  return gains
 
 
 @functools.partial(

@@ -204,12 +204,23 @@ def check_visibility_inputs(points, occupied, token_size):
 def check_camera(camera: Camera, batch_rank: int):
   """Checks that ``camera`` is a Camera with ``batch_rank`` batch axes and finite fields."""
   _checks.check_type("camera", camera, Camera)
-  _checks.check_rank("camera.world_from_camera", camera.world_from_camera, 2 + batch_rank)
+  if len(camera.batch_shape) != batch_rank:
+    fix = ("pass a batched Camera (batch shape [N]), or use visible_tokens for one camera"
+           if batch_rank else "pass one camera, e.g. cameras[i]")
+    raise ValueError(f"camera must have {batch_rank} batch axes, got batch shape "
+                     f"{camera.batch_shape}: {fix}")
   _checks.check_rank("camera.intrinsics", camera.intrinsics, 2 + batch_rank)
   if batch_rank and camera.world_from_camera.shape[0] == 0:
     raise ValueError("cameras must hold at least one camera, got an empty candidate set")
   _checks.check_finite("camera.world_from_camera", camera.world_from_camera)
   _checks.check_finite("camera.intrinsics", camera.intrinsics)
+
+
+def buffer_overflow(occupied, max_occupied: int | None) -> jax.Array:
+  """[] bool: more occupied tokens than a depth buffer of ``max_occupied`` holds (jit-able)."""
+  if max_occupied is None:
+    return jnp.asarray(False)
+  return jnp.sum(jnp.asarray(occupied)) > max_occupied
 
 
 def compact_indices(occupied: jax.Array, max_occupied: int | None):

@@ -122,3 +122,28 @@ def test_look_at_is_differentiable_and_the_old_name_is_a_deprecated_alias():
   with pytest.warns(DeprecationWarning, match="look_at"):
     old = refine.look_at_pose(eye, target)
   np.testing.assert_array_equal(old, mj.look_at(eye, target))
+
+
+def test_a_batched_camera_indexes_like_an_array():
+  k = pinhole_intrinsics(32, 32, fov_x_deg=60.0)
+  eyes = jnp.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 2.0]])
+  cameras = make_camera(jnp.broadcast_to(k, (3, 3, 3)), look_at(eyes, jnp.zeros(3)),
+                        width=32, height=32)
+  assert cameras.batch_shape == (3,) and len(cameras) == 3
+  one = cameras[1]
+  assert one.batch_shape == () and (one.width, one.height) == (32, 32)
+  np.testing.assert_array_equal(one.center, eyes[1])
+  np.testing.assert_array_equal(jax.jit(lambda c, i: c[i].center)(cameras, 2), eyes[2])
+  assert cameras[jnp.array([True, False, True])].batch_shape == (2,)
+  with pytest.raises(TypeError, match="unbatched"):
+    one[0]
+
+
+def test_an_unbatched_camera_for_the_batched_function_names_the_fix():
+  k = pinhole_intrinsics(32, 32, fov_x_deg=60.0)
+  camera = make_camera(k, look_at(jnp.array([1.0, 0.0, 0.0]), jnp.zeros(3)), width=32, height=32)
+  with pytest.raises(ValueError, match="use visible_tokens for one camera"):
+    mj.visible_tokens_batched(camera, jnp.zeros((1, 3)), jnp.ones(1, bool), token_size=0.1)
+  with pytest.raises(ValueError, match=r"\[O, Q, 3\]"):
+    mj.scene_gains(camera, jnp.zeros((4, 3)), jnp.ones((1, 4), bool), jnp.ones((1, 4)),
+                   jnp.ones(1, bool), token_size=0.1)

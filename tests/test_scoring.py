@@ -1,5 +1,6 @@
 """Tests for matisse_jax.scoring: scene gain, pose distances, exploration, greedy."""
 
+import functools
 import math
 
 import jax
@@ -10,6 +11,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from matisse_jax import scoring
+from matisse_jax.camera import pinhole_intrinsics
+from matisse_jax.candidates import cameras_looking_at
+from matisse_jax.scoring import scene_gains
 
 # ---------------------------------------------------------------- references
 
@@ -366,3 +370,23 @@ def test_greedy_batched_equals_loop_and_jit_equals_eager():
 def test_greedy_rejects_bad_input(scores, valid, match):
   with pytest.raises(ValueError, match=match):
     scoring.greedy_select(scores, valid)
+
+
+def test_a_too_small_buffer_is_flagged_under_jit():
+  centers = jnp.stack(jnp.meshgrid(*[jnp.arange(4.0) * 0.05] * 3, indexing="ij"), -1)
+  centers = centers.reshape(1, -1, 3)
+  occupied = jnp.ones((1, 64), bool)
+  positions = jnp.array([[1.0, 0.2, 0.3], [0.1, 1.2, 0.1]])
+  cameras = cameras_looking_at(positions, jnp.full(3, 0.075),
+                               intrinsics=pinhole_intrinsics(32, 32, fov_x_deg=60.0),
+                               width=32, height=32)
+
+  @functools.partial(jax.jit, static_argnames="bound")
+  def gains(bound):
+    return scene_gains(cameras, centers, occupied, jnp.ones((1, 64)), jnp.ones(1, bool),
+                       token_size=0.05, max_occupied=bound, return_overflow=True)
+
+  full, fine = gains(64)
+  small, overflow = gains(10)
+  assert not bool(fine) and bool(overflow)
+  assert np.all(np.asarray(small) <= np.asarray(full))
