@@ -59,6 +59,8 @@ from matisse_jax.planning import update_active
 from matisse_jax.refine import ActionSpace
 from matisse_jax.refine import Refinement
 from matisse_jax.refine import action_space
+from matisse_jax.refine import box_action_space
+from matisse_jax.refine import sphere_action_space
 from matisse_jax.refine import refine_view
 from matisse_jax.refine import surrogate_gain
 from matisse_jax.scoring import exploration_factor
@@ -120,6 +122,7 @@ __all__ = (
     "ViewChoice",
     "accumulated_evidence",
     "action_space",
+    "box_action_space",
     "cameras_looking_at",
     "candidate_gains",
     "candidate_scores",
@@ -153,6 +156,7 @@ __all__ = (
     "scene_gains",
     "scene_information_gain",
     "select_view",
+    "sphere_action_space",
     "spherical_cap_positions",
     "surrogate_gain",
     "token_information_gain",

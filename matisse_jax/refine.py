@@ -73,6 +73,7 @@ from matisse_jax.candidates import cameras_looking_at, valid_positions
 from matisse_jax.config import PlannerConfig
 from matisse_jax import scoring
 from matisse_jax.scoring import exploration_factor, scene_gains
+from matisse_jax.planning import PlannerState, PlanningScene
 from matisse_jax.scene_arrays import SceneArrays
 
 KINDS = ("cube", "cap")
@@ -181,6 +182,65 @@ def action_space(scene=None, *, positions=None, target=None, metric: str | None 
       static_upper=jnp.asarray(boxes[:, 1], jnp.float32),
       min_distance=jnp.float32(min_distance),
       kind="cap" if metric == "angular" else "cube")
+
+
+def _boxes(static_boxes) -> np.ndarray:
+  boxes = np.zeros((0, 2, 3)) if static_boxes is None else static_boxes
+  return np.asarray(boxes, np.float64).reshape(-1, 2, 3)
+
+
+def sphere_action_space(center, radius, *, axis=(0.0, 0.0, 1.0), max_polar_deg=180.0,
+                        static_boxes=None, min_distance=0.0) -> ActionSpace:
+  """Camera centres on a sphere (or a cap of it) around ``center``, looking at it.
+
+  Args:
+    center: [3] the sphere's centre, the point the cameras look at.
+    radius: the sphere's radius (> 0, metres).
+    axis: [3] the cap's pole (normalized here).
+    max_polar_deg: the widest angle from ``axis`` (180: the whole sphere).
+    static_boxes: optional [K, 2, 3] static obstacle boxes (lower, upper).
+    min_distance: clearance from every obstacle (metres).
+
+  Returns:
+    An :class:`ActionSpace` of kind ``"cap"``.
+  """
+  axis = np.asarray(axis, np.float64)
+  if axis.shape != (3,) or not np.linalg.norm(axis) > 0:
+    raise ValueError(f"axis must be a non-zero [3] vector, got {axis}")
+  if not float(radius) > 0:
+    raise ValueError(f"radius must be > 0, got {radius}")
+  if not 0.0 < float(max_polar_deg) <= 180.0:
+    raise ValueError(f"max_polar_deg must lie in (0, 180], got {max_polar_deg}")
+  boxes = _boxes(static_boxes)
+  return ActionSpace(
+      center=jnp.asarray(center, jnp.float32), lower=jnp.asarray(center, jnp.float32),
+      upper=jnp.asarray(center, jnp.float32), radius=jnp.float32(radius),
+      axis=jnp.asarray(axis / np.linalg.norm(axis), jnp.float32),
+      cos_max=jnp.float32(np.cos(np.deg2rad(float(max_polar_deg)))),
+      static_lower=jnp.asarray(boxes[:, 0], jnp.float32),
+      static_upper=jnp.asarray(boxes[:, 1], jnp.float32),
+      min_distance=jnp.float32(min_distance), kind="cap")
+
+
+def box_action_space(lower, upper, *, center, static_boxes=None,
+                     min_distance=0.0) -> ActionSpace:
+  """Camera centres in the axis-aligned box ``[lower, upper]``, looking at ``center``.
+
+  Returns:
+    An :class:`ActionSpace` of kind ``"cube"``.
+  """
+  lower, upper = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
+  if lower.shape != (3,) or upper.shape != (3,) or np.any(lower > upper):
+    raise ValueError(f"lower and upper must be [3] corners with lower <= upper, got "
+                     f"{lower} and {upper}")
+  boxes = _boxes(static_boxes)
+  return ActionSpace(
+      center=jnp.asarray(center, jnp.float32), lower=jnp.asarray(lower, jnp.float32),
+      upper=jnp.asarray(upper, jnp.float32), radius=jnp.float32(0.0),
+      axis=jnp.asarray((0.0, 0.0, 1.0), jnp.float32), cos_max=jnp.float32(-1.0),
+      static_lower=jnp.asarray(boxes[:, 0], jnp.float32),
+      static_upper=jnp.asarray(boxes[:, 1], jnp.float32),
+      min_distance=jnp.float32(min_distance), kind="cube")
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -500,7 +560,7 @@ def feasible(space: ActionSpace, positions, token_centers, token_size, obstacles
 
 
 def _check_state(arrays, occupied, uncertainty, active):
-  _checks.check_type("arrays", arrays, SceneArrays)
+  _checks.check_type("scene", arrays, (PlanningScene, SceneArrays))
   occupied = jnp.asarray(occupied)
   uncertainty = jnp.asarray(uncertainty)
   active = jnp.asarray(active)
@@ -531,8 +591,9 @@ def _max_occupied(arrays, max_occupied):
   return _checks.check_static_int("max_occupied", max_occupied, minimum=1)
 
 
-def refine_view(arrays: SceneArrays, occupied, uncertainty, active, acquired, acquired_mask,
-                start, *, config: PlannerConfig, space: ActionSpace, obstacles=None,
+def refine_view(scene, *positional, start=None, state=None, occupied=None, uncertainty=None,
+                active=None, acquired=None, acquired_mask=None, config: PlannerConfig,
+                space: ActionSpace, obstacles=None,
                 steps: int = DEFAULT_STEPS, learning_rate=DEFAULT_LEARNING_RATE,
                 depth_temperature=DEFAULT_DEPTH_TEMPERATURE, depth_offset=DEFAULT_DEPTH_OFFSET,
                 pixel_temperature=DEFAULT_PIXEL_TEMPERATURE,
@@ -543,14 +604,24 @@ def refine_view(arrays: SceneArrays, occupied, uncertainty, active, acquired, ac
   greedy or receding horizon) must satisfy the constraints; it is returned
   unless a refined iterate has a strictly higher true score.
 
+  Give the planner's situation either as one ``state`` or as the five
+  keyword arrays ``occupied``, ``uncertainty``, ``active``, ``acquired`` and
+  ``acquired_mask``. (The positional form ``refine_view(scene, occupied,
+  uncertainty, active, acquired, acquired_mask, start, ...)`` is deprecated.)
+
   Args:
-    arrays: the scene's :class:`~matisse_jax.sim.SceneArrays`.
+    scene: a :class:`~matisse_jax.PlanningScene` (your own cameras' intrinsics
+      and image size, tokens, target and metric) or a
+      :class:`~matisse_jax.SceneArrays`.
+    start: [3] camera centre to start from.
+    state: a :class:`~matisse_jax.PlannerState`: its token occupancy, its
+      evidential uncertainty under ``config.alpha``, its active objects and
+      the poses it took.
     occupied: [O, Q] bool token occupancy of the current reconstruction.
     uncertainty: [O, Q] evidential uncertainty ``U`` of the current memory.
     active: [O] bool objects still reconstructed.
     acquired: [S, 3] poses acquired so far (rows with a False mask ignored).
     acquired_mask: [S] bool.
-    start: [3] camera centre to start from.
     config: :class:`~matisse_jax.PlannerConfig` (``lam``, ``ell``; scalar
       leaves, ``vmap`` over batched ones).
     space: the :class:`ActionSpace` (:func:`action_space` of the scene).
@@ -567,14 +638,31 @@ def refine_view(arrays: SceneArrays, occupied, uncertainty, active, acquired, ac
   Returns:
     A :class:`Refinement`.
   """
+  arrays = scene
+  _checks.check_type("config", config, PlannerConfig)
+  if positional:
+    if len(positional) != 6 or state is not None:
+      raise ValueError("refine_view takes the scene positionally and the rest by keyword "
+                       "(state=... or occupied=..., uncertainty=..., ...), and start=...")
+    warnings.warn("refine_view(scene, occupied, uncertainty, active, acquired, acquired_mask, "
+                  "start) is deprecated: pass state= (or the arrays by keyword) and start=",
+                  DeprecationWarning, stacklevel=2)
+    occupied, uncertainty, active, acquired, acquired_mask, start = positional
+  if state is not None:
+    _checks.check_type("state", state, PlannerState)
+    if any(x is not None for x in (occupied, uncertainty, active, acquired, acquired_mask)):
+      raise ValueError("pass either state or the arrays (occupied, uncertainty, ...), not both")
+    occupied = planning.token_occupancy(state, arrays)
+    uncertainty = planning.evidential_token_uncertainty(state, config)
+    active, acquired, acquired_mask = state.active, state.poses, state.taken
+  if start is None or any(x is None for x in (occupied, uncertainty, active, acquired,
+                                              acquired_mask)):
+    raise ValueError("refine_view needs start= and either state= or all of occupied, "
+                     "uncertainty, active, acquired and acquired_mask")
   occupied, uncertainty, active = _check_state(arrays, occupied, uncertainty, active)
   acquired, acquired_mask = _check_acquired(acquired, acquired_mask)
-  _checks.check_type("config", config, PlannerConfig)
   _checks.check_type("space", space, ActionSpace)
   _checks.check_choice("space.kind", space.kind, KINDS)
-  if (space.kind == "cap") != (arrays.metric == "angular"):
-    raise ValueError(f"space.kind {space.kind!r} does not fit the scene's metric "
-                     f"{arrays.metric!r} (cap: angular, cube: euclidean)")
   start = jnp.asarray(start)
   _checks.check_floating("start", start)
   _checks.check_shape("start", start, (3,))

@@ -3,7 +3,6 @@
 against a NumPy loop, the constraints after refinement (cube and cap),
 refinement never lowering the true score, vmap over starts, bad input."""
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -230,8 +229,9 @@ def test_refinement_keeps_the_constraints_and_never_lowers_the_true_score(case, 
   start = next(s for s in _random_start(scene, rng) if _feasible_numpy(space, s, arrays, occupied))
   acquired, mask = _acquired(arrays, first)
   config = _config(arrays, lam)
-  result = refine.refine_view(arrays, occupied, uncertainty, active, acquired, mask,
-                              start, config=config, space=space, steps=STEPS)
+  result = refine.refine_view(arrays, occupied=occupied, uncertainty=uncertainty, active=active,
+                              acquired=acquired, acquired_mask=mask, start=start,
+                              config=config, space=space, steps=STEPS)
   position = np.asarray(result.position)
   assert _feasible_numpy(space, position, arrays, occupied)
   # The camera sits at the position and looks at the target.
@@ -271,9 +271,11 @@ def test_refinement_improves_some_views_of_a_simple_scene():
   valid = _valid(arrays)
   occupied, uncertainty = _state(arrays, int(valid[0]))
   acquired, mask = _acquired(arrays, int(valid[0]))
-  kept = [bool(refine.refine_view(arrays, occupied, uncertainty, jnp.ones(1, bool), acquired,
-                                  mask, arrays.positions[v], config=_config(arrays),
-                                  space=refine.action_space(scene), steps=STEPS).kept)
+  kept = [bool(refine.refine_view(arrays, occupied=occupied, uncertainty=uncertainty,
+                                  active=jnp.ones(1, bool), acquired=acquired,
+                                  acquired_mask=mask, start=arrays.positions[v],
+                                  config=_config(arrays), space=refine.action_space(scene),
+                                  steps=STEPS).kept)
           for v in valid[1:6]]
   assert any(kept)
 
@@ -285,8 +287,11 @@ def test_vmap_over_starts_equals_a_loop():
   acquired, mask = _acquired(arrays, int(valid[0]))
   space, config = refine.action_space(scene), _config(arrays)
   starts = arrays.positions[valid[1:3]]
-  run = functools.partial(refine.refine_view, arrays, occupied, uncertainty, jnp.ones(1, bool),
-                          acquired, mask, config=config, space=space, steps=STEPS)
+  def run(start):
+    return refine.refine_view(arrays, occupied=occupied, uncertainty=uncertainty,
+                              active=jnp.ones(1, bool), acquired=acquired, acquired_mask=mask,
+                              start=start, config=config, space=space, steps=STEPS)
+
   batched = jax.vmap(run)(starts)
   for i in range(2):
     single = run(starts[i])
@@ -319,20 +324,40 @@ def test_bad_arguments_raise():
   occupied, uncertainty = _state(arrays, int(valid[0]))
   active = jnp.ones(1, bool)
   space, config = refine.action_space(scene), _config(arrays)
-  args = (arrays, occupied, uncertainty, active, jnp.zeros((1, 3)), jnp.zeros(1, bool))
+  kwargs = dict(occupied=occupied, uncertainty=uncertainty, active=active,
+                acquired=jnp.zeros((1, 3)), acquired_mask=jnp.zeros(1, bool), config=config)
   with pytest.raises(ValueError, match="start"):
-    refine.refine_view(*args, jnp.zeros(2), config=config, space=space)
+    refine.refine_view(arrays, start=jnp.zeros(2), space=space, **kwargs)
   with pytest.raises(ValueError, match="steps"):
-    refine.refine_view(*args, arrays.positions[1], config=config, space=space, steps=0)
+    refine.refine_view(arrays, start=arrays.positions[1], space=space, steps=0, **kwargs)
   with pytest.raises(ValueError, match="space"):
-    refine.refine_view(*args, arrays.positions[1], config=config,
-                       space=refine.action_space(_tabletop()[0]))
+    refine.refine_view(arrays, start=arrays.positions[1], space=None, **kwargs)
   with pytest.raises(ValueError, match="occupied"):
-    refine.refine_view(arrays, occupied[0], uncertainty, active, jnp.zeros((1, 3)),
-                       jnp.zeros(1, bool), arrays.positions[1], config=config, space=space)
+    refine.refine_view(arrays, start=arrays.positions[1], space=space,
+                       **dict(kwargs, occupied=occupied[0]))
+  with pytest.raises(ValueError, match="either state"):
+    refine.refine_view(arrays, start=arrays.positions[1], space=space,
+                       state=mj.init_state(arrays, memory_depth=2, budget=2), **kwargs)
   with pytest.raises(ValueError, match="depth_temperature"):
     refine.surrogate_gain(arrays.positions[1], arrays, occupied, uncertainty, active,
                           depth_temperature=0.0)
   with pytest.raises(ValueError, match="learning_rate"):
-    refine.refine_view(*args, arrays.positions[1], config=config, space=space,
-                       learning_rate=-1.0)
+    refine.refine_view(arrays, start=arrays.positions[1], space=space, learning_rate=-1.0,
+                       **kwargs)
+  with pytest.warns(DeprecationWarning, match="positional|deprecated"):
+    refine.refine_view(arrays, occupied, uncertainty, active, jnp.zeros((1, 3)),
+                       jnp.zeros(1, bool), arrays.positions[int(valid[1])], config=config,
+                       space=space, steps=1)
+
+
+def test_a_sphere_action_space_keeps_the_radius():
+  space = mj.sphere_action_space(jnp.zeros(3), 1.2)
+  rng = np.random.default_rng(0)
+  for point in rng.normal(size=(20, 3)) * 2:
+    projected = np.asarray(refine.project_to_space(space, jnp.asarray(point, jnp.float32)))
+    assert abs(np.linalg.norm(projected) - 1.2) < 1e-5
+  box = mj.box_action_space(-np.ones(3), np.ones(3), center=np.zeros(3))
+  np.testing.assert_allclose(refine.project_to_space(box, jnp.array([2.0, 0.5, -3.0])),
+                             [1.0, 0.5, -1.0])
+  with pytest.raises(ValueError, match="radius"):
+    mj.sphere_action_space(jnp.zeros(3), 0.0)
