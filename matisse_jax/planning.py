@@ -116,6 +116,11 @@ class PlanningScene:
       return jnp.ones(self.num_objects, bool)
     return jnp.asarray(self.object_mask)
 
+  @property
+  def planning_scene(self) -> "PlanningScene":
+    """Itself (as ``SceneArrays.planning_scene``)."""
+    return self
+
 
 @functools.partial(jax.tree_util.register_dataclass)
 @dataclasses.dataclass(frozen=True)
