@@ -65,12 +65,17 @@ class EvidenceMemory:
     return self.frames != self.EMPTY
 
 
-def memory_init(num_tokens: int, depth: int) -> EvidenceMemory:
+def memory_init(num_tokens: int, depth: int, dtype=jnp.float32) -> EvidenceMemory:
   """An empty memory.
+
+  The memory keeps the float dtype it is made with: :func:`memory_update`
+  casts new evidence to it, so a memory carried through ``lax.scan`` never
+  changes dtype (see docs/api.md, "Dtypes").
 
   Args:
     num_tokens: Q, the number of tokens (>= 1).
     depth: D, the number of slots per token (>= 1; Stream3D uses 5).
+    dtype: the evidence dtype, float32 (default) or, with x64 on, float64.
 
   Returns:
     An :class:`EvidenceMemory` with evidence [Q, D] zeros and frames [Q, D]
@@ -78,8 +83,10 @@ def memory_init(num_tokens: int, depth: int) -> EvidenceMemory:
   """
   num_tokens = _checks.check_static_int("num_tokens", num_tokens, minimum=1)
   depth = _checks.check_static_int("depth", depth, minimum=1)
+  if not jnp.issubdtype(dtype, jnp.floating):
+    raise ValueError(f"dtype must be a floating dtype, got {dtype}")
   return EvidenceMemory(
-      evidence=jnp.zeros((num_tokens, depth), jnp.float32),
+      evidence=jnp.zeros((num_tokens, depth), dtype),
       frames=jnp.full((num_tokens, depth), EvidenceMemory.EMPTY, jnp.int32))
 
 

@@ -248,6 +248,7 @@ def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
   take = ~state.done & (view >= 0)
   index = jnp.maximum(view, 0).astype(jnp.int32)
   update = state.active & take
+  evidence = jnp.asarray(evidence, state.memory.evidence.dtype)
   new_memory = jax.vmap(_memory_update, in_axes=(0, 0, None))(
       state.memory, evidence[:, None, :], jnp.reshape(index, (1,)))
   memory = jax.tree_util.tree_map(

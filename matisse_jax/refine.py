@@ -413,7 +413,7 @@ def surrogate_gain(position, arrays: SceneArrays, occupied, uncertainty, active,
 
   The camera at ``position`` looks at ``arrays.target`` with the candidates'
   intrinsics. Differentiable in ``position`` (``jax.grad``); float64 inputs
-  under ``jax.experimental.enable_x64`` give a float64 result.
+  under ``jax.enable_x64(True)`` give a float64 result.
 
   Args:
     position: [3] camera centre.

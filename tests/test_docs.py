@@ -21,9 +21,10 @@ def test_no_file_points_outside_the_repository():
   assert not offenders
 
 
-def test_the_readme_code_blocks_run(tmp_path):
-  blocks = python_blocks(ROOT / "README.md")
-  assert blocks, "the README has an API example"
+def test_the_code_blocks_of_the_readme_and_the_docs_run(tmp_path):
+  blocks = [code for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+            for code in python_blocks(path)]
+  assert len(python_blocks(ROOT / "README.md")) >= 1, "the README has an API example"
   for number, code in enumerate(blocks):
     script = tmp_path / f"block_{number}.py"
     script.write_text(code)
