@@ -286,7 +286,7 @@ def token_occupancy(state: PlannerState, scene: PlanningScene) -> jax.Array:
 
 
 def evidential_token_uncertainty(state: PlannerState, config: PlannerConfig) -> jax.Array:
-  """[O, Q] evidential uncertainty ``U = 1 / (1 + E / alpha)`` of the memories (Eq. 6)."""
+  """[O, Q] evidential uncertainty ``U = 1 / (1 + E / alpha)`` of the memories (Eq. 5)."""
   return evidential_uncertainty(retained_evidence(state.memory), config.alpha)
 
 
@@ -313,7 +313,7 @@ def visible_uncertainty_gains(scene: PlanningScene, occupied, uncertainty, activ
 
 
 def evidential_gains(state, scene, config, *, max_occupied):
-  """Matisse's gain: visible evidential uncertainty (Eq. 7-8)."""
+  """Matisse's gain: the object-balanced sum of ``U`` over the visible tokens (Eq. 7)."""
   return visible_uncertainty_gains(scene, token_occupancy(state, scene),
                                    evidential_token_uncertainty(state, config), state.active,
                                    max_occupied=max_occupied)
@@ -434,7 +434,7 @@ def candidate_gains(state: PlannerState, scene: PlanningScene, config: PlannerCo
 
 
 def exploration(state: PlannerState, scene: PlanningScene, config: PlannerConfig) -> jax.Array:
-  """[N] exploration factor ``w(c; S)`` of every candidate given the poses taken (Eq. 9)."""
+  """[N] exploration factor ``w(c; S)`` of every candidate, given the poses taken."""
   return scoring._exploration_factor(scene.positions, state.poses, state.taken, lam=config.lam,
                                      ell=config.ell, metric=scene.metric, center=scene.target)
 

@@ -32,7 +32,7 @@ def _leading_shapes(**arrays) -> tuple[int, ...]:
 
 
 def scene_information_gain(uncertainty, visible, occupied, active) -> jax.Array:
-  """Object-balanced approximate information gain of a view.
+  """Object-balanced gain: per object ``U`` summed over its visible tokens / ``|Q_i|``, averaged.
 
   Per object ``i``, ``IG_i = sum_{q occupied and visible} U_i[q] / |Q_i|``
   with ``|Q_i|`` the number of occupied tokens of object ``i``; the scene
@@ -257,7 +257,7 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
                 splats: int = visibility.DEFAULT_SPLATS,
                 footprint_scale: float = visibility.DEFAULT_FOOTPRINT_SCALE,
                 return_overflow: bool = False):
-  """Object-balanced information gain of N candidate cameras (visibility + IG).
+  """:func:`scene_information_gain` of N candidate cameras, their visibility included.
 
   Equal to ``scene_information_gain(uncertainty, visible, occupied, active)``
   with ``visible`` from :func:`~matisse_jax.visible_tokens_batched`, but
