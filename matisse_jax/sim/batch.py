@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from matisse_jax import _checks
 from matisse_jax.scene_arrays import SceneArrays
 
 # Fields with the object axis, and the axis it is on.
@@ -40,8 +41,7 @@ _ZERO_PADDED = ("evidence", "free_bits", "observed", "true_occupancy")
 
 
 def _check_arrays(name, arrays):
-  if not isinstance(arrays, SceneArrays):
-    raise ValueError(f"{name} must be a SceneArrays, got {type(arrays).__name__}")
+  _checks.check_type(name, arrays, SceneArrays)
   if np.ndim(arrays.valid) != 1:
     raise ValueError(f"{name} must be one unbatched scene, got valid of shape "
                      f"{np.shape(arrays.valid)}")

@@ -14,6 +14,8 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
+from matisse_jax import _checks
+
 
 @dataclasses.dataclass(frozen=True)
 class VoxelizedObject:
@@ -191,7 +193,7 @@ def voxelize(mesh: trimesh.Trimesh, *, grid_size: int = 64, token_grid: int = 16
     occupancy = _surface_cells(mesh, origin, pitch, grid_size)
     occupancy = ndimage.binary_fill_holes(occupancy)
   else:
-    raise ValueError(f"method must be one of {VOXELIZE_METHODS}, got {method!r}")
+    _checks.check_choice("method", method, VOXELIZE_METHODS)
 
   pool = grid_size // token_grid
   token_occupancy = occupancy.reshape(token_grid, pool, token_grid, pool, token_grid,

@@ -1,0 +1,123 @@
+"""The public planning step: a user's own loop, a registered planner, observe's rules."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import matisse_jax as mj
+from tests._fixtures import object_case
+
+BUDGET = 4
+
+
+def _arrays():
+  return object_case()[1]
+
+
+def _config(**overrides):
+  return mj.planner_config(**dict(dict(tau_occ=0.0, horizon=2, budget=BUDGET), **overrides))
+
+
+def _first(arrays):
+  return int(np.flatnonzero(np.asarray(arrays.valid))[0])
+
+
+def _own_loop(arrays, config, planner):
+  """A user's host loop over the public sub-steps, with the precomputed observations."""
+  state = mj.init_state(arrays, memory_depth=config.memory_depth, budget=config.budget)
+  view = jnp.int32(_first(arrays))
+  occluders = 0
+  while True:
+    state = mj.observe(state, view, arrays.evidence[view],
+                       mj.carve(state.occupancy, arrays.free_bits[view]),
+                       pose=arrays.positions[view], tau_occ=config.tau_occ,
+                       occluders=occluders)
+    if bool(state.done):
+      return state
+    choice = mj.select_view(state, arrays, config, planner=planner,
+                            max_occupied=arrays.num_objects * arrays.num_tokens)
+    view, occluders = jnp.maximum(choice.view, 0), choice.occluders
+    if int(choice.view) < 0:
+      return state
+
+
+@pytest.mark.parametrize("planner", ["matisse-g", "occupancy-f"])
+def test_a_users_own_loop_equals_run_episode(planner):
+  arrays, config = _arrays(), _config()
+  state = _own_loop(arrays, config, planner)
+  result = mj.run_episode(arrays, config, initial_view=_first(arrays), planner=planner)
+  np.testing.assert_array_equal(state.views, result.views)
+  np.testing.assert_array_equal(state.occupancy, result.carved)
+  np.testing.assert_array_equal(state.memory.evidence, result.memory.evidence)
+
+
+def test_a_registered_planner_runs_everywhere_by_name():
+  arrays, config = _arrays(), _config()
+
+  def farthest_gains(state, scene, config, *, max_occupied):
+    del config, max_occupied
+    return jnp.linalg.norm(scene.positions - scene.target, axis=-1), jnp.int32(0)
+
+  name = "test-farthest"
+  if name not in mj.PLANNERS:
+    mj.register_planner(name, mj.Planner(farthest_gains, explore=False, search="greedy"))
+  with pytest.raises(ValueError, match="already registered"):
+    mj.register_planner(name, mj.Planner(farthest_gains, explore=False, search="greedy"))
+  result = mj.run_episode(arrays, config, initial_view=_first(arrays), planner=name)
+  # The reference: the farthest valid unvisited candidates, in order (ties: smallest index).
+  distance = np.linalg.norm(np.asarray(arrays.positions - arrays.target), axis=-1)
+  visited, expected = {_first(arrays)}, [_first(arrays)]
+  for _ in range(BUDGET - 1):
+    allowed = np.asarray(arrays.valid) & ~np.isin(np.arange(arrays.num_candidates), list(visited))
+    best = int(np.flatnonzero(allowed & (distance == distance[allowed].max()))[0])
+    visited.add(best)
+    expected.append(best)
+  np.testing.assert_array_equal(result.views, expected)
+
+
+def test_bad_planner_entries_are_refused():
+  with pytest.raises(ValueError, match="search"):
+    mj.register_planner("x-bad", mj.Planner(None, explore=False, search="annealing"))
+  with pytest.raises(ValueError, match="gains must be None"):
+    mj.register_planner("x-bad", mj.Planner(None, explore=False, search="greedy"))
+
+
+def test_observe_freezes_only_after_a_previous_reconstruction_and_ignores_minus_one():
+  arrays = _arrays()
+  state = mj.init_state(arrays, memory_depth=2, budget=3)
+  same = state.occupancy  # a view that changes nothing: Delta = 0
+  evidence = jnp.ones((arrays.num_objects, arrays.num_tokens))
+  first = mj.observe(state, jnp.int32(0), evidence, same, pose=jnp.zeros(3), tau_occ=0.5)
+  assert bool(first.active.all()) and int(first.step) == 1  # no previous: never freezes
+  second = mj.observe(first, jnp.int32(1), evidence, same, pose=jnp.ones(3), tau_occ=0.5)
+  assert not bool(second.active.any()) and bool(second.done)  # Delta 0 < tau: frozen
+  np.testing.assert_array_equal(second.views, [0, 1, -1])
+  np.testing.assert_array_equal(second.poses[1], np.ones(3))
+  none = mj.observe(first, jnp.int32(-1), evidence, same, pose=jnp.ones(3), tau_occ=0.5)
+  assert bool(none.done) and int(none.step) == 1
+  np.testing.assert_array_equal(none.views, first.views)
+  # A finished state changes nothing more.
+  after = mj.observe(second, jnp.int32(2), evidence, ~same, pose=jnp.ones(3), tau_occ=0.5)
+  np.testing.assert_array_equal(after.views, second.views)
+  np.testing.assert_array_equal(after.occupancy, second.occupancy)
+
+
+def test_the_planning_step_is_jittable_and_vmaps_over_configurations():
+  arrays, config = _arrays(), _config()
+  state = mj.init_state(arrays, memory_depth=config.memory_depth, budget=config.budget)
+  first = _first(arrays)
+  state = mj.observe(state, jnp.int32(first), arrays.evidence[first],
+                     mj.carve(state.occupancy, arrays.free_bits[first]),
+                     pose=arrays.positions[first], tau_occ=0.0)
+  lams = jnp.array([0.0, 0.5, 1.0])
+  configs = mj.planner_config(lam=lams, alpha=jnp.ones(3), ell=jnp.full(3, 0.5),
+                              gamma=jnp.full(3, 0.9), tau_occ=jnp.zeros(3), budget=BUDGET,
+                              horizon=2)
+  select = jax.jit(jax.vmap(lambda c: mj.select_view(
+      state, arrays, c, planner="matisse-g", max_occupied=arrays.num_tokens).view))
+  views = np.asarray(select(configs))
+  for lam, view in zip(np.asarray(lams), views):
+    single = mj.select_view(state, arrays, _config(lam=float(lam)), planner="matisse-g",
+                            max_occupied=arrays.num_tokens)
+    assert int(single.view) == int(view)
