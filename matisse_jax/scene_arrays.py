@@ -30,12 +30,13 @@ import numpy as np
 from matisse_jax import _checks
 from matisse_jax.camera import Camera
 from matisse_jax.planning import PlanningScene
+from matisse_jax.planning import SceneSizes
 from matisse_jax import occupancy
 
 
 @functools.partial(jax.tree_util.register_dataclass)
 @dataclasses.dataclass(frozen=True)
-class SceneArrays:
+class SceneArrays(SceneSizes):
   """Precomputed candidate observations of one scene (a pytree of jnp arrays).
 
   N candidates, O objects, Q = T^3 tokens per object, G^3 cells per object,
@@ -87,29 +88,6 @@ class SceneArrays:
   grid_size: int = dataclasses.field(metadata=dict(static=True))
   token_grid: int = dataclasses.field(metadata=dict(static=True))
   object_mask: jax.Array | None = None  # [O]
-
-  @property
-  def num_candidates(self) -> int:
-    return self.positions.shape[0]
-
-  @property
-  def num_objects(self) -> int:
-    return self.token_centers.shape[0]
-
-  @property
-  def num_tokens(self) -> int:
-    return self.token_grid ** 3
-
-  @property
-  def num_cells(self) -> int:
-    return self.grid_size ** 3
-
-  @property
-  def real_objects(self) -> jax.Array:
-    """[O] bool, the real (not padded) objects."""
-    if self.object_mask is None:
-      return jnp.ones(self.num_objects, bool)
-    return jnp.asarray(self.object_mask)
 
   @property
   def planning_scene(self) -> PlanningScene:
