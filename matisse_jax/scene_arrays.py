@@ -61,7 +61,9 @@ class SceneArrays(SceneSizes):
     object_centers: [O, 3] float32 centres of the canonical cubes.
     target: [3] float32 the point the cameras look at (the centre of the
       angular pose distance).
-    ell: [] float32 exploration length scale (metres or radians).
+    ell: [] float32 the setting's paper length scale (metres or radians), a
+      default for ``PlannerConfig.ell`` (``app.evaluation.scene_config``); the
+      planner itself reads ``config.ell`` only.
     metric: static pose distance, ``"euclidean"`` or ``"angular"``.
     grid_size: static G.
     token_grid: static T.
