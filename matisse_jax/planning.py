@@ -250,8 +250,10 @@ def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
   Returns:
     The next :class:`PlannerState`.
   """
+  view = jnp.asarray(view, jnp.int32)
+  occupancy = jnp.asarray(occupancy, bool)
   take = ~state.done & (view >= 0)
-  index = jnp.maximum(view, 0).astype(jnp.int32)
+  index = jnp.maximum(view, 0)
   update = state.active & take
   evidence = jnp.asarray(evidence, state.memory.evidence.dtype)
   new_memory = jax.vmap(_memory_update, in_axes=(0, 0, None))(
@@ -275,7 +277,7 @@ def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
       acquired=state.acquired.at[index].set(state.acquired[index] | take),
       poses=record(state.poses, jnp.asarray(pose, jnp.float32)), active=active, step=step,
       done=state.done | ~take | ~jnp.any(active) | (step >= state.budget),
-      views=record(state.views, view.astype(jnp.int32)), deltas=record(state.deltas, delta),
+      views=record(state.views, view), deltas=record(state.deltas, delta),
       updated=record(state.updated, update),
       max_occluders=jnp.maximum(state.max_occluders,
                                 jnp.where(state.done, 0, occluders).astype(jnp.int32)))
