@@ -274,7 +274,8 @@ def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
                            max_occupied: int | None = None,
                            buffer_size: int = DEFAULT_BUFFER_SIZE,
                            splats: int = DEFAULT_SPLATS,
-                           footprint_scale: float = DEFAULT_FOOTPRINT_SCALE) -> jax.Array:
+                           footprint_scale: float = DEFAULT_FOOTPRINT_SCALE,
+                           return_overflow: bool = False):
   """Visibility of the tokens from N cameras at once.
 
   The occupied tokens are compacted once and the one-camera kernel is vmapped
@@ -293,18 +294,24 @@ def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
     buffer_size: static depth-buffer cells per axis.
     splats: static cells rasterized per footprint axis.
     footprint_scale: static scale of the footprint box.
+    return_overflow: static; also return ``overflow``, [] bool, True when more
+      tokens are occupied than ``max_occupied`` (under ``jit`` the excess
+      ones were dropped).
 
   Returns:
-    [N, P] bool visibility.
+    [N, P] bool visibility (and ``overflow`` with ``return_overflow``).
   """
   check_camera(cameras, 1)
   points = jnp.asarray(points)
   occupied = jnp.asarray(occupied)
   check_visibility_inputs(points, occupied, token_size)
   check_options(buffer_size, splats, footprint_scale, max_occupied, occupied)
-  return _visible_tokens_batched(cameras, points, occupied, token_size,
-                                 max_occupied=max_occupied, buffer_size=buffer_size,
-                                 splats=splats, footprint_scale=footprint_scale)
+  visible = _visible_tokens_batched(cameras, points, occupied, token_size,
+                                    max_occupied=max_occupied, buffer_size=buffer_size,
+                                    splats=splats, footprint_scale=footprint_scale)
+  if return_overflow:
+    return visible, buffer_overflow(occupied, max_occupied)
+  return visible
 
 
 def visible_tokens(camera: Camera, points, occupied, *, token_size,

@@ -14,6 +14,7 @@ from matisse_jax import scoring
 from matisse_jax.camera import pinhole_intrinsics
 from matisse_jax.candidates import cameras_looking_at
 from matisse_jax.scoring import scene_gains
+from matisse_jax.visibility import visible_tokens_batched
 
 # ---------------------------------------------------------------- references
 
@@ -390,3 +391,7 @@ def test_a_too_small_buffer_is_flagged_under_jit():
   small, overflow = gains(10)
   assert not bool(fine) and bool(overflow)
   assert np.all(np.asarray(small) <= np.asarray(full))
+  visible, overflow = jax.jit(lambda o: visible_tokens_batched(
+      cameras, centers[0], o, token_size=0.05, max_occupied=10, return_overflow=True))(
+          occupied[0])
+  assert bool(overflow) and visible.shape == (2, 64)
