@@ -141,7 +141,7 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> jax.Array:
   Returns:
     [..., 4, 4] rigid transforms, float32 (or the dtype of a float64 ``eye``
     when x64 is enabled). Differentiable in ``eye`` and ``target`` (also at
-    the up-vector fallback).
+    the up-vector fallback) wherever they differ.
   """
   dtype = jnp.float64 if jnp.result_type(eye) == jnp.float64 else jnp.float32
   eye = jnp.asarray(eye, dtype)
@@ -157,10 +157,15 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> jax.Array:
   return _look_at(*jnp.broadcast_arrays(eye, target, up))
 
 
-def _look_at(eye, target, up) -> jax.Array:
-  """:func:`look_at` without checks, on broadcast [..., 3] arrays of one dtype."""
+def _look_at(eye, target, up, normalize=None) -> jax.Array:
+  """:func:`look_at` without checks, on broadcast [..., 3] arrays of one dtype.
+
+  ``normalize`` replaces the unit-vector map (refinement passes one whose
+  gradient is finite at 0).
+  """
+  _normalize_ = _normalize if normalize is None else normalize
   dtype = eye.dtype
-  forward = _normalize(target - eye)
+  forward = _normalize_(target - eye)
   right = jnp.cross(forward, up)
   # Fall back to another up axis where `up` is (anti)parallel to `forward`.
   fallback = jnp.cross(forward, jnp.broadcast_to(jnp.array([0.0, 1.0, 0.0], dtype),
@@ -170,7 +175,7 @@ def _look_at(eye, target, up) -> jax.Array:
                                                            forward.shape)),
                        fallback)
   degenerate = jnp.linalg.norm(right, axis=-1, keepdims=True) < 1e-6
-  right = _normalize(jnp.where(degenerate, fallback, right))
+  right = _normalize_(jnp.where(degenerate, fallback, right))
   down = jnp.cross(forward, right)
   rotation = jnp.stack([right, down, forward], axis=-1)
   top = jnp.concatenate([rotation, eye[..., None]], axis=-1)
@@ -201,7 +206,5 @@ def project(camera: Camera, points: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def _normalize(v: jax.Array) -> jax.Array:
-  # The double where keeps the gradient finite at v = 0 (a plain norm's is NaN there).
-  squared = jnp.sum(v * v, axis=-1, keepdims=True)
-  safe = jnp.where(squared > 0, squared, 1.0)
-  return v / jnp.where(squared > 0, jnp.sqrt(safe), 1.0)
+  norm = jnp.linalg.norm(v, axis=-1, keepdims=True)
+  return v / jnp.where(norm > 0, norm, 1.0)

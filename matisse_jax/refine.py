@@ -376,8 +376,9 @@ def _surrogate(position, intrinsics, target, token_centers, token_size, occupied
                uncertainty, active, *, width, height, depth_temperature, depth_offset,
                pixel_temperature, max_occupied, buffer_size, splats, footprint_scale):
   dtype = position.dtype
+  # The floored norm keeps the surrogate's gradient finite everywhere.
   pose = camera_lib._look_at(position, jnp.asarray(target, dtype),
-                             jnp.asarray((0.0, 0.0, 1.0), dtype))
+                             jnp.asarray((0.0, 0.0, 1.0), dtype), normalize=_normalize)
   camera = Camera(intrinsics=intrinsics.astype(dtype), world_from_camera=pose, width=width,
                   height=height)
   num_objects, num_tokens = occupied.shape

@@ -202,10 +202,16 @@ class RefinedEpisode:
 
 @functools.partial(jax.jit, static_argnames=("planner", "max_occupied"))
 def _plan(state: planning.PlannerState, arrays: SceneArrays, config: PlannerConfig, *, planner,
-          max_occupied) -> planning.ViewChoice:
-  """The planner's choice of the next candidate."""
-  return planning.select_view(state, arrays, config, planner=planner,
-                              max_occupied=max_occupied)
+          max_occupied) -> tuple[planning.ViewChoice, jax.Array, jax.Array]:
+  """The planner's choice, and the [O, Q] token occupancy and uncertainty it planned on.
+
+  Computed in one compiled program, so that refinement reads exactly the
+  numbers the choice was made on.
+  """
+  choice = planning.select_view(state, arrays, config, planner=planner,
+                                max_occupied=max_occupied)
+  return (choice, planning.token_occupancy(state, arrays),
+          planning.evidential_token_uncertainty(state, config))
 
 
 @jax.jit
@@ -330,15 +336,18 @@ def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig
   while not bool(state.done):
     step = int(state.step)
     start = time.perf_counter()
-    choice = _plan(state, arrays, config, planner=planner, max_occupied=max_occupied)
+    choice, occupied, uncertainty = _plan(state, arrays, config, planner=planner,
+                                          max_occupied=max_occupied)
     view = int(choice.view)
     if view < 0:
       break
     camera, position, gain = scene.camera(view), np.asarray(arrays.positions[view]), choice.score
     if refine:
       result = refine_lib.refine_view(
-          arrays, state=state, start=arrays.positions[view], config=config, space=space,
-          steps=steps, learning_rate=learning_rate, max_occupied=max_occupied)
+          arrays, occupied=occupied, uncertainty=uncertainty, active=state.active,
+          acquired=state.poses, acquired_mask=state.taken, start=arrays.positions[view],
+          config=config, space=space, steps=steps, learning_rate=learning_rate,
+          max_occupied=max_occupied)
       record.kept[step] = bool(result.kept)
       if record.kept[step]:
         camera, position, gain = result.camera, np.asarray(result.position), result.gain
