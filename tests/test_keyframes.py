@@ -136,9 +136,13 @@ def _plateau(n, initial, plateau, scale):
   return plateau + (initial - plateau) * np.exp(-(n - 1.0) / scale)
 
 
+# Every plateau fit below uses curves of CURVE views: the fit compiles once per length.
+CURVE = 60
+
+
 @given(st.floats(5.0, 50.0), st.floats(0.5, 4.0), st.floats(1.0, 15.0))
 def test_plateau_fit_recovers_an_exact_curve(initial, plateau, scale):
-  views = np.arange(1, 61, dtype=np.float64)
+  views = np.arange(1, CURVE + 1, dtype=np.float64)
   fit = keyframes.fit_plateau(views, _plateau(views, initial, plateau, scale))
   np.testing.assert_allclose(fit(views), _plateau(views, initial, plateau, scale),
                              atol=2e-2 * (initial - plateau))
@@ -149,7 +153,7 @@ def test_plateau_fit_recovers_an_exact_curve(initial, plateau, scale):
 
 def test_plateau_fit_matches_scipy_on_noisy_data():
   rng = np.random.default_rng(0)
-  views = np.arange(1, 49, dtype=np.float64)
+  views = np.arange(1, CURVE + 1, dtype=np.float64)
   values = _plateau(views, 14.0, 3.0, 6.0) + rng.normal(0, 0.3, views.shape)
   fit = keyframes.fit_plateau(views, values)
   reference, _ = scipy.optimize.curve_fit(_plateau, views, values, p0=(10.0, 2.0, 3.0))
@@ -159,7 +163,7 @@ def test_plateau_fit_matches_scipy_on_noisy_data():
 
 @given(st.floats(0.1, 10.0), st.floats(-5.0, 5.0))
 def test_plateau_fit_is_equivariant_to_affine_units(scale_y, offset):
-  views = np.arange(1, 31, dtype=np.float64)
+  views = np.arange(1, CURVE + 1, dtype=np.float64)
   values = _plateau(views, 10.0, 2.0, 4.0) + np.sin(views) * 0.2
   base = keyframes.fit_plateau(views, values)
   moved = keyframes.fit_plateau(views, scale_y * values + offset)
@@ -169,7 +173,7 @@ def test_plateau_fit_is_equivariant_to_affine_units(scale_y, offset):
 
 
 def test_plateau_fit_ignores_masked_and_nan_points_and_flat_curves():
-  views = np.arange(1, 21, dtype=np.float64)
+  views = np.arange(1, CURVE + 1, dtype=np.float64)
   values = _plateau(views, 9.0, 1.0, 3.0)
   spoiled = values.copy()
   spoiled[15:] = np.nan
