@@ -228,7 +228,8 @@ def test_vmap_over_objects_equals_a_loop():
     np.testing.assert_array_equal(np.asarray(votes[i]), np.asarray(memory_vote(memory, 4)))
 
 
-@pytest.mark.parametrize("num_views", [9, 13, 20])
+# Each V compiles its own kernel: 9 views are two blocks (as 13 would be), 20 three.
+@pytest.mark.parametrize("num_views", [9, 20])
 def test_long_batches_match_reference_loop(num_views):
   # More views than one unrolled block of the kernel: the loop over blocks,
   # with a padded last block; frames repeat within and across the batches.
