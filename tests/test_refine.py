@@ -90,13 +90,15 @@ def test_surrogate_gradient_matches_finite_differences(view_index, offset):
                                    acquired=jnp.asarray(acquired), acquired_mask=jnp.ones(1, bool),
                                    lam=0.5, ell=0.5)
 
-    gradient = np.asarray(jax.grad(score)(position))
-    assert gradient.dtype == np.float64
     steps = np.array([1e-6, 2.5e-7])
     shifts = (steps[:, None, None, None] * np.array([1.0, -1.0])[None, :, None, None]
               * np.eye(3)[None, None])  # [h, sign, axis, 3]
-    values = np.asarray(jax.vmap(score)(position + jnp.asarray(shifts.reshape(-1, 3))))
-    values = values.reshape(2, 2, 3)
+    # One compiled program: the gradient at the position and the values at the shifts.
+    points = jnp.concatenate([position[None], position + jnp.asarray(shifts.reshape(-1, 3))])
+    values, gradients = jax.vmap(jax.value_and_grad(score))(points)
+    gradient = np.asarray(gradients[0])
+    assert gradient.dtype == np.float64
+    values = np.asarray(values[1:]).reshape(2, 2, 3)
     estimates = (values[:, 0] - values[:, 1]) / (2 * steps[:, None])  # [h, axis]
   # The buffer's cell layout is piecewise constant, so the surrogate is
   # piecewise smooth: a difference that straddles a jump shows as a
