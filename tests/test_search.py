@@ -218,7 +218,10 @@ def test_horizon_one_is_the_greedy_choice(seed, metric, p_valid):
   np.testing.assert_allclose(float(result.score), float(scores[greedy]), rtol=1e-6)
 
 
-@pytest.mark.parametrize("method,options", [("exhaustive", {}), ("exact", dict(width=1)),
+# The exact search with width 2 and a pool of 64, as in the brute-force property test,
+# whose compiled programs these cases reuse (width 1 is exercised by the certificate test).
+@pytest.mark.parametrize("method,options", [("exhaustive", {}),
+                                            ("exact", dict(width=2, capacity=64)),
                                             ("beam", dict(width=2))])
 @pytest.mark.parametrize("allow_repeats", [False, True])
 def test_ties_go_to_the_lexicographically_smallest_branch(method, options, allow_repeats):
@@ -234,7 +237,8 @@ def test_ties_go_to_the_lexicographically_smallest_branch(method, options, allow
   np.testing.assert_allclose(float(result.score), 0.5 * (1 + 0.9 + 0.81 + 0.729), rtol=1e-6)
 
 
-@pytest.mark.parametrize("method,options", [("exhaustive", {}), ("exact", dict(width=1)),
+@pytest.mark.parametrize("method,options", [("exhaustive", {}),
+                                            ("exact", dict(width=2, capacity=64)),
                                             ("beam", dict(width=2))])
 def test_fewer_valid_candidates_than_the_horizon_pad_the_branch(method, options):
   problem, params = _problem(3)
