@@ -113,10 +113,11 @@ def test_surface_cells_match_scipy_erosion(seed, sizes):
 
 
 def test_sample_cells_takes_all_or_a_fixed_subset():
-  cells = np.zeros(1000, bool)
-  cells[[3, 500, 999]] = True
-  index, mask = metrics.sample_cells(jnp.asarray(cells), max_points=10)
-  assert set(np.asarray(index)[np.asarray(mask)]) == {3, 500, 999}
+  # One shape (5000 cells, 100 points) for both cases: each shape compiles every eager op.
+  cells = np.zeros(5000, bool)
+  cells[[3, 500, 4999]] = True
+  index, mask = metrics.sample_cells(jnp.asarray(cells), max_points=100)
+  assert set(np.asarray(index)[np.asarray(mask)]) == {3, 500, 4999}
   assert int(mask.sum()) == 3
   many = np.random.default_rng(0).uniform(size=5000) < 0.5
   index, mask = metrics.sample_cells(jnp.asarray(many), max_points=100)
