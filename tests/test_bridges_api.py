@@ -31,9 +31,10 @@ def test_the_issue_contract_is_exported():
   assert not [name for name in CONTRACT if name not in bridges.__all__]
 
 
-def test_matisse_jax_imports_without_torch():
-  code = "import sys, matisse_jax; assert 'torch' not in sys.modules, 'torch was imported'"
-  subprocess.run([sys.executable, "-c", code], check=True, cwd=pathlib.Path(__file__).parents[1])
+# That matisse_jax imports without torch is checked in a fresh interpreter by
+# tests/test_plots.py::test_importing_the_package_does_not_import_matplotlib (which imports
+# matisse_jax, matisse_jax.plots and matisse_jax.sim.export and asserts that neither torch
+# nor matplotlib was imported): one interpreter start for both boundaries.
 
 
 def test_the_jax_evidence_module_does_not_use_torch():
