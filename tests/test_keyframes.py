@@ -136,8 +136,9 @@ def _plateau(n, initial, plateau, scale):
   return plateau + (initial - plateau) * np.exp(-(n - 1.0) / scale)
 
 
-# Every plateau fit below uses curves of CURVE views: the fit compiles once per length.
-CURVE = 60
+# Every plateau fit below uses curves of CURVE views: the fit compiles once per length,
+# and 96 is also the length of the sequential curve fitted by test_cli's keyframes run.
+CURVE = 96
 
 
 @given(st.floats(5.0, 50.0), st.floats(0.5, 4.0), st.floats(1.0, 15.0))
