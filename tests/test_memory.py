@@ -214,7 +214,8 @@ def test_vmap_over_objects_equals_a_loop():
   batched = jax.tree.map(lambda *xs: jnp.stack(xs), *memories)
   update = jax.vmap(memory_update)
   for _ in range(3):
-    batch = [_random_batch(rng, 4, num_tokens, num_frames=6, ties=True)
+    # 3 views of 10 tokens, depth 3: the unbatched kernel of the padding test.
+    batch = [_random_batch(rng, 3, num_tokens, num_frames=6, ties=True)
              for _ in range(num_objects)]
     evidence = np.stack([b[0] for b in batch])
     frames = np.stack([b[1] for b in batch])
@@ -243,7 +244,8 @@ def test_long_batches_match_reference_loop(num_views):
 def test_vmap_of_a_long_batch_equals_a_loop():
   rng = np.random.default_rng(7)
   batch = [_random_batch(rng, 11, 9, num_frames=5, ties=True) for _ in range(3)]
-  memories = [memory_update(memory_init(9, 3), e[:4], f[:4]) for e, f in batch]
+  # The first 2 views: the (9, 3, 2) kernel of the reference-loop test.
+  memories = [memory_update(memory_init(9, 3), e[:2], f[:2]) for e, f in batch]
   batched = jax.tree.map(lambda *xs: jnp.stack(xs), *memories)
   batched = jax.vmap(memory_update)(batched, np.stack([e for e, _ in batch]),
                                     np.stack([f for _, f in batch]))
@@ -431,9 +433,9 @@ def test_accumulated_evidence_matches_loop(ties):
 
 
 def test_accumulated_evidence_of_no_frames_is_zero():
-  memory = _random_memory(0, num_tokens=5, depth=2, num_frames=4, ties=True)
+  memory = _random_memory(0, num_tokens=6, depth=2, num_frames=4, ties=True)  # vote test's Q, D
   out = accumulated_evidence(memory, np.array([EMPTY, EMPTY], np.int32))
-  np.testing.assert_array_equal(np.asarray(out), np.zeros(5))
+  np.testing.assert_array_equal(np.asarray(out), np.zeros(6))
 
 
 def test_accumulated_evidence_broadcasts_over_objects():
