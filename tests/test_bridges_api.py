@@ -40,7 +40,7 @@ def test_the_issue_contract_is_exported():
 
 # That matisse_jax imports without torch is checked in a fresh interpreter by
 # tests/test_plots.py::test_importing_the_package_does_not_import_matplotlib (which imports
-# matisse_jax, matisse_jax.plots and matisse_jax.sim.export and asserts that neither torch
+# matisse_jax, matisse_jax.app.plots and matisse_jax.sim.export and asserts that neither torch
 # nor matplotlib was imported): one interpreter start for both boundaries.
 
 
