@@ -12,7 +12,6 @@ import jax.numpy as jnp
 from matisse_jax import _checks
 
 
-
 @functools.partial(jax.tree_util.register_dataclass)
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:

@@ -434,10 +434,20 @@ def register_planner(name: str, planner: Planner) -> None:
   _REGISTRY[name] = planner
 
 
+def _buffer_bound(scene, max_occupied: int | None) -> int:
+  """The depth buffer's bound: ``max_occupied``, by default every token (drops none)."""
+  return scene.num_objects * scene.num_tokens if max_occupied is None else max_occupied
+
+
 def candidate_gains(state: PlannerState, scene: PlanningScene, config: PlannerConfig, *,
-                    planner: str, max_occupied: int) -> tuple[jax.Array, jax.Array]:
-  """[N] the planner's gain of every candidate, and [] the depth buffer's occluders."""
-  return PLANNERS[planner].gains(state, scene, config, max_occupied=max_occupied)
+                    planner: str,
+                    max_occupied: int | None = None) -> tuple[jax.Array, jax.Array]:
+  """[N] the planner's gain of every candidate, and [] the depth buffer's occluders.
+
+  ``max_occupied``: static bound on the buffer's occluders; default ``O * Q``.
+  """
+  return PLANNERS[planner].gains(state, scene, config,
+                                 max_occupied=_buffer_bound(scene, max_occupied))
 
 
 def exploration(state: PlannerState, scene: PlanningScene, config: PlannerConfig) -> jax.Array:
@@ -447,7 +457,8 @@ def exploration(state: PlannerState, scene: PlanningScene, config: PlannerConfig
 
 
 def candidate_scores(state: PlannerState, scene: PlanningScene, config: PlannerConfig, *,
-                     planner: str, max_occupied: int) -> tuple[jax.Array, jax.Array]:
+                     planner: str,
+                     max_occupied: int | None = None) -> tuple[jax.Array, jax.Array]:
   """[N] one-step scores (gain, times ``w`` when the planner explores) and [] occluders."""
   gains, occluders = candidate_gains(state, scene, config, planner=planner,
                                      max_occupied=max_occupied)
@@ -476,7 +487,8 @@ class ViewChoice(NamedTuple):
 
 
 def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig, key=None, *,
-                planner: str, max_occupied: int, method: str = "auto") -> ViewChoice:
+                planner: str, max_occupied: int | None = None,
+                method: str = "auto") -> ViewChoice:
   """The next view of ``planner``: greedy, receding horizon or random, as registered.
 
   Args:
@@ -485,7 +497,9 @@ def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig
     config: a scalar :class:`~matisse_jax.PlannerConfig`.
     key: a PRNG key (``"random"`` only; folded with the step).
     planner: static name in :data:`PLANNERS`.
-    max_occupied: static bound on the depth buffer's occluders.
+    max_occupied: static bound on the depth buffer's occluders (default
+      ``O * Q``, which drops none; smaller is faster, see
+      :func:`~matisse_jax.scene_gains`).
     method: static method of the receding-horizon search.
 
   Returns:
