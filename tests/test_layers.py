@@ -68,24 +68,36 @@ ALLOWED = {
 FILES = sorted(PACKAGE.rglob("*.py")) + sorted((ROOT / "bridges").glob("*.py"))
 
 
-@pytest.mark.parametrize("path", FILES, ids=lambda p: str(p.relative_to(ROOT)))
-def test_imports_follow_the_layers(path):
-  layer = _layer(path)
+def _violations(path: Path, layer: str) -> list[str]:
+  """The imports of ``path`` that a module of ``layer`` may not make."""
+  found = []
   for module, top_level in _imports(path):
     target = _layer_of_module(module)
     if target is not None:
-      assert target in ALLOWED[layer], f"{layer} module imports {module}"
+      if target not in ALLOWED[layer]:
+        found.append(f"{layer} module imports {module}")
     elif layer == "core" and top_level:
       root = module.split(".")[0]
-      assert root in STDLIB or root in CORE_THIRD_PARTY or root == "__future__", (
-          f"core module imports {module} at import time")
+      if not (root in STDLIB or root in CORE_THIRD_PARTY or root == "__future__"):
+        found.append(f"core module imports {module} at import time")
+  return found
 
 
-def test_the_layer_rules_can_fail(tmp_path):
-  bad = PACKAGE / "scoring.py"
-  assert ("core", "sim") not in {(l, t) for l, ts in ALLOWED.items() for t in ts}
-  assert _layer(bad) == "core" and _layer_of_module("matisse_jax.sim.scene") == "sim"
-  assert _layer_of_module("tests.reference.memory") == "tests"
+@pytest.mark.parametrize("path", FILES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_imports_follow_the_layers(path):
+  assert not _violations(path, _layer(path))
+
+
+def test_the_layer_rules_catch_imports_against_the_direction(tmp_path):
+  module = tmp_path / "bad.py"
+  module.write_text("import optax\nfrom matisse_jax.sim import scene\nimport tests.reference\n"
+                    "def lazy():\n  import optax\n")
+  assert _violations(module, "core") == [
+      "core module imports optax at import time", "core module imports matisse_jax.sim",
+      "core module imports tests.reference"]
+  assert _violations(module, "sim") == ["sim module imports tests.reference"]
+  assert _violations(module, "bridges") == ["bridges module imports matisse_jax.sim",
+                                            "bridges module imports tests.reference"]
 
 
 def test_import_matisse_jax_loads_no_heavy_dependency():
