@@ -72,7 +72,7 @@ from matisse_jax.camera import Camera
 from matisse_jax.candidates import cameras_looking_at, valid_positions
 from matisse_jax.config import PlannerConfig
 from matisse_jax import scoring
-from matisse_jax.scoring import exploration_factor, scene_gains
+from matisse_jax.scoring import exploration_factor
 from matisse_jax.planning import PlannerState, PlanningScene
 from matisse_jax.scene_arrays import SceneArrays
 

@@ -10,7 +10,6 @@ Shipped code never imports ``tests`` or ``benchmarks``.
 import ast
 import subprocess
 import sys
-import sysconfig
 from pathlib import Path
 
 import pytest

@@ -53,7 +53,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from matisse_jax import _checks
 from matisse_jax.camera import Camera
 from matisse_jax.occupancy import carve  # noqa: F401  (re-exported)
 from matisse_jax.occupancy import pack_cells
