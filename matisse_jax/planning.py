@@ -108,6 +108,9 @@ class PlanningScene(SceneSizes):
     grid_size: static G, the edge of the reconstruction grid.
     token_grid: static T, the edge of the token grid (divides G).
     object_mask: [O] bool real (not padded) objects, or None (all real).
+    occluder_boxes: [K, 2, 3] float32 (min, max) corners of the static boxes
+      (table top, walls, furniture) that occlude the tokens in every gain, or
+      None (nothing static). They are never gain.
   """
 
   positions: jax.Array  # [N, 3]
@@ -120,6 +123,7 @@ class PlanningScene(SceneSizes):
   grid_size: int = dataclasses.field(metadata=dict(static=True))
   token_grid: int = dataclasses.field(metadata=dict(static=True))
   object_mask: jax.Array | None = None  # [O]
+  occluder_boxes: jax.Array | None = None  # [K, 2, 3]
 
   @property
   def planning_scene(self) -> "PlanningScene":
@@ -307,15 +311,17 @@ def visible_uncertainty_gains(scene: PlanningScene, occupied, uncertainty, activ
   """[N] object-balanced sums of ``U`` over the tokens each candidate sees, and [] occluders.
 
   The depth buffer holds the exposed occupied tokens of every object
-  (interior tokens are never seen first, so dropping them is exact).
-  ``visibility``: the depth buffer's static options (``buffer_size``,
-  ``splats``, ``footprint_scale``) of :func:`~matisse_jax.scene_gains`.
+  (interior tokens are never seen first, so dropping them is exact) and the
+  scene's static boxes occlude them. ``visibility``: the depth buffer's
+  static options (``buffer_size``, ``splats``) of
+  :func:`~matisse_jax.scene_gains`.
   """
   grid = scene.token_grid
   occluders = exposed_tokens(occupied.reshape(-1, grid, grid, grid)).reshape(occupied.shape)
   gains = scoring.scene_gains(scene.cameras, scene.token_centers, occupied, uncertainty, active,
                               token_size=scene.token_size, occluders=occluders,
-                              max_occupied=max_occupied, **visibility)
+                              occluder_boxes=scene.occluder_boxes, max_occupied=max_occupied,
+                              **visibility)
   return gains, jnp.sum(occluders).astype(jnp.int32)
 
 

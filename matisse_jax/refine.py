@@ -6,25 +6,26 @@ continuously (the camera always looks at the scene target) to increase the
 one-step score ``IG_scene(c) * w(c; S)`` (docs/math.md), then keeps
 the refined pose only when its *true* score is higher.
 
-Surrogate (:func:`surrogate_gain`). The true gain uses the hard footprint
+Surrogate (:func:`surrogate_gain`). The true gain uses the hard sampled ray
 z-buffer of :mod:`matisse_jax.visibility`, whose visibility is piecewise
 constant in the pose (zero gradient almost everywhere). The surrogate keeps
-the same z-buffer but softens its two tests:
+the same samples, the same exact ray-cube tests and the same static boxes,
+but softens the depth comparison and the image border:
 
-* depth test: token ``q`` with distance ``d_q`` from the camera centre,
-  and buffer value ``z_k`` (the nearest covering token's distance) at each
-  of its footprint cells ``k``, is visible with weight
-  ``max_k sigmoid((z_k - d_q + delta) / t_d)``; ``delta`` (``depth_offset``)
-  and ``t_d`` (``depth_temperature``) are given in token edges. A token that
-  wins its cell (``z_k = d_q``) gets ``sigmoid(delta / t_d)`` (0.88 with the
-  defaults 0.5 and 0.25), a token one token edge behind the front surface
-  0.12. The gradient flows through ``d_q`` and, by the scatter-min, through
-  the winner's distance ``z_k``: at silhouettes, where visibility changes, it
-  says how the depth gaps move with the pose.
-* frustum: ``sigmoid((u + h_u) / t_px) * sigmoid((W - u + h_u) / t_px)`` and
-  the same along ``v``, for the projected centre ``(u, v)`` and footprint
-  half-extents ``(h_u, h_v)`` (``pixel_temperature`` ``t_px`` in pixels,
-  default 1): the footprint overlaps the image.
+* depth test: a sample of token ``q`` whose ray enters the cube at depth
+  ``d`` (a sample that hits it), in a cell whose nearest entry is at depth
+  ``z``, makes ``q`` visible with weight
+  ``max over samples sigmoid((z - d + delta) / t_d)``; ``delta``
+  (``depth_offset``) and ``t_d`` (``depth_temperature``) are given in token
+  edges. A token that holds its cell (``z = d``) gets ``sigmoid(delta / t_d)``
+  (0.88 with the defaults 0.5 and 0.25), a token one token edge behind the
+  front surface 0.12. The gradient flows through ``d`` and, by the
+  scatter-max, through the nearest entry ``z``: at silhouettes, where
+  visibility changes, it says how the depth gaps move with the pose.
+* frustum: ``sigmoid(u_max / t_px) * sigmoid((W - u_min) / t_px)`` and the
+  same along ``v``, for the token's screen box ``[u_min, u_max] x
+  [v_min, v_max]`` (``pixel_temperature`` ``t_px`` in pixels, default 1):
+  the box overlaps the image.
 
 The soft visibility is summed with the uncertainty ``U``, object-balanced as
 in :func:`~matisse_jax.scene_gains`, and multiplied by the exploration factor
@@ -291,66 +292,55 @@ def _occluders(occupied, token_grid):
   return visibility.exposed_tokens(grid).reshape(occupied.shape)
 
 
-def soft_visibility(camera: Camera, points, in_buffer, half_size, *, depth_temperature,
-                    depth_offset, pixel_temperature, buffer_size: int, splats: int,
-                    footprint_scale: float) -> jax.Array:
+def soft_visibility(camera: Camera, points, in_buffer, half_size, occluder_boxes=None, *,
+                    depth_temperature, depth_offset, pixel_temperature, buffer_size: int,
+                    splats: int) -> jax.Array:
   """Soft visibility [M] of M tokens from one camera (see the module docstring).
 
   Unbatched (one camera); no checks. Temperatures and the offset are in
-  token edges (depth) and pixels (frustum).
+  token edges (depth) and pixels (frustum). The samples, their exact ray
+  tests and the static boxes are the hard kernel's
+  (:func:`~matisse_jax.visibility.ray_samples`); only the depth comparison
+  and the image border are softened.
 
   Args:
     camera: unbatched camera.
     points: [M, 3] token centres.
     in_buffer: [M] bool tokens that enter the depth buffer (the others get 0).
     half_size: [M] half token edges.
+    occluder_boxes: optional [K, 2, 3] static boxes.
     depth_temperature: scalar ``t_d`` in token edges.
     depth_offset: scalar ``delta`` in token edges.
     pixel_temperature: scalar ``t_px`` in pixels.
-    buffer_size: static depth-buffer cells per axis.
-    splats: static cells per footprint axis.
-    footprint_scale: static footprint scale.
+    buffer_size: static buffer cells per axis.
+    splats: static samples per footprint axis.
 
   Returns:
     [M] soft visibility in [0, 1].
   """
-  row, col, distance = visibility.footprint_cells(
-      camera, points, in_buffer, half_size, buffer_size=buffer_size, splats=splats,
-      footprint_scale=footprint_scale)
+  half_extent = jnp.broadcast_to(half_size[:, None], (half_size.shape[0], 3))
+  samples = visibility.ray_samples(camera, points, in_buffer, half_extent, occluder_boxes,
+                                   buffer_size=buffer_size, splats=splats)
   num_cells = buffer_size * buffer_size
-  offset = jnp.arange(splats, dtype=jnp.int32)
-  row_first, row_begin, row_end = (a[:, None, None] for a in row)
-  col_first, col_begin, col_end = (a[:, None, None] for a in col)
-  j_row, j_col = offset[:, None], offset[None, :]
-  covered = ((j_row >= row_begin) & (j_row < row_end) & (j_col >= col_begin)
-             & (j_col < col_end))  # [M, S, S]
-  flat = jnp.where(covered, (row_first + j_row) * buffer_size + col_first + j_col, num_cells)
-  key = jnp.broadcast_to(distance[:, None, None], flat.shape)
-  zbuffer = jnp.full((num_cells + 1,), jnp.inf, distance.dtype)
-  zbuffer = zbuffer.at[flat.reshape(-1)].min(key.reshape(-1), mode="promise_in_bounds")
-  front = jnp.where(covered, zbuffer[flat], key)
-  edge = 2.0 * half_size[:, None, None]
-  margin = (front - key + depth_offset * edge) / (depth_temperature * edge)
-  depth_test = jnp.max(jnp.where(covered, jax.nn.sigmoid(margin), 0.0), axis=(1, 2))
+  nearest = jnp.zeros((num_cells + 1,), samples.entry.dtype)
+  nearest = nearest.at[samples.cell.reshape(-1)].max(samples.entry.reshape(-1),
+                                                     mode="promise_in_bounds")
+  # Depths (1 / inverse depth) of the sample's own entry and of its cell's front.
+  depth = 1.0 / jnp.where(samples.hit, samples.entry, 1.0)
+  front = 1.0 / jnp.where(samples.hit, nearest[samples.cell], 1.0)
+  edge = 2.0 * half_size[:, None]
+  # The hard test's tie tolerance, so that the sharp limit equals it exactly.
+  front = front * (1.0 + visibility.TIE_TOLERANCE)
+  margin = (front - depth + depth_offset * edge) / (depth_temperature * edge)
+  depth_test = jnp.max(jnp.where(samples.hit, jax.nn.sigmoid(margin), 0.0), axis=1)
 
-  # The frustum factor, from the same projection as the buffer's footprints.
-  pose = camera.world_from_camera
-  local = [sum((points[:, i] - pose[i, 3]) * pose[i, j] for i in range(3)) for j in range(3)]
-  depth = local[2]
-  inverse_depth = 1.0 / jnp.where(depth > 0, depth, 1.0)
-  k = camera.intrinsics
-  u = k[0, 0] * local[0] * inverse_depth + k[0, 2]
-  v = k[1, 1] * local[1] * inverse_depth + k[1, 2]
-  reach_x = jnp.sum(jnp.abs(pose[:3, 0]))
-  reach_y = jnp.sum(jnp.abs(pose[:3, 1]))
-  half_u = footprint_scale * k[0, 0] * reach_x * half_size * inverse_depth
-  half_v = footprint_scale * k[1, 1] * reach_y * half_size * inverse_depth
+  # The frustum factor: the token's screen box overlaps the image.
+  def overlap(low, high, extent):
+    return jax.nn.sigmoid(high / pixel_temperature) * jax.nn.sigmoid((extent - low)
+                                                                      / pixel_temperature)
 
-  def inside(center, half, extent):
-    return (jax.nn.sigmoid((center + half) / pixel_temperature)
-            * jax.nn.sigmoid((extent - center + half) / pixel_temperature))
-
-  frustum = inside(u, half_u, float(camera.width)) * inside(v, half_v, float(camera.height))
+  frustum = (overlap(*samples.u_range, float(camera.width))
+             * overlap(*samples.v_range, float(camera.height)))
   return jnp.where(in_buffer, depth_test * frustum, 0.0)
 
 
@@ -373,8 +363,8 @@ def _soft_exploration(position, acquired, acquired_mask, lam, ell, metric, cente
 
 
 def _surrogate(position, intrinsics, target, token_centers, token_size, occupied, occluders,
-               uncertainty, active, *, width, height, depth_temperature, depth_offset,
-               pixel_temperature, max_occupied, buffer_size, splats, footprint_scale):
+               uncertainty, active, occluder_boxes, *, width, height, depth_temperature,
+               depth_offset, pixel_temperature, max_occupied, buffer_size, splats):
   dtype = position.dtype
   # The floored norm keeps the surrogate's gradient finite everywhere.
   pose = camera_lib._look_at(position, jnp.asarray(target, dtype),
@@ -388,16 +378,17 @@ def _surrogate(position, intrinsics, target, token_centers, token_size, occupied
                                 (num_objects, num_tokens)).reshape(-1)
   index, mask = visibility.compact_indices(in_buffer, max_occupied)
   gather = jnp.minimum(index, points.shape[0] - 1)
-  visible = soft_visibility(camera, points[gather], mask, half[gather],
+  boxes = None if occluder_boxes is None else occluder_boxes.astype(dtype)
+  visible = soft_visibility(camera, points[gather], mask, half[gather], boxes,
                             depth_temperature=depth_temperature, depth_offset=depth_offset,
                             pixel_temperature=pixel_temperature, buffer_size=buffer_size,
-                            splats=splats, footprint_scale=footprint_scale)
+                            splats=splats)
   weight = scoring.token_weights(occupied, uncertainty.astype(dtype), active)
   weight = jnp.concatenate([weight, jnp.zeros(1, weight.dtype)])[index]
   return visible @ weight
 
 
-_STATIC = ("width", "height", "max_occupied", "buffer_size", "splats", "footprint_scale",
+_STATIC = ("width", "height", "max_occupied", "buffer_size", "splats",
            "metric")
 
 
@@ -408,8 +399,7 @@ def surrogate_gain(position, arrays: SceneArrays, occupied, uncertainty, active,
                    pixel_temperature=DEFAULT_PIXEL_TEMPERATURE,
                    max_occupied: int | None = None,
                    buffer_size: int = visibility.DEFAULT_BUFFER_SIZE,
-                   splats: int = visibility.DEFAULT_SPLATS,
-                   footprint_scale: float = visibility.DEFAULT_FOOTPRINT_SCALE) -> jax.Array:
+                   splats: int | None = None, footprint_scale=None) -> jax.Array:
   """Smooth surrogate of ``IG_scene(c) * w(c; S)`` at a continuous camera centre.
 
   The camera at ``position`` looks at ``arrays.target`` with the candidates'
@@ -431,13 +421,17 @@ def surrogate_gain(position, arrays: SceneArrays, occupied, uncertainty, active,
     depth_offset: ``delta`` in token edges (>= 0).
     pixel_temperature: ``t_px`` in pixels (> 0).
     max_occupied: static bound on the buffer's tokens (default ``O * Q``).
-    buffer_size: static depth-buffer cells per axis.
-    splats: static cells per footprint axis.
-    footprint_scale: static footprint scale.
+    buffer_size: static buffer cells per axis.
+    splats: static samples per footprint axis (default as the hard gain's,
+      :func:`~matisse_jax.visibility.resolve_splats` of ``max_occupied``).
+    footprint_scale: deprecated, ignored.
+
+  The static boxes of ``arrays.occluder_boxes`` occlude, as in the hard gain.
 
   Returns:
     [] the surrogate score (dtype of ``position``).
   """
+  visibility._warn_footprint_scale(footprint_scale)  # pylint: disable=protected-access
   position = jnp.asarray(position)
   _checks.check_floating("position", position)
   _checks.check_shape("position", position, (3,))
@@ -452,26 +446,25 @@ def surrogate_gain(position, arrays: SceneArrays, occupied, uncertainty, active,
     _checks.check_positive(name, _checks.check_real_scalar(name, value))
   _checks.check_nonnegative("depth_offset", _checks.check_real_scalar("depth_offset", depth_offset))
   max_occupied = _max_occupied(arrays, max_occupied)
+  splats = visibility.resolve_splats(splats, max_occupied)
   return _surrogate_score(position, arrays, occupied, uncertainty, active, acquired,
                           acquired_mask, jnp.asarray(lam, position.dtype),
                           jnp.asarray(ell, position.dtype), depth_temperature, depth_offset,
                           pixel_temperature, max_occupied=max_occupied,
-                          buffer_size=buffer_size, splats=splats,
-                          footprint_scale=footprint_scale)
+                          buffer_size=buffer_size, splats=splats)
 
 
-@functools.partial(jax.jit, static_argnames=("max_occupied", "buffer_size", "splats",
-                                             "footprint_scale"))
+@functools.partial(jax.jit, static_argnames=("max_occupied", "buffer_size", "splats"))
 def _surrogate_score(position, arrays, occupied, uncertainty, active, acquired, acquired_mask,
                      lam, ell, depth_temperature, depth_offset, pixel_temperature, *,
-                     max_occupied, buffer_size, splats, footprint_scale):
+                     max_occupied, buffer_size, splats):
   occluders = _occluders(occupied, arrays.token_grid)
   gain = _surrogate(position, arrays.cameras.intrinsics[0], arrays.target, arrays.token_centers,
                     arrays.token_size, occupied, occluders, uncertainty, active,
-                    width=arrays.cameras.width, height=arrays.cameras.height,
-                    depth_temperature=depth_temperature, depth_offset=depth_offset,
-                    pixel_temperature=pixel_temperature, max_occupied=max_occupied,
-                    buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)
+                    arrays.occluder_boxes, width=arrays.cameras.width,
+                    height=arrays.cameras.height, depth_temperature=depth_temperature,
+                    depth_offset=depth_offset, pixel_temperature=pixel_temperature,
+                    max_occupied=max_occupied, buffer_size=buffer_size, splats=splats)
   factor = _soft_exploration(position, acquired.astype(position.dtype), acquired_mask, lam, ell,
                              arrays.metric, arrays.target.astype(position.dtype))
   return gain * factor
@@ -696,12 +689,12 @@ def _refine_view(arrays, occupied, uncertainty, active, acquired, acquired_mask,
 
   def objective(position):
     gain = _surrogate(position, intrinsics, arrays.target, arrays.token_centers,
-                      arrays.token_size, occupied, occluders, uncertainty, active, width=width,
-                      height=height, depth_temperature=depth_temperature,
-                      depth_offset=depth_offset, pixel_temperature=pixel_temperature,
-                      max_occupied=max_occupied, buffer_size=visibility.DEFAULT_BUFFER_SIZE,
-                      splats=visibility.DEFAULT_SPLATS,
-                      footprint_scale=visibility.DEFAULT_FOOTPRINT_SCALE)
+                      arrays.token_size, occupied, occluders, uncertainty, active,
+                      arrays.occluder_boxes, width=width, height=height,
+                      depth_temperature=depth_temperature, depth_offset=depth_offset,
+                      pixel_temperature=pixel_temperature, max_occupied=max_occupied,
+                      buffer_size=visibility.DEFAULT_BUFFER_SIZE,
+                      splats=visibility.resolve_splats(None, max_occupied))
     factor = _soft_exploration(position, acquired, acquired_mask, config.lam, config.ell,
                                arrays.metric, arrays.target)
     return gain * factor

@@ -69,6 +69,9 @@ class SceneArrays(SceneSizes):
     token_grid: static T.
     object_mask: [O] bool real (not padded) objects, or None when every
       object is real (what :func:`~matisse_jax.sim.precompute` returns).
+    occluder_boxes: [K, 2, 3] float32 (min, max) corners of the scene's
+      static boxes (table top, walls, furniture; K may be 0), which occlude
+      in every gain; None: nothing static.
   """
 
   positions: jax.Array  # [N, 3]
@@ -90,6 +93,7 @@ class SceneArrays(SceneSizes):
   grid_size: int = dataclasses.field(metadata=dict(static=True))
   token_grid: int = dataclasses.field(metadata=dict(static=True))
   object_mask: jax.Array | None = None  # [O]
+  occluder_boxes: jax.Array | None = None  # [K, 2, 3]
 
   @property
   def planning_scene(self) -> PlanningScene:
@@ -97,7 +101,8 @@ class SceneArrays(SceneSizes):
     return PlanningScene(positions=self.positions, cameras=self.cameras, valid=self.valid,
                          token_centers=self.token_centers, token_size=self.token_size,
                          target=self.target, metric=self.metric, grid_size=self.grid_size,
-                         token_grid=self.token_grid, object_mask=self.object_mask)
+                         token_grid=self.token_grid, object_mask=self.object_mask,
+                         occluder_boxes=self.occluder_boxes)
 
   @property
   def num_samples(self) -> int:

@@ -252,10 +252,9 @@ def _greedy_select(scores, valid) -> jax.Array:
 
 
 def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_size,
-                occluders=None, max_occupied: int | None = None,
+                occluders=None, occluder_boxes=None, max_occupied: int | None = None,
                 buffer_size: int = visibility.DEFAULT_BUFFER_SIZE,
-                splats: int = visibility.DEFAULT_SPLATS,
-                footprint_scale: float = visibility.DEFAULT_FOOTPRINT_SCALE,
+                splats: int | None = None, footprint_scale=None,
                 return_overflow: bool = False):
   """:func:`scene_information_gain` of N candidate cameras, their visibility included.
 
@@ -264,7 +263,8 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
   reduced in the compacted token space: the gain is linear in the visibility,
   so each compact token gets its weight ``U / (|Q_i| * #counted objects)`` and
   the [N, O, Q] visibility is never built. All objects share one depth buffer
-  per camera, so they occlude each other.
+  per camera, so they occlude each other, and the static boxes occlude them
+  all; a static box is never gain.
 
   Args:
     cameras: a :class:`~matisse_jax.Camera` with batch shape [N].
@@ -276,14 +276,20 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
     occluders: optional [O, Q] bool subset of ``occupied`` that enters the
       depth buffer, e.g. :func:`~matisse_jax.exposed_tokens` of the grid
       (interior tokens are never seen first, so dropping them is exact and
-      cheaper). Defaults to ``occupied``.
+      cheaper). Default: ``occupied``, with its interior tokens dropped when
+      it is concrete.
+    occluder_boxes: optional [K, 2, 3] (min, max) corners of static boxes
+      (table top, walls, furniture) that hide the tokens behind them.
     max_occupied: static bound on the number of occluders (see
-      :func:`~matisse_jax.visible_tokens_batched`); default all ``O * Q``
-      tokens, which never drops one. A smaller bound is faster; under ``jit``
-      the occluders past it are dropped (ask for ``return_overflow``).
-    buffer_size: static depth-buffer cells per axis.
-    splats: static cells rasterized per footprint axis.
-    footprint_scale: static scale of the footprint box.
+      :func:`~matisse_jax.visible_tokens_batched`). Default: the count of
+      the concrete occluders rounded up to a multiple of 64, or all ``O * Q``
+      tokens under ``jit``, which never drops one. Under ``jit`` the
+      occluders past an explicit bound are dropped (ask for
+      ``return_overflow``).
+    buffer_size: static buffer cells per axis.
+    splats: static samples per footprint axis; default from the compacted
+      count (:func:`~matisse_jax.visibility.resolve_splats`).
+    footprint_scale: deprecated, ignored.
     return_overflow: static; also return ``overflow``, [] bool, True when the
       occluders outnumber ``max_occupied`` (the gains then miss tokens).
 
@@ -297,6 +303,13 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
   :func:`~matisse_jax.surrogate_gain` (soft depth and frustum tests) instead;
   :func:`~matisse_jax.refine_view` does it.
   """
+  visibility._warn_footprint_scale(footprint_scale)  # pylint: disable=protected-access
+  # The default compaction reads the inputs as given (a NumPy array closed
+  # over by a jitted function is concrete, its jnp conversion is not).
+  raw_buffer, raw_centers = None, token_centers
+  if max_occupied is None and _checks.is_concrete(token_centers, occupied, occluders, token_size):
+    raw_occupied = np.asarray(occupied, bool)
+    raw_buffer = raw_occupied & (raw_occupied if occluders is None else np.asarray(occluders, bool))
   token_centers = jnp.asarray(token_centers)
   occupied = jnp.asarray(occupied)
   uncertainty = jnp.asarray(uncertainty)
@@ -318,25 +331,32 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
                      f"got {sizes.shape}")
   points = token_centers.reshape(-1, 3)
   in_buffer = (occluders & occupied).reshape(-1)
-  per_point = jnp.broadcast_to(jnp.reshape(sizes, (-1, 1)), (num_objects, num_tokens))
+  per_point = jnp.broadcast_to(jnp.reshape(sizes, (-1, 1)), (num_objects, num_tokens)).reshape(-1)
   visibility.check_camera(cameras, 1)
-  visibility.check_visibility_inputs(points, in_buffer, per_point.reshape(-1))
-  visibility.check_options(buffer_size, splats, footprint_scale, max_occupied, in_buffer)
-  gains = _scene_gains(cameras, points, in_buffer, per_point.reshape(-1), occupied,
-                       uncertainty, active, max_occupied=max_occupied,
-                       buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)
+  visibility.check_visibility_inputs(points, in_buffer, per_point)
+  visibility.check_options(buffer_size, splats, max_occupied, in_buffer)
+  boxes = visibility.check_occluder_boxes(occluder_boxes)
+  if raw_buffer is not None and raw_buffer.shape == (num_objects, num_tokens):
+    compacted, bound = visibility._compaction(  # pylint: disable=protected-access
+        np.asarray(raw_centers).reshape(-1, 3), raw_buffer.reshape(-1),
+        np.broadcast_to(np.reshape(np.asarray(token_size, np.float32), (-1, 1)),
+                        (num_objects, num_tokens)).reshape(-1), None)
+  else:
+    compacted, bound = in_buffer, max_occupied
+  splats = visibility.resolve_splats(splats, bound or points.shape[0])
+  gains = _scene_gains(cameras, points, compacted, per_point, occupied, uncertainty, active,
+                       boxes, max_occupied=bound, buffer_size=buffer_size, splats=splats)
   if return_overflow:
     return gains, visibility.buffer_overflow(in_buffer, max_occupied)
   return gains
 
 
-@functools.partial(
-    jax.jit, static_argnames=("max_occupied", "buffer_size", "splats", "footprint_scale"))
-def _scene_gains(cameras, points, in_buffer, token_size, occupied, uncertainty, active, *,
-                 max_occupied, buffer_size, splats, footprint_scale):
+@functools.partial(jax.jit, static_argnames=("max_occupied", "buffer_size", "splats"))
+def _scene_gains(cameras, points, in_buffer, token_size, occupied, uncertainty, active,
+                 occluder_boxes, *, max_occupied, buffer_size, splats):
   index, visible = visibility.compact_visibility(
-      cameras, points, in_buffer, token_size, max_occupied=max_occupied,
-      buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)
+      cameras, points, in_buffer, token_size, occluder_boxes, max_occupied=max_occupied,
+      buffer_size=buffer_size, splats=splats)
   weight = token_weights(occupied, uncertainty, active)
   weight = jnp.concatenate([weight, jnp.zeros(1, weight.dtype)])[index]  # [M]
   return visible.astype(weight.dtype) @ weight

@@ -1,51 +1,56 @@
-"""Token visibility by a depth buffer over token footprints.
+"""Token visibility: an exact ray test at the samples of a small depth buffer.
 
 A token is an axis-aligned cube (one cell of the token grid). Ground truth is
-the exact rendering of the occupied cubes with one ray per pixel centre: a
-token is visible when it is the first cube hit by at least one pixel.
+the exact rendering of the occupied cubes, and of the static boxes (table,
+walls, furniture) when given, with one ray per pixel centre: a token is
+visible when its cube is the first thing hit by at least one pixel's ray.
 
-The fast approximation used here ("footprint z-buffer") works on a small
-``buffer_size x buffer_size`` depth buffer laid over the image-space box of
-the occupied tokens, clipped to the image:
+The kernel ("sampled ray z-buffer") renders exactly that, on the samples of a
+``buffer_size x buffer_size`` buffer laid over the image-space box of the
+occupied tokens instead of every pixel:
 
-1. Each occupied token in front of the camera projects to a screen-space
-   footprint: the box spanned by its cube under the affine camera at its
-   centre depth, ``half * (|r_x|_1 fx, |r_y|_1 fy) / z`` around the projected
-   centre (``r_x``, ``r_y`` the camera axes in world coordinates), scaled by
-   ``footprint_scale``.
-2. The buffer cell size is chosen from the projected token size: the largest
-   footprint spans at most ``splats`` cells per axis, the buffer covers the
-   whole box, and a cell is never smaller than a pixel. So each footprint is
-   rasterized *exactly* (every cell whose centre lies inside it) with a fixed
-   ``splats x splats`` scatter per token, and tokens cannot leak through gaps
-   between neighbours' footprints. The buffer starts on a pixel corner: with
-   one-pixel cells (small tokens) its samples are the exact rendering's pixel
-   centres.
-3. Each cell keeps the smallest distance from the camera centre among the
-   tokens covering it (``scatter-min``).
-4. A token is visible when it wins (holds the minimum of) at least one of its
-   footprint cells. A token partly hidden by nearer tokens therefore stays
-   visible, unlike a test at its centre pixel only.
+1. Each occupied token in front of the camera gets the screen box of its
+   cube (a conservative box of the perspective projection).
+2. The buffer's cell size is chosen from these boxes: three quarters of
+   them (:data:`SPAN_QUANTILE`) span at most ``splats`` cells per axis, the
+   buffer covers all of them, and a cell is never smaller than a pixel; it is
+   then rounded up to a power of ``2^(1/8)`` pixels (piecewise constant in
+   the pose). The buffer starts on a pixel corner, so with one-pixel cells
+   its samples are the pixel centres of the exact rendering.
+3. Every cell centre in a token's box is a sample, at most
+   ``splats x splats`` per token (a wider box keeps its middle ones). The sample's pixel ray is intersected
+   exactly with the token's cube (a slab test written in inverse depth, so
+   it needs no division per sample): a sample that misses the cube is no
+   sample of the token, one that hits it carries the true inverse depth at
+   which the ray enters the cube. A ray that meets a static box first is
+   occluded.
+4. Each cell keeps the nearest entry (``scatter-max`` of inverse depth), and
+   a token is visible when one of its samples is the nearest in its cell.
 
-Only occupied tokens are splatted, so the cost is ``splats^2`` scatters per
-occupied token; ``max_occupied`` compacts them to a static count first, and
-:func:`exposed_tokens` drops interior tokens (exactly: they are never hit
-first).
+With one-pixel cells this is the exact rendering. With coarser cells it is
+the exact rendering at the cell centres, so the only error left is the
+sampling: a token that shows less than a cell of itself can be missed.
+``benchmarks/scoring.py`` measures F1 against the exact rendering on the
+development sets (docs/benchmarks.md); a finer buffer (``splats``,
+``buffer_size``) converges to it.
 
-Defaults (``buffer_size=64``, ``splats=3``, ``footprint_scale=1``) were
-chosen on the 30 single-object development meshes seen from the 26 valid
-positions of the 1 m cube at 256x256: F1 against the exact rendering 0.92 to
-0.98 per object (mean 0.94; ``benchmarks/scoring.py`` reports it). The
-largest footprint sets the cell size, so a scene whose tokens project to very
-different sizes (one token very near the camera) gets a coarse buffer; a
-finer buffer (``buffer_size``, ``splats``) converges to the exact rendering.
+The cost is ``splats^2`` samples per occupied token, so by default the
+occupied tokens are compacted first: interior tokens (all six face
+neighbours occupied, never hit first) are dropped and the rest are padded to
+a multiple of 64, when ``occupied`` is a concrete array. Under ``jit`` with a
+traced ``occupied`` the count is not known, and the static bound is every
+point ``P``; pass ``max_occupied`` (and :func:`exposed_tokens` as
+``occupied``) there to make it cheaper.
 
-Kernels are written for one camera and vmapped once over the cameras.
+The kernel is written for one camera and vmapped over the cameras; its depth
+test has a batching rule that runs all cameras' buffers as one flat scatter.
 """
 
 from __future__ import annotations
 
 import functools
+import typing
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -56,133 +61,248 @@ from matisse_jax.camera import Camera
 
 DEFAULT_BUFFER_SIZE = 64
 DEFAULT_SPLATS = 3
-DEFAULT_FOOTPRINT_SCALE = 1.0
+MAX_SPLATS = 8
+SAMPLE_BUDGET = 2880  # samples per camera the default splats aims at (320 tokens x 3 x 3)
+COMPACTION_MULTIPLE = 64
+SPAN_QUANTILE = 0.9  # the footprint quantile that sets the cell size (splats cells)
+TIE_TOLERANCE = 1e-6  # relative inverse-depth gap under which two entries tie
+CELL_STEPS = 8  # the cell size is rounded up to a power of 2^(1 / CELL_STEPS) pixels
 
 
-def footprint_cells(camera: Camera, points: jax.Array, valid: jax.Array,
-                    half_size: jax.Array, *, buffer_size: int, splats: int,
-                    footprint_scale: float) -> tuple[tuple, tuple, jax.Array]:
-  """Rasterizes the token footprints into one camera's depth buffer (no checks).
+class RaySamples(typing.NamedTuple):
+  """One camera's samples of M tokens (the output of :func:`ray_samples`).
 
-  A building block of :func:`compact_visibility` and of the soft visibility
-  of :mod:`matisse_jax.refine`.
+  Attributes:
+    cell: [M, S*S] int32 buffer cell of each sample (``R * R`` for none).
+    entry: [M, S*S] float32 inverse depth (1 / camera z) at which the
+      sample's ray enters the token's cube; larger is nearer.
+    hit: [M, S*S] bool, the sample lies in the token's footprint, its ray
+      hits the cube and no static box is hit before it.
+    u_range: ``(u_min, u_max)``, each [M], the token's screen box along u
+      (unclipped; empty for tokens that take no part).
+    v_range: the same along v.
+  """
+
+  cell: jax.Array
+  entry: jax.Array
+  hit: jax.Array
+  u_range: tuple
+  v_range: tuple
+
+
+def _slab_coefficients(low, high):
+  """Per-slab coefficients of the inverse-depth interval of a ray inside it.
+
+  A ray ``o + d / w`` (``d`` its direction scaled to camera depth 1, ``w``
+  the inverse depth) lies in the slab ``[o_a + low, o_a + high]`` of one
+  axis when ``low * w <= d_a <= high * w``. Each side bounds ``w`` from below
+  or above by ``d_a`` times a constant that depends only on the signs of
+  ``low`` and ``high``, so the per-sample test needs no division.
+
+  Args:
+    low: [...] the slab's lower plane minus the camera centre's coordinate.
+    high: [...] the upper plane (``high > low``).
+
+  Returns:
+    ``(upper, lower_positive, lower_negative, inside)``: ``w <= d_a * upper``
+    unless ``inside`` (the camera lies between the planes: no upper bound),
+    and ``w >= d_a * lower_positive`` for ``d_a > 0`` (``lower_negative``
+    for ``d_a <= 0``).
+  """
+  inverse_low = 1.0 / jnp.where(jnp.abs(low) < 1e-12, -1e-12, low)
+  inverse_high = 1.0 / jnp.where(jnp.abs(high) < 1e-12, 1e-12, high)
+  above = low > 0  # the slab lies on the positive side of the camera
+  inside = (low <= 0) & (high >= 0)
+  upper = jnp.where(above, inverse_low, inverse_high)
+  lower_positive = jnp.where(above | inside, inverse_high, inverse_low)
+  lower_negative = jnp.where(above, inverse_high, inverse_low)
+  return upper, lower_positive, lower_negative, inside
+
+
+def _narrow(entry, leave, direction, coefficients):
+  """Intersects the interval ``[leave, entry]`` of inverse depths with one slab's."""
+  upper, lower_positive, lower_negative, inside = coefficients
+  entry = jnp.minimum(entry, jnp.where(inside, jnp.inf, direction * upper))
+  leave = jnp.maximum(leave, direction * jnp.where(direction > 0, lower_positive, lower_negative))
+  return entry, leave
+
+
+def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent: jax.Array,
+                boxes: jax.Array | None = None, *, buffer_size: int,
+                splats: int) -> RaySamples:
+  """Samples the footprints of M tokens in one camera's buffer (no checks).
+
+  The building block of :func:`compact_visibility` and of the soft
+  visibility of :mod:`matisse_jax.refine`.
 
   Args:
     camera: unbatched camera.
     points: [M, 3] token centres.
     valid: [M] bool, tokens that take part (occupied).
-    half_size: [M] half edge length of each token cube.
-    buffer_size: static R, depth-buffer cells per axis.
-    splats: static S, cells rasterized per axis of a footprint.
-    footprint_scale: static scale of the footprint box.
+    half_extent: [M, 3] half edge lengths of each token's box.
+    boxes: optional [K, 2, 3] static boxes (min, max corners) that occlude.
+    buffer_size: static R, buffer cells per axis.
+    splats: static S, samples per axis of a footprint.
 
   Returns:
-    ``(row, col, distance)``: ``row`` and ``col`` are ``(first, begin, end)``
-    triples of [M] int32 (the covered cells on that axis are ``first + j``
-    for ``begin <= j < end``; empty for tokens that take no part), and
-    ``distance`` [M] is each token's distance from the camera centre.
+    :class:`RaySamples`.
   """
   # Written component by component: XLA:CPU runs tiny (size-3) dots and
   # reductions through a slow generic path, elementwise code vectorizes well.
   pose = camera.world_from_camera
-  offset = [points[:, i] - pose[i, 3] for i in range(3)]
+  k = camera.intrinsics
+  fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
+  offset = [points[:, a] - pose[a, 3] for a in range(3)]
+  half = [half_extent[:, a] for a in range(3)]
   x, y, depth = (offset[0] * pose[0, j] + offset[1] * pose[1, j] + offset[2] * pose[2, j]
                  for j in range(3))
-  # A cube whose centre is nearer than its half-diagonal may straddle the
-  # image plane; it is neither visible nor an occluder (valid candidates keep
-  # a safe distance from the geometry, so this only removes degenerate cases).
-  in_front = valid & (depth > half_size * np.sqrt(3.0))
-  inverse_depth = jnp.where(in_front, 1.0 / jnp.where(in_front, depth, 1.0), 0.0)
-  k = camera.intrinsics
-  u = k[0, 0] * x * inverse_depth + k[0, 2]
-  v = k[1, 1] * y * inverse_depth + k[1, 2]
-  # Half extent of the cube's projection along the image axes (affine model):
-  # |r|_1 for the camera's x and y axes r, the columns 0 and 1 of the pose.
-  reach_x = abs(pose[0, 0]) + abs(pose[1, 0]) + abs(pose[2, 0])
-  reach_y = abs(pose[0, 1]) + abs(pose[1, 1]) + abs(pose[2, 1])
-  half_u = (footprint_scale * k[0, 0] * reach_x) * half_size * inverse_depth
-  half_v = (footprint_scale * k[1, 1] * reach_y) * half_size * inverse_depth
+  # The box's reach along each camera axis; a cube reaching behind the
+  # camera's centre plane takes no part (valid candidates keep a distance).
+  reach = [sum(half[a] * jnp.abs(pose[a, j]) for a in range(3)) for j in range(3)]
+  nearest = depth - reach[2]
+  in_front = valid & (nearest > 1e-6)
+  inverse_near = 1.0 / jnp.where(in_front, nearest, 1.0)
+  inverse_far = 1.0 / jnp.where(in_front, depth + reach[2], 1.0)
 
+  def screen_range(center, extent, focal, principal):
+    # x / z over the box [center +- extent] x [depth +- reach_z] (z > 0).
+    low, high = center - extent, center + extent
+    lowest = jnp.minimum(low * inverse_near, low * inverse_far)
+    highest = jnp.maximum(high * inverse_near, high * inverse_far)
+    return focal * lowest + principal, focal * highest + principal
+
+  u_min, u_max = screen_range(x, reach[0], fx, cx)
+  v_min, v_max = screen_range(y, reach[1], fy, cy)
   width, height = float(camera.width), float(camera.height)
+  u_lo, u_hi = jnp.clip(u_min, 0.0, width), jnp.clip(u_max, 0.0, width)
+  v_lo, v_hi = jnp.clip(v_min, 0.0, height), jnp.clip(v_max, 0.0, height)
+  in_image = in_front & (u_hi > u_lo) & (v_hi > v_lo)
+
   big = jnp.float32(1e30)
   # The buffer starts on a pixel corner, so that with one-pixel cells its
   # cell centres are exactly the pixel centres of the exact rendering.
-  u_lo = jnp.floor(jnp.clip(jnp.min(jnp.where(in_front, u - half_u, big)), 0.0, width))
-  v_lo = jnp.floor(jnp.clip(jnp.min(jnp.where(in_front, v - half_v, big)), 0.0, height))
-  u_hi = jnp.clip(jnp.max(jnp.where(in_front, u + half_u, -big)), 0.0, width)
-  v_hi = jnp.clip(jnp.max(jnp.where(in_front, v + half_v, -big)), 0.0, height)
-  widest = jnp.max(jnp.where(in_front, 2.0 * jnp.maximum(half_u, half_v), 0.0))
-  cell = jnp.maximum(jnp.maximum(widest / splats,
-                                 jnp.maximum(u_hi - u_lo, v_hi - v_lo) / buffer_size),
-                     1.0)
+  origin_u = jnp.floor(jnp.min(jnp.where(in_image, u_lo, big)))
+  origin_v = jnp.floor(jnp.min(jnp.where(in_image, v_lo, big)))
+  extent_u = jnp.max(jnp.where(in_image, u_hi, -big)) - origin_u
+  extent_v = jnp.max(jnp.where(in_image, v_hi, -big)) - origin_v
+  # The cell is sized by a quantile of the footprints, not the largest: one
+  # near token (or a larger object's tokens) would coarsen the whole buffer.
+  span = jnp.where(in_image, jnp.maximum(u_hi - u_lo, v_hi - v_lo), 0.0)
+  count = jnp.sum(in_image)
+  rank = jnp.clip(jnp.ceil(SPAN_QUANTILE * count).astype(jnp.int32) - 1, 0, span.shape[0] - 1)
+  sized_by = jnp.sort(span)[span.shape[0] - count + rank]  # the empty spans sort first
+  # The small factor keeps the last cell centre inside the buffer.
+  cell = jnp.maximum(jnp.maximum(sized_by / splats, 1.0),
+                     jnp.maximum(extent_u, extent_v) * (1.0001 / buffer_size))
+  # Rounded up to a power of 2^(1/8): piecewise constant in the pose, so the
+  # soft visibility of refine is smooth between the steps (its gradient is
+  # exact there) and the hard one keeps one-pixel cells exact.
+  cell = jnp.exp2(jnp.ceil(jnp.log2(cell) * CELL_STEPS) / CELL_STEPS)
 
-  def covered_range(center, half, lo, extent):
-    """First cell [M] on one axis and the range [M] of offsets j in [0, S) covered.
+  def covered_cells(low, high, origin):
+    """First cell [M] and the count [M] (at most S) of cell centres in [low, high].
 
-    Cell ``first + j`` is covered when its centre lies in the footprint and
-    inside the buffer and the image; the covered offsets are contiguous.
+    A footprint wider than S cells keeps the S middle ones.
     """
-    first = jnp.ceil((center - half - lo) / cell - 0.5)
-    count = jnp.floor((center + half - lo) / cell - 0.5 - first) + 1.0
-    # With cells coarser than pixels, a footprint may contain pixel centres
-    # but no cell centre: use the cell under its projected centre. With
-    # one-pixel cells the samples are the pixel centres, as in the exact
-    # rendering, and a token that covers none of them is not seen.
-    fallback = (count < 1.0) & (cell > 1.0)
-    first = jnp.where(fallback, jnp.floor((center - lo) / cell), first)
-    count = jnp.where(fallback, 1.0, jnp.clip(count, 0.0, splats))
-    # Cell i lies in the buffer and the image when 0 <= i < limit.
-    limit = jnp.minimum(float(buffer_size), jnp.ceil((extent - lo) / cell - 0.5))
-    begin = jnp.maximum(-first, 0.0)
-    end = jnp.where(in_front, jnp.minimum(count, limit - first), 0.0)
-    return first.astype(jnp.int32), begin.astype(jnp.int32), end.astype(jnp.int32)
+    first = jnp.ceil((low - origin) / cell - 0.5)
+    count = jnp.floor((high - origin) / cell - 0.5) - first + 1.0
+    first = first + jnp.floor(jnp.maximum(count - splats, 0.0) / 2.0)
+    return first, jnp.where(in_image, jnp.clip(count, 0.0, splats), 0.0)
 
-  col = covered_range(u, half_u, u_lo, width)
-  row = covered_range(v, half_v, v_lo, height)
-  distance = jnp.sqrt(x * x + y * y + depth * depth)
-  return row, col, distance
+  col_first, col_count = covered_cells(u_lo, u_hi, origin_u)
+  row_first, row_count = covered_cells(v_lo, v_hi, origin_v)
 
+  # The ray through the centre of cell (col, row), scaled to camera depth 1,
+  # is affine in (col, row): corner + col * step_u + row * step_v.
+  corner_u = (origin_u + 0.5 * cell - cx) / fx
+  corner_v = (origin_v + 0.5 * cell - cy) / fy
+  corner = [pose[a, 2] + pose[a, 0] * corner_u + pose[a, 1] * corner_v for a in range(3)]
+  step_u = [pose[a, 0] * (cell / fx) for a in range(3)]
+  step_v = [pose[a, 1] * (cell / fy) for a in range(3)]
 
-def _winners(row, col, distance, *, buffer_size, splats):
-  """Which tokens win at least one of their footprint cells, for N cameras.
-
-  One flat scatter-min over all cameras' buffers: XLA's CPU scatter is several
-  times faster on a flat index than on a vmapped (batched) one. Everything
-  per footprint sample is a few integer operations on per-token values, since
-  XLA recomputes fused producers for every sample.
-
-  Args:
-    row: ``(first, begin, end)``, each [N, M] int32: the buffer rows
-      ``first + j`` with ``begin <= j < end`` are covered.
-    col: the same for the columns.
-    distance: [N, M] distance of each token from the camera centre.
-    buffer_size: static R.
-    splats: static S, the largest footprint in cells per axis.
-
-  Returns:
-    [N, M] bool.
-  """
-  num_cameras, num_tokens = distance.shape
+  column = lambda a: a[:, None]  # pylint: disable=unnecessary-lambda-assignment
+  j = jnp.arange(splats * splats, dtype=jnp.int32)
+  j_col = (j % splats).astype(jnp.float32)[None]
+  j_row = (j // splats).astype(jnp.float32)[None]
+  sample_col = column(col_first) + j_col  # [M, S*S]
+  sample_row = column(row_first) + j_row
+  direction = [column(corner[a] + step_u[a] * col_first + step_v[a] * row_first)
+               + step_u[a] * j_col + step_v[a] * j_row for a in range(3)]
+  entry = jnp.full(sample_col.shape, jnp.inf)
+  leave = jnp.zeros(sample_col.shape)
+  for a in range(3):
+    coefficients = _slab_coefficients(offset[a] - half[a], offset[a] + half[a])
+    entry, leave = _narrow(entry, leave, direction[a], tuple(map(column, coefficients)))
+  hit = (j_col < column(col_count)) & (j_row < column(row_count)) & (leave <= entry)
+  if boxes is not None:
+    for b in range(boxes.shape[0]):
+      box_entry = jnp.full(sample_col.shape, jnp.inf)
+      box_leave = jnp.zeros(sample_col.shape)
+      for a in range(3):
+        coefficients = _slab_coefficients(boxes[b, 0, a] - pose[a, 3], boxes[b, 1, a] - pose[a, 3])
+        box_entry, box_leave = _narrow(box_entry, box_leave, direction[a], coefficients)
+      # The ray meets the box (in front of the camera) before the token.
+      hit = hit & ~((box_leave <= box_entry) & (box_entry > entry))
   num_cells = buffer_size * buffer_size
-  stride = num_cells + 1  # the last cell of each camera absorbs uncovered samples
-  offset = jnp.arange(splats, dtype=jnp.int32)
-  row_first, row_begin, row_end = (a[:, :, None, None] for a in row)
-  col_first, col_begin, col_end = (a[:, :, None, None] for a in col)
-  j_row, j_col = offset[:, None], offset[None, :]
-  covered = ((j_row >= row_begin) & (j_row < row_end) & (j_col >= col_begin)
-             & (j_col < col_end))  # [N, M, S, S]
-  cell = (row_first + j_row) * buffer_size + col_first + j_col
-  camera_base = (jnp.arange(num_cameras, dtype=jnp.int32) * stride)[:, None, None, None]
-  flat = jnp.where(covered, cell, num_cells) + camera_base
-  key = jnp.broadcast_to(distance[:, :, None, None], flat.shape)
-  zbuffer = jnp.full((num_cameras * stride,), jnp.inf, jnp.float32)
-  zbuffer = zbuffer.at[flat.reshape(-1)].min(key.reshape(-1), mode="promise_in_bounds")
-  # No token wins the absorbing cell.
-  zbuffer = zbuffer.at[jnp.arange(1, num_cameras + 1) * stride - 1].set(-jnp.inf)
-  wins = (zbuffer[flat] >= key).reshape(num_cameras, num_tokens, -1)
-  # An int8 max is reduced in its own kernel; a boolean `any` over the few
-  # samples got fused into the [N, P] output gather and was redone per output.
-  return jnp.max(wins.astype(jnp.int8), axis=-1) > 0
+  cell_index = jnp.where(hit, sample_row * buffer_size + sample_col, num_cells).astype(jnp.int32)
+  entry = jnp.where(hit, entry, 0.0)
+  return RaySamples(cell=cell_index, entry=entry, hit=hit, u_range=(u_min, u_max),
+                    v_range=(v_min, v_max))
+
+
+def _buffer_winners(cell, entry, hit, *, num_cells):
+  """[B, M] bool: which tokens hold the nearest entry of one of their cells, for B buffers.
+
+  One flat scatter-max over all B buffers: XLA's CPU scatter is several times
+  faster on a flat index than on a batched one. Ties (two cubes entered at
+  the same depth, to a relative :data:`TIE_TOLERANCE`) count for both tokens.
+  """
+  batch = cell.shape[0]
+  stride = num_cells + 1  # the last cell of each buffer absorbs the samples that missed
+  index = cell + (jnp.arange(batch, dtype=jnp.int32) * stride).reshape(batch, 1, 1)
+
+  def depth_test(index, entry, hit):
+    buffer = jnp.zeros(batch * stride, entry.dtype)
+    buffer = buffer.at[index.reshape(-1)].max(entry.reshape(-1), mode="promise_in_bounds")
+    # Within a relative 1e-6: two cubes entered at the same point (a shared
+    # face seen edge-on) both win, whatever the rounding of their entries.
+    wins = hit & (entry >= buffer[index] * (1.0 - TIE_TOLERANCE))
+    # An int8 max is reduced in its own kernel; a boolean `any` over the few
+    # samples got fused into its consumers and redone for every output.
+    return jnp.max(wins.astype(jnp.int8), axis=-1) > 0
+
+  # Through a data-dependent branch: XLA:CPU materializes the operands of a
+  # conditional, instead of fusing the per-sample arithmetic into the serial
+  # loop of the scatter (which made the whole kernel about 2x slower).
+  return jax.lax.cond(index[0, 0, 0] >= 0, depth_test, lambda *args: ~depth_test(*args),
+                      index, entry, hit)
+
+
+@functools.lru_cache(maxsize=None)
+def _depth_test(num_cells: int):
+  """The one-camera depth test [M, S*S] -> [M], with a flat batching rule."""
+
+  @jax.custom_batching.custom_vmap
+  def depth_test(cell, entry, hit):
+    return _buffer_winners(cell[None], entry[None], hit[None], num_cells=num_cells)[0]
+
+  @depth_test.def_vmap
+  def _batched(axis_size, in_batched, cell, entry, hit):
+    cell, entry, hit = (x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+                        for x, batched in zip((cell, entry, hit), in_batched))
+    return _buffer_winners(cell, entry, hit, num_cells=num_cells), True
+
+  return depth_test
+
+
+def token_visibility(camera: Camera, points, valid, half_extent, boxes=None, *,
+                     buffer_size: int, splats: int) -> jax.Array:
+  """[M] bool visibility of M tokens from one camera (no checks; vmap it over cameras)."""
+  samples = ray_samples(camera, points, valid, half_extent, boxes, buffer_size=buffer_size,
+                        splats=splats)
+  # Visibility is piecewise constant in the pose: no gradient flows through it.
+  entry = jax.lax.stop_gradient(samples.entry)
+  return _depth_test(buffer_size * buffer_size)(samples.cell, entry, samples.hit)
 
 
 def check_visibility_inputs(points, occupied, token_size):
@@ -199,6 +319,20 @@ def check_visibility_inputs(points, occupied, token_size):
   _checks.check_finite("points", points)
   _checks.check_finite("token_size", token_size)
   _checks.check_positive("token_size", token_size)
+
+
+def check_occluder_boxes(occluder_boxes):
+  """Checks optional static boxes [K, 2, 3] (min, max corners); returns them float32 or None."""
+  if occluder_boxes is None:
+    return None
+  boxes = jnp.asarray(occluder_boxes)
+  _checks.check_shape("occluder_boxes", boxes, ("K", 2, 3))
+  _checks.check_floating("occluder_boxes", boxes)
+  _checks.check_finite("occluder_boxes", boxes)
+  if _checks.is_concrete(occluder_boxes) and np.any(
+      np.diff(np.asarray(occluder_boxes, np.float64), axis=-2) < 0):
+    raise ValueError("occluder_boxes must hold (min, max) corners with max >= min on every axis")
+  return boxes.astype(jnp.float32) if boxes.shape[0] else None
 
 
 def check_camera(camera: Camera, batch_rank: int):
@@ -231,8 +365,94 @@ def compact_indices(occupied: jax.Array, max_occupied: int | None):
   return index, index < num_points
 
 
-def compact_visibility(cameras: Camera, points, occupied, token_size, *, max_occupied,
-                       buffer_size, splats, footprint_scale):
+def lattice_exposed(points, occupied, token_size) -> np.ndarray:
+  """[P] bool: occupied points that are not interior cells of a token lattice (NumPy).
+
+  A point is interior when the six points one token edge away along each
+  axis exist, are occupied and have its token size: its cube is then never
+  the first one hit. Points on no shared lattice keep all their faces. Needs
+  concrete inputs; the default compaction of :func:`visible_tokens` uses it.
+  """
+  points = np.asarray(points, np.float64)
+  occupied = np.asarray(occupied, bool)
+  size = np.broadcast_to(np.asarray(token_size, np.float64), occupied.shape)
+  index = np.flatnonzero(occupied)
+  if index.size == 0:
+    return occupied.copy()
+  # Lattice coordinates in thousandths of a token edge: points of one lattice
+  # (one object's grid) share the remainder modulo 1000 and differ by
+  # multiples of 1000 between face neighbours.
+  scaled = np.round(points[index] / size[index, None] * 1000.0).astype(np.int64)
+  cell, remainder = scaled // 1000, scaled % 1000
+  size_key = np.round(size[index] * 1e6).astype(np.int64)
+  _, lattice = np.unique(np.column_stack([size_key, remainder]), axis=0, return_inverse=True)
+  cell -= cell.min(axis=0) - 1
+  span = cell.max(axis=0) + 2
+
+  def encode(c):
+    return ((lattice.reshape(-1) * span[0] + c[:, 0]) * span[1] + c[:, 1]) * span[2] + c[:, 2]
+
+  keys = np.sort(encode(cell))
+  interior = np.ones(index.size, bool)
+  for axis in range(3):
+    for step in (-1, 1):
+      neighbour = cell.copy()
+      neighbour[:, axis] += step
+      interior &= np.isin(encode(neighbour), keys)
+  exposed = occupied.copy()
+  exposed[index[interior]] = False
+  return exposed
+
+
+def occluding_boxes(boxes, positions, points, token_size) -> np.ndarray:
+  """The static boxes that can hide a token from one of the positions (NumPy).
+
+  A box hides part of a token only where it meets a segment from a camera
+  centre to the token's cube, which lies in the axis-aligned bounding box of
+  all camera centres and all token cubes; a box clear of that bounding box
+  hides nothing and is dropped. In a room, for example, the floor, the
+  ceiling and the walls never come between a camera inside and an object
+  inside, and dropping them makes every sample's box test cheaper.
+
+  Args:
+    boxes: [K, 2, 3] (min, max) corners.
+    positions: [N, 3] camera centres (the candidates).
+    points: [P, 3] token centres (every token that may become occupied).
+    token_size: token edge, a scalar or [P].
+
+  Returns:
+    [K', 2, 3] float32, the boxes that intersect (or touch) the bounding box.
+  """
+  boxes = np.asarray(boxes, np.float64).reshape(-1, 2, 3)
+  positions = np.asarray(positions, np.float64).reshape(-1, 3)
+  points = np.asarray(points, np.float64).reshape(-1, 3)
+  half = 0.5 * np.broadcast_to(np.asarray(token_size, np.float64).reshape(-1), (len(points),))
+  low = np.minimum(positions.min(axis=0), (points - half[:, None]).min(axis=0))
+  high = np.maximum(positions.max(axis=0), (points + half[:, None]).max(axis=0))
+  keep = np.all((boxes[:, 0] <= high) & (boxes[:, 1] >= low), axis=1)
+  return boxes[keep].astype(np.float32)
+
+
+def _compaction(points, occupied, token_size, max_occupied):
+  """The default compaction: ``(occupied, bound)`` for the depth buffer.
+
+  With an explicit ``max_occupied`` nothing changes. Otherwise, on concrete
+  inputs, interior lattice tokens are dropped (exact) and the bound is the
+  count rounded up to a multiple of :data:`COMPACTION_MULTIPLE`; on traced
+  inputs the bound is every point.
+  """
+  if max_occupied is not None:
+    return jnp.asarray(occupied), max_occupied
+  if not _checks.is_concrete(points, occupied, token_size):
+    return jnp.asarray(occupied), None
+  exposed = lattice_exposed(np.asarray(points), np.asarray(occupied), np.asarray(token_size))
+  count = int(np.count_nonzero(exposed))
+  bound = max(COMPACTION_MULTIPLE, -(-count // COMPACTION_MULTIPLE) * COMPACTION_MULTIPLE)
+  return jnp.asarray(exposed), min(bound, int(occupied.shape[0]))
+
+
+def compact_visibility(cameras: Camera, points, occupied, token_size, occluder_boxes=None, *,
+                       max_occupied, buffer_size, splats):
   """Visibility of the occupied tokens only, in compacted order (no checks).
 
   The building block of :func:`visible_tokens_batched` for consumers that
@@ -244,56 +464,82 @@ def compact_visibility(cameras: Camera, points, occupied, token_size, *, max_occ
     for unused slots) and [N, M] bool visibility of the slots.
   """
   num_points = points.shape[0]
-  half_size = 0.5 * jnp.broadcast_to(jnp.asarray(token_size, jnp.float32), (num_points,))
+  half = 0.5 * jnp.broadcast_to(jnp.asarray(token_size, jnp.float32), (num_points,))
   index, mask = compact_indices(occupied, max_occupied)
   gather = jnp.minimum(index, num_points - 1)
-  compact_points = points[gather].astype(jnp.float32)
-  compact_half = half_size[gather]
-  kernel = functools.partial(footprint_cells, buffer_size=buffer_size, splats=splats,
-                             footprint_scale=footprint_scale)
-  row, col, distance = jax.vmap(kernel, in_axes=(0, None, None, None))(
-      cameras, compact_points, mask, compact_half)
-  return index, _winners(row, col, distance, buffer_size=buffer_size, splats=splats)
+  compact_points = jnp.asarray(points)[gather].astype(jnp.float32)
+  compact_half = jnp.broadcast_to(half[gather][:, None], (index.shape[0], 3))
+  kernel = functools.partial(token_visibility, buffer_size=buffer_size, splats=splats)
+  visible = jax.vmap(kernel, in_axes=(0, None, None, None, None))(
+      cameras, compact_points, mask, compact_half, occluder_boxes)
+  return index, visible
 
 
-@functools.partial(
-    jax.jit, static_argnames=("max_occupied", "buffer_size", "splats", "footprint_scale"))
-def _visible_tokens_batched(cameras, points, occupied, token_size, *, max_occupied,
-                            buffer_size, splats, footprint_scale):
-  index, compact_visible = compact_visibility(
-      cameras, points, occupied, token_size, max_occupied=max_occupied,
-      buffer_size=buffer_size, splats=splats, footprint_scale=footprint_scale)
-  # Back to [N, P] by a gather: point p reads its compact slot, or a False column.
+def _visible_tokens(camera, points, occupied, token_size, occluder_boxes, *, max_occupied,
+                    buffer_size, splats):
+  """[P] bool visibility from one camera (no checks); vmap it over cameras."""
+  num_points = points.shape[0]
+  half = 0.5 * jnp.broadcast_to(jnp.asarray(token_size, jnp.float32), (num_points,))
+  index, mask = compact_indices(occupied, max_occupied)
+  gather = jnp.minimum(index, num_points - 1)
+  compact_half = jnp.broadcast_to(half[gather][:, None], (index.shape[0], 3))
+  compact_visible = token_visibility(camera, points[gather].astype(jnp.float32), mask,
+                                     compact_half, occluder_boxes, buffer_size=buffer_size,
+                                     splats=splats)
+  # Back to [P] by a gather: point p reads its compact slot, or a False slot.
   slot = jnp.cumsum(occupied) - 1
   slot = jnp.where(occupied & (slot < index.shape[0]), slot, index.shape[0])
-  padded = jnp.concatenate([compact_visible, jnp.zeros((compact_visible.shape[0], 1), bool)], 1)
-  return padded[:, slot]
+  return jnp.concatenate([compact_visible, jnp.zeros(1, bool)])[slot]
+
+
+_visible_tokens_one = jax.jit(_visible_tokens,
+                              static_argnames=("max_occupied", "buffer_size", "splats"))
+
+
+@functools.partial(jax.jit, static_argnames=("max_occupied", "buffer_size", "splats"))
+def _visible_tokens_batched(cameras, points, occupied, token_size, occluder_boxes, **options):
+  one_camera = functools.partial(_visible_tokens, **options)
+  return jax.vmap(one_camera, in_axes=(0, None, None, None, None))(
+      cameras, points, occupied, token_size, occluder_boxes)
+
+
+def _warn_footprint_scale(footprint_scale):
+  if footprint_scale is not None:
+    warnings.warn("footprint_scale is deprecated and ignored: the footprints are exact ray "
+                  "tests now (it is removed in the next release)", DeprecationWarning,
+                  stacklevel=3)
 
 
 def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
-                           max_occupied: int | None = None,
+                           occluder_boxes=None, max_occupied: int | None = None,
                            buffer_size: int = DEFAULT_BUFFER_SIZE,
-                           splats: int = DEFAULT_SPLATS,
-                           footprint_scale: float = DEFAULT_FOOTPRINT_SCALE,
+                           splats: int | None = None, footprint_scale=None,
                            return_overflow: bool = False):
   """Visibility of the tokens from N cameras at once.
 
   The occupied tokens are compacted once and the one-camera kernel is vmapped
   over the cameras. All points share one depth buffer per camera, so tokens of
-  several objects occlude each other.
+  several objects occlude each other, and the static boxes occlude them all.
 
   Args:
     cameras: a :class:`Camera` with batch shape [N].
     points: [P, 3] token centres (one or several objects).
     occupied: [P] bool; only occupied tokens are visible or occlude.
     token_size: edge length of a token cube, a scalar or [P].
-    max_occupied: static bound on the number of occupied tokens; compacting to
-      it makes the cost proportional to it instead of P. Must be at least the
+    occluder_boxes: optional [K, 2, 3] (min, max) corners of static boxes
+      (table top, walls, furniture): they hide what lies behind them and are
+      never reported. ``None`` (default) or K = 0: nothing static.
+    max_occupied: static bound on the number of occupied tokens. Default: on
+      concrete inputs the interior tokens are dropped and the bound is the
+      count of the rest rounded up to a multiple of 64; under ``jit`` with a
+      traced ``occupied`` it is P. An explicit bound must be at least the
       true count (checked on concrete inputs; under ``jit`` the excess tokens
-      are dropped). ``None`` keeps all P.
-    buffer_size: static depth-buffer cells per axis.
-    splats: static cells rasterized per footprint axis.
-    footprint_scale: static scale of the footprint box.
+      are dropped).
+    buffer_size: static buffer cells per axis.
+    splats: static samples per footprint axis; default
+      :func:`resolve_splats` of the compacted count (3 for 256 or more
+      tokens, up to 8 for few).
+    footprint_scale: deprecated, ignored.
     return_overflow: static; also return ``overflow``, [] bool, True when more
       tokens are occupied than ``max_occupied`` (under ``jit`` the excess
       ones were dropped).
@@ -301,53 +547,76 @@ def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
   Returns:
     [N, P] bool visibility (and ``overflow`` with ``return_overflow``).
   """
+  _warn_footprint_scale(footprint_scale)
   check_camera(cameras, 1)
-  points = jnp.asarray(points)
-  occupied = jnp.asarray(occupied)
-  check_visibility_inputs(points, occupied, token_size)
-  check_options(buffer_size, splats, footprint_scale, max_occupied, occupied)
-  visible = _visible_tokens_batched(cameras, points, occupied, token_size,
-                                    max_occupied=max_occupied, buffer_size=buffer_size,
-                                    splats=splats, footprint_scale=footprint_scale)
+  checked_points, checked_occupied = jnp.asarray(points), jnp.asarray(occupied)
+  check_visibility_inputs(checked_points, checked_occupied, token_size)
+  check_options(buffer_size, splats, max_occupied, checked_occupied)
+  boxes = check_occluder_boxes(occluder_boxes)
+  # The compaction reads the inputs as given: a NumPy array closed over by a
+  # jitted function is concrete, its jnp conversion inside the trace is not.
+  in_buffer, bound = _compaction(points, occupied, token_size, max_occupied)
+  splats = resolve_splats(splats, bound or checked_points.shape[0])
+  points = checked_points
+  visible = _visible_tokens_batched(cameras, points, in_buffer, token_size, boxes,
+                                    max_occupied=bound, buffer_size=buffer_size, splats=splats)
   if return_overflow:
     return visible, buffer_overflow(occupied, max_occupied)
   return visible
 
 
-def visible_tokens(camera: Camera, points, occupied, *, token_size,
-                   max_occupied: int | None = None,
-                   buffer_size: int = DEFAULT_BUFFER_SIZE,
-                   splats: int = DEFAULT_SPLATS,
-                   footprint_scale: float = DEFAULT_FOOTPRINT_SCALE) -> jax.Array:
+def visible_tokens(camera: Camera, points, occupied, *, token_size, occluder_boxes=None,
+                   max_occupied: int | None = None, buffer_size: int = DEFAULT_BUFFER_SIZE,
+                   splats: int | None = None, footprint_scale=None) -> jax.Array:
   """Visibility of the tokens from one camera, or from N cameras at once.
 
   See the module docstring for the algorithm. With a batched camera (batch
-  shape [N]) this is :func:`visible_tokens_batched`, with the same arguments.
+  shape [N]) this is :func:`visible_tokens_batched`, with the same arguments;
+  an unbatched camera may be vmapped.
 
   Returns:
     [P] bool for an unbatched camera ([N, P] for a batched one), True where
-    the occupied token is the first one seen by at least one cell of the
-    depth buffer.
+    the occupied token is the first thing hit by the ray of at least one
+    buffer sample.
   """
   if isinstance(camera, Camera) and len(camera.batch_shape) == 1:
+    _warn_footprint_scale(footprint_scale)
     return visible_tokens_batched(camera, points, occupied, token_size=token_size,
-                                  max_occupied=max_occupied, buffer_size=buffer_size,
-                                  splats=splats, footprint_scale=footprint_scale)
+                                  occluder_boxes=occluder_boxes, max_occupied=max_occupied,
+                                  buffer_size=buffer_size, splats=splats)
+  _warn_footprint_scale(footprint_scale)
   check_camera(camera, 0)
-  points = jnp.asarray(points)
-  occupied = jnp.asarray(occupied)
-  check_visibility_inputs(points, occupied, token_size)
-  check_options(buffer_size, splats, footprint_scale, max_occupied, occupied)
-  batched = jax.tree_util.tree_map(lambda leaf: leaf[None], camera)
-  return _visible_tokens_batched(batched, points, occupied, token_size,
-                                 max_occupied=max_occupied, buffer_size=buffer_size,
-                                 splats=splats, footprint_scale=footprint_scale)[0]
+  checked_points, checked_occupied = jnp.asarray(points), jnp.asarray(occupied)
+  check_visibility_inputs(checked_points, checked_occupied, token_size)
+  check_options(buffer_size, splats, max_occupied, checked_occupied)
+  boxes = check_occluder_boxes(occluder_boxes)
+  # The compaction reads the inputs as given: a NumPy array closed over by a
+  # jitted function is concrete, its jnp conversion inside the trace is not.
+  in_buffer, bound = _compaction(points, occupied, token_size, max_occupied)
+  splats = resolve_splats(splats, bound or checked_points.shape[0])
+  points = checked_points
+  return _visible_tokens_one(camera, points, in_buffer, token_size, boxes, max_occupied=bound,
+                             buffer_size=buffer_size, splats=splats)
 
 
-def check_options(buffer_size, splats, footprint_scale, max_occupied, occupied):
+def resolve_splats(splats: int | None, num_tokens: int) -> int:
+  """The samples per footprint axis: ``splats``, or by default from the sample budget.
+
+  The default spends about :data:`SAMPLE_BUDGET` samples per camera on the M
+  compacted tokens: ``splats = floor(sqrt(budget / M))``, at least
+  :data:`DEFAULT_SPLATS` and at most :data:`MAX_SPLATS`. Few tokens (a small
+  scene) are therefore sampled finer at no extra cost.
+  """
+  if splats is not None:
+    return splats
+  return int(min(MAX_SPLATS, max(DEFAULT_SPLATS, np.sqrt(SAMPLE_BUDGET / max(num_tokens, 1)))))
+
+
+def check_options(buffer_size, splats, max_occupied, occupied):
   """Checks the static visibility options (and max_occupied against a concrete count)."""
   _checks.check_static_int("buffer_size", buffer_size, minimum=1)
-  _checks.check_static_int("splats", splats, minimum=1)
+  if splats is not None:
+    _checks.check_static_int("splats", splats, minimum=1)
   if max_occupied is not None:
     _checks.check_static_int("max_occupied", max_occupied, minimum=1)
     if _checks.is_concrete(occupied):
@@ -355,8 +624,6 @@ def check_options(buffer_size, splats, footprint_scale, max_occupied, occupied):
       if count > max_occupied:
         raise ValueError(
             f"max_occupied={max_occupied} is smaller than the {count} occupied points")
-  if not float(footprint_scale) > 0:
-    raise ValueError(f"footprint_scale must be > 0, got {footprint_scale}")
 
 
 def exposed_tokens(occupancy: jax.Array) -> jax.Array:

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import matisse_jax as mj
-from tests.reference.visibility import footprint_visible_numpy_vectorized
+from matisse_jax import visibility
+from tests.reference.visibility import sampled_visible_numpy
 from matisse_jax.sim.voxelize import load_mesh, voxelize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,6 +40,14 @@ def test_planning_step_matches_a_numpy_pipeline_and_does_not_retrace():
     factor = mj.exploration_factor(positions, positions, acquired_mask, lam=lam, ell=0.5)
     return mj.greedy_select(gains * factor, valid & ~acquired_mask), gains * factor
 
+  # The visibility in plain NumPy (it does not depend on the evidence). Inside
+  # the jitted step the occupancy is traced, so every token enters the buffer
+  # (bound P) and the splats are the default for P.
+  poses = np.asarray(cameras.world_from_camera)
+  splats = visibility.resolve_splats(None, obj.occupied_tokens.size)
+  visible = np.stack([sampled_visible_numpy(np.asarray(k), pose, 256, 256, obj.token_centers,
+                                            obj.occupied_tokens, obj.token_size, splats=splats)
+                      for pose in poses])
   rng = np.random.default_rng(0)
   for trial in range(3):
     evidence = rng.exponential(1.0, occupied.shape).astype(np.float32)
@@ -47,10 +56,6 @@ def test_planning_step_matches_a_numpy_pipeline_and_does_not_retrace():
     choice, scores = step(evidence, acquired, 0.5)
 
     # The same step in plain NumPy.
-    poses = np.asarray(cameras.world_from_camera)
-    visible = np.stack([footprint_visible_numpy_vectorized(
-        np.asarray(k), pose, 256, 256, obj.token_centers, obj.occupied_tokens,
-        obj.token_size) for pose in poses])
     u = 1.0 / (1.0 + evidence)
     gains = (visible & obj.occupied_tokens) @ u / obj.occupied_tokens.sum()
     p, a = np.asarray(positions, np.float64), np.asarray(positions, np.float64)[acquired]

@@ -65,10 +65,13 @@ def _camera(arrays, view):
 
 
 def _hard_gain(arrays, cameras, occupied, uncertainty, active):
+  """The true gain as refine computes it: all O * Q tokens bound the buffer, boxes occlude."""
   t = arrays.token_grid
   occluders = mj.exposed_tokens(occupied.reshape(-1, t, t, t)).reshape(occupied.shape)
   return mj.scene_gains(cameras, arrays.token_centers, occupied, uncertainty, active,
-                        token_size=arrays.token_size, occluders=occluders)
+                        token_size=arrays.token_size, occluders=occluders,
+                        occluder_boxes=arrays.occluder_boxes,
+                        max_occupied=arrays.num_objects * arrays.num_tokens)
 
 
 @settings(max_examples=2)
@@ -122,7 +125,9 @@ def test_sharp_surrogate_equals_the_hard_gain(seed):
       return float(refine.surrogate_gain(arrays.positions[view], arrays, occupied, uncertainty,
                                          active, **temperatures))
 
-    sharp = [surrogate(v, depth_temperature=1e-4, depth_offset=1e-3, pixel_temperature=1e-3)
+    # The offset must stay below the depth gap between two cubes entered one
+    # after the other near their shared edge (exact ray entries, float32).
+    sharp = [surrogate(v, depth_temperature=1e-7, depth_offset=1e-5, pixel_temperature=1e-3)
              for v in views]
     np.testing.assert_allclose(sharp, hard[views], rtol=1e-3, atol=1e-5)
     # At the default temperatures it is a different (smooth) function.
@@ -148,34 +153,29 @@ def test_soft_visibility_matches_a_numpy_loop():
   slots = np.flatnonzero(np.asarray(occupied)[0] & occluders[0])
   points = np.asarray(arrays.token_centers)[0, slots]
   half = 0.5 * float(arrays.token_size[0])
-  # The integer cell layout is the hard buffer's; everything else is redone here.
-  row, col, _ = visibility.footprint_cells(
-      camera, jnp.asarray(points), jnp.ones(len(slots), bool), jnp.full(len(slots), half),
-      buffer_size=64, splats=3, footprint_scale=1.0)
-  row = [np.asarray(a) for a in row]
-  col = [np.asarray(a) for a in col]
-  pose = np.asarray(camera.world_from_camera, np.float64)
-  k = np.asarray(camera.intrinsics, np.float64)
-  distance = np.linalg.norm(points - pose[:3, 3], axis=1)
-  cells = []
-  zbuffer = {}
-  for m in range(len(slots)):
-    mine = [(row[0][m] + i) * 64 + col[0][m] + j for i in range(row[1][m], row[2][m])
-            for j in range(col[1][m], col[2][m])]
-    cells.append(mine)
-    for cell in mine:
-      zbuffer[cell] = min(zbuffer.get(cell, np.inf), distance[m])
+  # The samples (cells, exact ray entries, hits) are the hard kernel's;
+  # the buffer, the soft depth test and the frustum are redone here.
+  samples = visibility.ray_samples(
+      camera, jnp.asarray(points), jnp.ones(len(slots), bool),
+      jnp.full((len(slots), 3), half, jnp.float32), buffer_size=64,
+      splats=visibility.resolve_splats(None, int(np.asarray(occupied).size)))
+  cell, entry, hit = (np.asarray(a) for a in (samples.cell, samples.entry, samples.hit))
+  nearest = {}
+  for c, e in zip(cell[hit], entry[hit]):
+    nearest[c] = max(nearest.get(c, 0.0), e)
+  tie = 1.0 + visibility.TIE_TOLERANCE
   edge = 2 * half
-  local = (points - pose[:3, 3]) @ pose[:3, :3]
-  u = k[0, 0] * local[:, 0] / local[:, 2] + k[0, 2]
-  v = k[1, 1] * local[:, 1] / local[:, 2] + k[1, 2]
-  half_u = k[0, 0] * np.abs(pose[:3, 0]).sum() * half / local[:, 2]
-  half_v = k[1, 1] * np.abs(pose[:3, 1]).sum() * half / local[:, 2]
-  frustum = (_sigmoid((u + half_u) / pixel) * _sigmoid((64 - u + half_u) / pixel)
-             * _sigmoid((v + half_v) / pixel) * _sigmoid((64 - v + half_v) / pixel))
-  soft = np.array([max([_sigmoid((zbuffer[c] - distance[m] + offset * edge)
-                                 / (temperature * edge)) for c in cells[m]], default=0.0)
-                   for m in range(len(slots))]) * frustum
+  soft = []
+  for m in range(len(slots)):
+    margins = [(tie / nearest[c] - 1 / e + offset * edge) / (temperature * edge)
+               for c, e in zip(cell[m][hit[m]], entry[m][hit[m]])]
+    soft.append(max([_sigmoid(x) for x in margins], default=0.0))
+  u_min, u_max = (np.asarray(a) for a in samples.u_range)
+  v_min, v_max = (np.asarray(a) for a in samples.v_range)
+  width, height = camera.width, camera.height
+  frustum = (_sigmoid(u_max / pixel) * _sigmoid((width - u_min) / pixel)
+             * _sigmoid(v_max / pixel) * _sigmoid((height - v_min) / pixel))
+  soft = np.array(soft) * frustum
   weight = np.asarray(uncertainty)[0, slots] / np.asarray(occupied)[0].sum()
   np.testing.assert_allclose(surrogate, float(soft @ weight), rtol=1e-4)
 

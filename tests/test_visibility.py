@@ -1,5 +1,5 @@
 """Visibility: against the exact cube rendering, a plain NumPy version of the
-same algorithm, and the geometric invariants of occlusion."""
+same algorithm, static occluder boxes, and the geometric invariants of occlusion."""
 
 import functools
 
@@ -12,10 +12,12 @@ import pytest
 from hypothesis import given
 
 from tests.reference.visibility import (exact_visible_tokens, f1_score,
-                                        footprint_visible_numpy)
+                                        sampled_visible_numpy)
 from matisse_jax.camera import Camera, look_at, make_camera, pinhole_intrinsics
+from matisse_jax import visibility
 from matisse_jax.sim.voxelize import load_mesh, voxelize
-from matisse_jax.visibility import exposed_tokens, visible_tokens, visible_tokens_batched
+from matisse_jax.visibility import (exposed_tokens, lattice_exposed, visible_tokens,
+                                   visible_tokens_batched)
 
 WIDTH = HEIGHT = 256
 INTRINSICS = pinhole_intrinsics(WIDTH, HEIGHT, fov_x_deg=60.0)
@@ -55,12 +57,17 @@ def _ycb_case(name):
   return obj, cameras, np.asarray(poses), occupied, truth
 
 
+def _per_view_f1(predicted, truth):
+  return np.array([f1_score(p, t) for p, t in zip(predicted, truth)])
+
+
 @pytest.mark.parametrize("name", ["006_mustard_bottle", "030_fork", "065-a_cups"])
-def test_f1_against_exact_rendering_on_ycb_meshes(name):
+def test_f1_floor_against_exact_rendering_on_ycb_meshes(name):
   obj, cameras, _, occupied, truth = _ycb_case(name)
   predicted = np.asarray(visible_tokens_batched(cameras, obj.token_centers, occupied,
                                                 token_size=obj.token_size))
-  assert f1_score(predicted, truth) >= 0.90
+  f1 = _per_view_f1(predicted, truth)
+  assert f1.mean() >= 0.97 and f1.min() >= 0.90, (f1.mean(), f1.min())
 
 
 def test_interior_tokens_do_not_change_exact_visibility():
@@ -73,34 +80,49 @@ def test_interior_tokens_do_not_change_exact_visibility():
     np.testing.assert_array_equal(with_interior, truth[index])
 
 
-def test_interior_tokens_do_not_change_fast_visibility_much():
+def test_default_compaction_drops_exactly_the_interior_tokens():
   obj, cameras, _, surface, _ = _ycb_case("006_mustard_bottle")
-  fast = functools.partial(visible_tokens_batched, cameras, obj.token_centers,
-                           token_size=obj.token_size)
-  assert f1_score(fast(obj.occupied_tokens), fast(surface)) >= 0.99
+  np.testing.assert_array_equal(
+      lattice_exposed(obj.token_centers, obj.occupied_tokens, obj.token_size), surface)
+  # Shifted off the origin, per-point sizes: the same lattice is found.
+  np.testing.assert_array_equal(
+      lattice_exposed(obj.token_centers + 0.0123, obj.occupied_tokens,
+                      np.full(len(surface), obj.token_size)), surface)
+  # The default call (interior culled) equals the call given the surface.
+  full = visible_tokens_batched(cameras, obj.token_centers, obj.occupied_tokens,
+                                token_size=obj.token_size)
+  culled = visible_tokens_batched(cameras, obj.token_centers, surface, token_size=obj.token_size)
+  np.testing.assert_array_equal(full, culled)
 
 
 def test_equals_numpy_version_of_the_same_algorithm():
   obj, cameras, poses, occupied, _ = _ycb_case("065-a_cups")
-  predicted = np.asarray(visible_tokens_batched(cameras, obj.token_centers, occupied,
-                                                token_size=obj.token_size))
-  reference = np.stack([
-      footprint_visible_numpy(INTRINSICS, pose, WIDTH, HEIGHT, obj.token_centers, occupied,
-                              obj.token_size) for pose in poses])
-  # Identical up to rare float ties at cell borders.
-  assert np.count_nonzero(predicted != reference) <= 0.002 * predicted.size
+  table = np.array([[obj.center - (1.0, 1.0, 0.5), obj.center + (1.0, 1.0, -0.1)]], np.float32)
+  for boxes in (None, table):
+    predicted = np.asarray(visible_tokens_batched(cameras, obj.token_centers, occupied,
+                                                  token_size=obj.token_size,
+                                                  occluder_boxes=boxes))
+    reference = np.stack([
+        sampled_visible_numpy(INTRINSICS, poses[i], WIDTH, HEIGHT, obj.token_centers,
+                              occupied, obj.token_size, occluder_boxes=boxes,
+                              splats=visibility.resolve_splats(None, 320))
+        for i in range(0, len(poses), 2)])
+    # Identical up to rare float ties of two cubes entered at the same depth.
+    assert np.count_nonzero(predicted[::2] != reference) <= 0.001 * reference.size
 
 
 def test_max_occupied_compaction_gives_the_same_result():
   obj, cameras, _, occupied, _ = _ycb_case("030_fork")
-  full = visible_tokens_batched(cameras, obj.token_centers, occupied, token_size=obj.token_size)
+  full = visible_tokens_batched(cameras, obj.token_centers, occupied, token_size=obj.token_size,
+                                splats=3)
   compact = visible_tokens_batched(cameras, obj.token_centers, occupied,
-                                   token_size=obj.token_size,
+                                   token_size=obj.token_size, splats=3,
                                    max_occupied=int(occupied.sum()) + 3)
   np.testing.assert_array_equal(full, compact)
   # visible_tokens takes a batched camera too, with the same result.
   np.testing.assert_array_equal(
-      visible_tokens(cameras, obj.token_centers, occupied, token_size=obj.token_size), full)
+      visible_tokens(cameras, obj.token_centers, occupied, token_size=obj.token_size, splats=3),
+      full)
 
 
 def test_max_occupied_smaller_than_count_is_rejected():
@@ -235,9 +257,16 @@ def test_jit_equals_eager_and_does_not_retrace():
   first = run(cameras, occupied)
   second = run(cameras, ~occupied & np.roll(occupied, 1))
   assert len(traces) == 1
+  # A traced occupancy compacts to every point (the static bound); eagerly the
+  # same bound and splats give the same answer.
   np.testing.assert_array_equal(
       first, visible_tokens_batched(cameras, obj.token_centers, occupied,
-                                    token_size=obj.token_size))
+                                    token_size=obj.token_size, max_occupied=len(occupied),
+                                    splats=3))
+  # The eager default (compacted to the count) agrees up to float ties.
+  default = visible_tokens_batched(cameras, obj.token_centers, occupied,
+                                   token_size=obj.token_size, splats=3)
+  assert np.count_nonzero(np.asarray(first) != np.asarray(default)) <= 1e-3 * first.size
   assert second.shape == first.shape
 
 
@@ -290,9 +319,125 @@ def test_finer_buffer_approaches_the_exact_rendering():
       f1_score(visible_tokens_batched(cameras, obj.token_centers, occupied,
                                       token_size=obj.token_size, buffer_size=size,
                                       splats=splats), truth)
-      for size, splats in ((64, 2), (128, 6))]
-  assert scores[1] >= 0.99
+      for size, splats in ((64, 2), (128, 8))]
+  assert scores[1] >= 0.998
   assert scores[1] > scores[0]
+
+
+def _voxel_sphere(radius=0.4, tokens=16, edge=1.0):
+  """A voxelized sphere in a 1 m cube: token centres [T^3, 3], occupancy [T^3], size."""
+  size = edge / tokens
+  axis = (np.arange(tokens) + 0.5) * size - edge / 2
+  grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+  return grid.astype(np.float32), np.linalg.norm(grid, axis=1) <= radius, size
+
+
+@pytest.mark.parametrize("direction", [(1, 0, 0), (0.3, 0.8, 0.5), (-0.5, -0.5, 0.7)])
+def test_oblique_views_of_a_voxel_sphere_match_the_exact_rendering(direction):
+  points, occupied, size = _voxel_sphere()
+  direction = np.asarray(direction, np.float32) / np.linalg.norm(direction)
+  camera, pose = _camera(1.5 * direction, np.zeros(3))
+  truth = exact_visible_tokens(INTRINSICS, pose, WIDTH, HEIGHT, points, occupied, size)
+  assert np.count_nonzero(truth) > 100
+  # The staircase of an oblique view shows many tokens by slivers of a few
+  # pixels: the fine setting resolves them (the default, 3 samples per
+  # footprint axis, is measured in docs/benchmarks.md).
+  fine = np.asarray(visible_tokens(camera, points, occupied, token_size=size, buffer_size=256,
+                                   splats=12))
+  assert f1_score(fine, truth) >= 0.95
+  default = np.asarray(visible_tokens(camera, points, occupied, token_size=size))
+  assert f1_score(default, truth) >= 0.7
+
+
+def _first_hits(pose, cubes, width, height):
+  """[H, W] index of the first cube (lo, hi) hit by each pixel centre's ray, -1 for none."""
+  k = np.asarray(INTRINSICS, np.float64)
+  uu, vv = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+  rays = np.stack([(uu - k[0, 2]) / k[0, 0], (vv - k[1, 2]) / k[1, 1], np.ones_like(uu)], -1)
+  rays = rays @ np.asarray(pose, np.float64)[:3, :3].T
+  origin = np.asarray(pose, np.float64)[:3, 3]
+  best = np.full(uu.shape, np.inf)
+  first = np.full(uu.shape, -1)
+  with np.errstate(divide="ignore", invalid="ignore"):
+    for i, (lo, hi) in enumerate(cubes):
+      t0, t1 = (lo - origin) / rays, (hi - origin) / rays
+      enter = np.nanmax(np.minimum(t0, t1), axis=-1)
+      leave = np.nanmin(np.maximum(t0, t1), axis=-1)
+      hit = (leave >= np.maximum(enter, 0)) & (enter < best)
+      best, first = np.where(hit, enter, best), np.where(hit, i, first)
+  return first
+
+
+def test_a_token_seen_through_a_one_pixel_sliver_is_visible():
+  # Few small tokens: the default sampling is one sample per pixel, exact.
+  size = 0.01
+  camera, pose = _camera((0.8, 0.0, 0.0), (0.0, 0.0, 0.0))
+  target = np.zeros(3, np.float32)
+  # An occluder halfway to the camera, moved sideways until the target shows
+  # in one pixel column only.
+  for shift in np.linspace(0.0, 0.01, 201):
+    blocker = np.array([0.4, shift, 0.0], np.float32)
+    cubes = [(p - size / 2, p + size / 2) for p in (target, blocker)]
+    first = _first_hits(pose, cubes, WIDTH, HEIGHT)
+    columns = np.unique(np.nonzero(first == 0)[1])
+    if len(columns) == 1:
+      break
+  else:
+    pytest.fail("no one-pixel sliver found")
+  points = np.stack([target, blocker])
+  visible = np.asarray(visible_tokens(camera, points, np.ones(2, bool), token_size=size))
+  assert visible[0] and visible[1]
+  # One step less shifted, the target is hidden and reported so.
+  hidden = np.array([0.4, shift - 0.01 / 200, 0.0], np.float32)
+  visible = np.asarray(visible_tokens(camera, np.stack([target, hidden]), np.ones(2, bool),
+                                      token_size=size))
+  first = _first_hits(pose, [(p - size / 2, p + size / 2) for p in (target, hidden)],
+                      WIDTH, HEIGHT)
+  assert visible[0] == np.any(first == 0)
+
+
+def test_a_table_top_and_a_wall_hide_the_tokens_behind_them():
+  size = 0.02
+  points, occupied = _grid_tokens(np.ones((4, 4, 4), bool), origin=(-0.04, -0.04, 0.0), size=size)
+  table = np.array([[-0.5, -0.5, -0.05], [0.5, 0.5, 0.0]], np.float32)  # top at z = 0
+  wall = np.array([[0.2, -0.5, -0.5], [0.25, 0.5, 0.5]], np.float32)
+  # From below the table top: everything on the table is hidden.
+  below, _ = _camera((0.3, 0.1, -0.4), (0.0, 0.0, 0.04))
+  assert np.any(visible_tokens(below, points, occupied, token_size=size))
+  assert not np.any(visible_tokens(below, points, occupied, token_size=size,
+                                   occluder_boxes=table[None]))
+  # From above, the table hides nothing.
+  above, _ = _camera((0.3, 0.1, 0.4), (0.0, 0.0, 0.04))
+  np.testing.assert_array_equal(
+      visible_tokens(above, points, occupied, token_size=size, occluder_boxes=table[None]),
+      visible_tokens(above, points, occupied, token_size=size))
+  # Behind a wall between the camera and the tokens: hidden.
+  behind, _ = _camera((0.6, 0.0, 0.04), (0.0, 0.0, 0.04))
+  assert np.any(visible_tokens(behind, points, occupied, token_size=size))
+  assert not np.any(visible_tokens(behind, points, occupied, token_size=size,
+                                   occluder_boxes=np.stack([table, wall])))
+
+
+@given(seed=st.integers(0, 2 ** 16), count=st.integers(1, 3))
+def test_boxes_only_ever_hide_and_equal_the_numpy_algorithm(seed, count):
+  rng = np.random.default_rng(seed)
+  points, occupied = _grid_tokens(rng.random((6, 6, 6)) < 0.5, origin=(-0.06, -0.06, -0.06),
+                                  size=0.02)
+  low = rng.uniform(-0.3, 0.2, (count, 3))
+  boxes = np.stack([low, low + rng.uniform(0.02, 0.3, (count, 3))], 1).astype(np.float32)
+  eye = rng.normal(size=3)
+  eye = 0.6 * eye / np.linalg.norm(eye)
+  inside = np.all((eye >= boxes[:, 0] - 0.01) & (eye <= boxes[:, 1] + 0.01), axis=1)
+  boxes = boxes[~inside]
+  camera, pose = _camera(eye, (0.0, 0.0, 0.0))
+  free = np.asarray(visible_tokens(camera, points, occupied, token_size=0.02, splats=4))
+  hidden = np.asarray(visible_tokens(camera, points, occupied, token_size=0.02, splats=4,
+                                     occluder_boxes=boxes if len(boxes) else None))
+  assert not np.any(hidden & ~free)
+  surface = lattice_exposed(points, occupied, 0.02)
+  reference = sampled_visible_numpy(INTRINSICS, pose, WIDTH, HEIGHT, points, surface, 0.02,
+                                    occluder_boxes=boxes, splats=4)
+  assert np.count_nonzero(hidden != reference) <= 1
 
 
 def test_scene_gains_equals_gain_of_the_visibility_for_several_objects():
@@ -320,3 +465,79 @@ def test_scene_gains_equals_gain_of_the_visibility_for_several_objects():
                 for i in (0, 1)]
   np.testing.assert_allclose(gains[0], np.mean(per_object), rtol=1e-5)
   assert np.all(np.asarray(gains) > 0)
+
+
+@given(seed=st.integers(0, 2 ** 16))
+def test_static_boxes_never_add_gain(seed):
+  from matisse_jax import scene_gains  # pylint: disable=import-outside-toplevel
+  rng = np.random.default_rng(seed)
+  size = 0.02
+  points, occupied = _grid_tokens(rng.random((6, 6, 6)) < 0.6, origin=(-0.06, -0.06, 0.0),
+                                  size=size)
+  uncertainty = rng.uniform(0.1, 1.0, (1, len(points))).astype(np.float32)
+  eyes = rng.normal(size=(4, 3))
+  eyes = 0.7 * eyes / np.linalg.norm(eyes, axis=1, keepdims=True) + (0.0, 0.0, 0.06)
+  cameras = make_camera(INTRINSICS, look_at(jnp.asarray(eyes, jnp.float32),
+                                            jnp.asarray((0.0, 0.0, 0.06))),
+                        width=WIDTH, height=HEIGHT)
+  table = np.array([[[-0.4, -0.4, -0.05], [0.4, 0.4, 0.0]]], np.float32)
+  args = (cameras, points[None], occupied[None], uncertainty, np.ones(1, bool))
+  free = np.asarray(scene_gains(*args, token_size=size, splats=3))
+  hidden = np.asarray(scene_gains(*args, token_size=size, splats=3, occluder_boxes=table))
+  assert np.all(hidden <= free + 1e-7)
+  # Seen from under the table top (every line of sight crosses it): nothing.
+  below = (eyes[:, 2] < -0.05) & np.all(np.abs(eyes[:, :2]) < 0.4, axis=1)
+  assert np.all(hidden[below] == 0)
+  # A scene of boxes alone has no gain.
+  nothing = scene_gains(*args[:2], np.zeros_like(occupied[None]), *args[3:], token_size=size,
+                        occluder_boxes=table)
+  assert not np.any(np.asarray(nothing))
+
+
+def test_boxes_clear_of_every_camera_and_token_are_dropped_without_a_change():
+  rng = np.random.default_rng(1)
+  points, occupied = _grid_tokens(rng.random((5, 5, 5)) < 0.6, origin=(-0.05, -0.05, 0.0),
+                                  size=0.02)
+  eyes = np.array([[0.5, 0.0, 0.2], [-0.3, 0.4, 0.3], [0.0, -0.5, 0.1]], np.float32)
+  boxes = np.array([
+      [[-3.0, -3.0, -0.1], [3.0, 3.0, 0.0]],  # a floor under everything: kept (it touches)
+      [[-3.0, -3.0, 1.0], [3.0, 3.0, 1.1]],  # a ceiling above every camera: dropped
+      [[2.0, -3.0, 0.0], [2.1, 3.0, 1.0]],  # a wall beyond every camera: dropped
+      [[0.2, -0.1, 0.0], [0.25, 0.1, 0.2]],  # a box between: kept
+  ], np.float32)
+  kept = visibility.occluding_boxes(boxes, eyes, points, 0.02)
+  np.testing.assert_array_equal(kept, boxes[[0, 3]])
+  cameras = make_camera(INTRINSICS, look_at(jnp.asarray(eyes), jnp.zeros(3)), width=WIDTH,
+                        height=HEIGHT)
+  np.testing.assert_array_equal(
+      visible_tokens_batched(cameras, points, occupied, token_size=0.02, occluder_boxes=boxes),
+      visible_tokens_batched(cameras, points, occupied, token_size=0.02, occluder_boxes=kept))
+
+
+def test_footprint_scale_is_deprecated_and_bad_boxes_are_named():
+  camera, _ = _camera((1.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+  points, occupied = np.zeros((1, 3), np.float32), np.ones(1, bool)
+  with pytest.warns(DeprecationWarning, match="footprint_scale"):
+    visible_tokens(camera, points, occupied, token_size=0.1, footprint_scale=1.0)
+  with pytest.raises(ValueError, match="occluder_boxes"):
+    visible_tokens(camera, points, occupied, token_size=0.1,
+                   occluder_boxes=np.zeros((2, 3), np.float32))
+  with pytest.raises(ValueError, match="occluder_boxes"):
+    visible_tokens(camera, points, occupied, token_size=0.1,
+                   occluder_boxes=np.array([[[1.0, 0, 0], [0.0, 1, 1]]], np.float32))
+
+
+def test_default_calls_closed_over_numpy_under_jit_equal_the_eager_calls():
+  from matisse_jax import scene_gains  # pylint: disable=import-outside-toplevel
+  obj, cameras, _, _, _ = _ycb_case("030_fork")
+  occupied = obj.occupied_tokens
+  uncertainty = np.linspace(0.1, 1.0, occupied.size, dtype=np.float32)[None]
+  args = (obj.token_centers[None], occupied[None], uncertainty, np.ones(1, bool))
+  eager = scene_gains(cameras, *args, token_size=obj.token_size)
+  jitted = jax.jit(lambda cams: scene_gains(cams, *args, token_size=obj.token_size))(cameras)
+  np.testing.assert_allclose(jitted, eager, rtol=1e-6)
+  visible = jax.jit(jax.vmap(lambda cam: visible_tokens(cam, obj.token_centers, occupied,
+                                                        token_size=obj.token_size)))(cameras)
+  np.testing.assert_array_equal(
+      visible, visible_tokens_batched(cameras, obj.token_centers, occupied,
+                                      token_size=obj.token_size))

@@ -12,7 +12,8 @@ import numpy as np
 
 
 def exact_visible_tokens(intrinsics, world_from_camera, width: int, height: int, points,
-                         occupied, token_size, *, chunk: int = 2048) -> np.ndarray:
+                         occupied, token_size, *, occluder_boxes=None,
+                         chunk: int = 2048) -> np.ndarray:
   """Exact visibility of axis-aligned token cubes from one camera.
 
   Args:
@@ -23,6 +24,8 @@ def exact_visible_tokens(intrinsics, world_from_camera, width: int, height: int,
     points: [P, 3] cube centres.
     occupied: [P] bool, which cubes exist.
     token_size: cube edge, a scalar or [P].
+    occluder_boxes: optional [K, 2, 3] static (min, max) boxes that hide
+      what lies behind them (never reported).
     chunk: rays per vectorized block.
 
   Returns:
@@ -40,8 +43,11 @@ def exact_visible_tokens(intrinsics, world_from_camera, width: int, height: int,
   lo = points[index] - half[index, None]
   hi = points[index] + half[index, None]
   origin = pose[:3, 3]
-
   u, v = _pixel_box(k, pose, width, height, lo, hi)
+  boxes = np.zeros((0, 2, 3)) if occluder_boxes is None else np.asarray(occluder_boxes, np.float64)
+  num_tokens = lo.shape[0]
+  lo = np.concatenate([lo, boxes[:, 0]])
+  hi = np.concatenate([hi, boxes[:, 1]])
   uu, vv = np.meshgrid(np.arange(u[0], u[1]) + 0.5, np.arange(v[0], v[1]) + 0.5)
   pixels = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=-1)
   directions = (np.linalg.inv(k) @ pixels.T).T @ pose[:3, :3].T
@@ -59,7 +65,7 @@ def exact_visible_tokens(intrinsics, world_from_camera, width: int, height: int,
       hit = (leave >= np.maximum(enter, 0.0)) & (leave > 0)
       distance = np.where(hit, np.maximum(enter, 0.0), np.inf)
       first = np.argmin(distance, axis=1)
-      any_hit = np.isfinite(distance[np.arange(d.shape[0]), first])
+      any_hit = np.isfinite(distance[np.arange(d.shape[0]), first]) & (first < num_tokens)
       visible[index[first[any_hit]]] = True
   return visible
 
@@ -79,6 +85,90 @@ def _pixel_box(k, pose, width, height, lo, hi):
   return (u0, u1), (v0, v1)
 
 
+def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int, points,
+                          occupied, token_size, *, occluder_boxes=None, buffer_size: int = 64,
+                          splats: int = 3) -> np.ndarray:
+  """The sampled ray z-buffer of :mod:`matisse_jax.visibility`, written plainly in NumPy.
+
+  Same algorithm, one camera, float32 where the JAX path is, with a loop
+  over tokens and their samples and a plain slab test per sample ray (the
+  JAX kernel's division-free form is not used): a reference for the JAX
+  implementation.
+  """
+  f32 = np.float32
+  k = np.asarray(intrinsics, f32)
+  pose = np.asarray(world_from_camera, f32)
+  points = np.asarray(points, f32)
+  occupied = np.asarray(occupied, bool)
+  half = f32(0.5) * np.broadcast_to(np.asarray(token_size, f32), (points.shape[0],))
+  boxes = np.zeros((0, 2, 3), f32) if occluder_boxes is None else np.asarray(occluder_boxes, f32)
+  rotation, origin = pose[:3, :3], pose[:3, 3]
+  fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
+  visible = np.zeros(points.shape[0], bool)
+  boxes_in = []
+  for p in np.flatnonzero(occupied):
+    local = (points[p] - origin) @ rotation
+    reach = half[p] * np.abs(rotation).sum(axis=0)  # along the camera axes
+    near, far = local[2] - reach[2], local[2] + reach[2]
+    if not near > 1e-6:
+      continue
+    corners_u = [fx * (local[0] + s * reach[0]) / z + cx for s in (-1, 1) for z in (near, far)]
+    corners_v = [fy * (local[1] + s * reach[1]) / z + cy for s in (-1, 1) for z in (near, far)]
+    u0, u1 = np.clip([min(corners_u), max(corners_u)], 0, width)
+    v0, v1 = np.clip([min(corners_v), max(corners_v)], 0, height)
+    if u1 > u0 and v1 > v0:
+      boxes_in.append((p, u0, u1, v0, v1))
+  if not boxes_in:
+    return visible
+  table = np.array([b[1:] for b in boxes_in], f32)
+  origin_u, origin_v = np.floor(table[:, 0].min()), np.floor(table[:, 2].min())
+  spans = np.sort(np.maximum(table[:, 1] - table[:, 0], table[:, 3] - table[:, 2]))
+  sized_by = spans[max(int(np.ceil(f32(0.9) * len(spans))) - 1, 0)]  # the kernel's SPAN_QUANTILE
+  extent = max(table[:, 1].max() - origin_u, table[:, 3].max() - origin_v)
+  cell = f32(max(sized_by / splats, 1.0, extent * (1.0001 / buffer_size)))
+  cell = np.exp2(np.ceil(np.log2(cell) * f32(8.0)) / f32(8.0))  # a power of 2^(1/8)
+
+  def slab_entry(direction, lo, hi):
+    """Ray parameter (camera depth) where origin + t * direction enters [lo, hi], or inf."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+      t0 = (lo - origin) / direction
+      t1 = (hi - origin) / direction
+    t0 = np.where(np.isnan(t0), -np.inf, t0)
+    t1 = np.where(np.isnan(t1), np.inf, t1)
+    enter, leave = np.max(np.minimum(t0, t1)), np.min(np.maximum(t0, t1))
+    return max(enter, 0.0) if leave >= max(enter, 0.0) else np.inf
+
+  samples = []  # (token, cell, depth)
+  for p, u0, u1, v0, v1 in boxes_in:
+    first_col = np.ceil((u0 - origin_u) / cell - 0.5)
+    first_row = np.ceil((v0 - origin_v) / cell - 0.5)
+    cols = int(np.floor((u1 - origin_u) / cell - 0.5) - first_col + 1)
+    rows = int(np.floor((v1 - origin_v) / cell - 0.5) - first_row + 1)
+    # A box wider than S cells keeps its S middle cells.
+    first_col += max(cols - splats, 0) // 2
+    first_row += max(rows - splats, 0) // 2
+    cols, rows = min(cols, splats), min(rows, splats)
+    for i in range(max(rows, 0)):
+      for j in range(max(cols, 0)):
+        col, row = first_col + j, first_row + i
+        u = origin_u + (col + 0.5) * cell
+        v = origin_v + (row + 0.5) * cell
+        direction = rotation @ np.array([(u - cx) / fx, (v - cy) / fy, 1.0], f32)
+        depth = slab_entry(direction, points[p] - half[p], points[p] + half[p])
+        if not np.isfinite(depth):
+          continue
+        if any(slab_entry(direction, lo, hi) < depth for lo, hi in boxes):
+          continue
+        samples.append((p, int(row * buffer_size + col), depth))
+  nearest = {}
+  for _, c, depth in samples:
+    nearest[c] = min(nearest.get(c, np.inf), depth)
+  for p, c, depth in samples:
+    if depth <= nearest[c] * (1 + 1e-6):  # the kernel's tie tolerance
+      visible[p] = True
+  return visible
+
+
 def f1_score(predicted, truth) -> float:
   """F1 of boolean predictions against the truth (1.0 when both are empty)."""
   predicted = np.asarray(predicted, bool)
@@ -89,126 +179,3 @@ def f1_score(predicted, truth) -> float:
   if tp + fp + fn == 0:
     return 1.0
   return 2.0 * tp / (2.0 * tp + fp + fn)
-
-
-def footprint_visible_numpy(intrinsics, world_from_camera, width: int, height: int, points,
-                            occupied, token_size, *, buffer_size: int = 64, splats: int = 3,
-                            footprint_scale: float = 1.0) -> np.ndarray:
-  """The footprint z-buffer of :mod:`matisse_jax.visibility`, written plainly in NumPy.
-
-  Same algorithm, one camera, float32 like the JAX path: a reference for the
-  JAX implementation and the NumPy baseline of the scoring benchmark.
-  """
-  k = np.asarray(intrinsics, np.float32)
-  pose = np.asarray(world_from_camera, np.float32)
-  points = np.asarray(points, np.float32)
-  occupied = np.asarray(occupied, bool)
-  half = np.float32(0.5) * np.broadcast_to(np.asarray(token_size, np.float32), (points.shape[0],))
-  rotation = pose[:3, :3].T
-  local = (points - pose[:3, 3]) @ rotation.T
-  depth = local[:, 2]
-  in_front = occupied & (depth > half * np.float32(np.sqrt(3.0)))
-  visible = np.zeros(points.shape[0], bool)
-  index = np.flatnonzero(in_front)
-  if index.size == 0:
-    return visible
-  local, half = local[index], half[index]
-  z = local[:, 2]
-  u = k[0, 0] * local[:, 0] / z + k[0, 2]
-  v = k[1, 1] * local[:, 1] / z + k[1, 2]
-  half_u = footprint_scale * half * np.abs(rotation[0]).sum() * k[0, 0] / z
-  half_v = footprint_scale * half * np.abs(rotation[1]).sum() * k[1, 1] / z
-  u_lo, u_hi = np.clip([(u - half_u).min(), (u + half_u).max()], 0, width)
-  v_lo, v_hi = np.clip([(v - half_v).min(), (v + half_v).max()], 0, height)
-  u_lo, v_lo = np.floor(u_lo), np.floor(v_lo)
-  widest = (2 * np.maximum(half_u, half_v)).max()
-  cell = max(widest / splats, max(u_hi - u_lo, v_hi - v_lo) / buffer_size, 1.0)
-
-  zbuffer = np.full(buffer_size * buffer_size, np.inf, np.float32)
-  distance = np.linalg.norm(local, axis=1)
-  footprints = []
-  for i in range(index.size):
-    cols = _cells_on_axis(u[i], half_u[i], u_lo, cell, splats, buffer_size, width)
-    rows = _cells_on_axis(v[i], half_v[i], v_lo, cell, splats, buffer_size, height)
-    flat = np.array([r * buffer_size + c for r in rows for c in cols], np.int64)
-    footprints.append(flat)
-    if flat.size:
-      zbuffer[flat] = np.minimum(zbuffer[flat], distance[i])
-  for i, flat in enumerate(footprints):
-    visible[index[i]] = bool(flat.size) and bool(np.any(zbuffer[flat] >= distance[i]))
-  return visible
-
-
-def _cells_on_axis(center, half, lo, cell, splats, buffer_size, extent):
-  start = (center - half - lo) / cell
-  stop = (center + half - lo) / cell
-  first = np.ceil(start - 0.5)
-  cells = [first + j for j in range(splats) if first + j + 0.5 <= stop]
-  if not cells and cell > 1.0:
-    cells = [np.floor((center - lo) / cell)]
-  return [int(c) for c in cells if 0 <= c < buffer_size and (c + 0.5) * cell + lo < extent]
-
-
-def _axis_ranges_numpy(center, half, lo, cell, splats, buffer_size, extent, in_front):
-  """Vectorized (first, begin, end) per token on one axis; see the JAX kernel."""
-  first = np.ceil((center - half - lo) / cell - 0.5)
-  count = np.floor((center + half - lo) / cell - 0.5 - first) + 1.0
-  fallback = (count < 1.0) & (cell > 1.0)
-  first = np.where(fallback, np.floor((center - lo) / cell), first)
-  count = np.where(fallback, 1.0, np.clip(count, 0.0, splats))
-  limit = np.minimum(float(buffer_size), np.ceil((extent - lo) / cell - 0.5))
-  begin = np.maximum(-first, 0.0)
-  end = np.where(in_front, np.minimum(count, limit - first), 0.0)
-  return first.astype(np.int64), begin.astype(np.int64), end.astype(np.int64)
-
-
-def footprint_visible_numpy_vectorized(intrinsics, world_from_camera, width: int, height: int,
-                                       points, occupied, token_size, *, buffer_size: int = 64,
-                                       splats: int = 3, footprint_scale: float = 1.0
-                                       ) -> np.ndarray:
-  """The same footprint z-buffer vectorized over tokens with ``np.minimum.at``.
-
-  One camera; the NumPy baseline of ``benchmarks/scoring.py`` (the plain loop
-  :func:`footprint_visible_numpy` is the reference the tests use).
-  """
-  k = np.asarray(intrinsics, np.float32)
-  pose = np.asarray(world_from_camera, np.float32)
-  occupied = np.asarray(occupied, bool)
-  index = np.flatnonzero(occupied)
-  visible = np.zeros(occupied.shape[0], bool)
-  if index.size == 0:
-    return visible
-  points = np.asarray(points, np.float32)[index]
-  half = np.float32(0.5) * np.broadcast_to(np.asarray(token_size, np.float32),
-                                           (occupied.shape[0],))[index]
-  local = (points - pose[:3, 3]) @ pose[:3, :3]
-  x, y, z = local[:, 0], local[:, 1], local[:, 2]
-  in_front = z > half * np.float32(np.sqrt(3.0))
-  inverse = np.where(in_front, 1.0 / np.where(in_front, z, 1.0), 0.0).astype(np.float32)
-  u = k[0, 0] * x * inverse + k[0, 2]
-  v = k[1, 1] * y * inverse + k[1, 2]
-  half_u = footprint_scale * k[0, 0] * np.abs(pose[:3, 0]).sum() * half * inverse
-  half_v = footprint_scale * k[1, 1] * np.abs(pose[:3, 1]).sum() * half * inverse
-  if not np.any(in_front):
-    return visible
-  u_lo = np.floor(np.clip((u - half_u)[in_front].min(), 0, width))
-  v_lo = np.floor(np.clip((v - half_v)[in_front].min(), 0, height))
-  u_hi = np.clip((u + half_u)[in_front].max(), 0, width)
-  v_hi = np.clip((v + half_v)[in_front].max(), 0, height)
-  widest = (2 * np.maximum(half_u, half_v))[in_front].max()
-  cell = max(widest / splats, max(u_hi - u_lo, v_hi - v_lo) / buffer_size, 1.0)
-  col = _axis_ranges_numpy(u, half_u, u_lo, cell, splats, buffer_size, width, in_front)
-  row = _axis_ranges_numpy(v, half_v, v_lo, cell, splats, buffer_size, height, in_front)
-  j = np.arange(splats)
-  jr, jc = j[None, :, None], j[None, None, :]
-  covered = ((jr >= row[1][:, None, None]) & (jr < row[2][:, None, None])
-             & (jc >= col[1][:, None, None]) & (jc < col[2][:, None, None]))
-  cells = (row[0][:, None, None] + jr) * buffer_size + col[0][:, None, None] + jc
-  distance = np.sqrt(x * x + y * y + z * z)
-  key = np.broadcast_to(distance[:, None, None], covered.shape)
-  zbuffer = np.full(buffer_size * buffer_size, np.inf, np.float32)
-  np.minimum.at(zbuffer, cells[covered], key[covered])
-  wins = np.zeros(covered.shape, bool)
-  wins[covered] = zbuffer[cells[covered]] >= key[covered]
-  visible[index] = wins.any(axis=(1, 2))
-  return visible
