@@ -6,6 +6,7 @@ import dataclasses
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -114,6 +115,23 @@ def test_stack_scenes_pads_to_the_largest_and_round_trips():
   np.testing.assert_array_equal(back.evidence, pad_objects(small, 3).evidence)
   np.testing.assert_array_equal(back.free_bits, pad_objects(small, 3).free_bits)
   np.testing.assert_array_equal(scene_at(stacked, 1).token_centers, large.token_centers)
+
+
+def test_stacked_scenes_pad_their_static_boxes_with_a_far_box_that_hides_nothing():
+  small = _tabletop()
+  more = dataclasses.replace(small, occluder_boxes=jnp.concatenate(
+      [small.occluder_boxes, small.occluder_boxes + 0.5]))
+  stacked = stack_scenes([small, more])
+  assert stacked.occluder_boxes.shape == (2, more.occluder_boxes.shape[0], 2, 3)
+  padded = scene_at(stacked, 0)
+  cameras = small.cameras
+  occupied = jnp.ones((small.num_objects, small.num_tokens), bool)
+  uncertainty = jnp.ones(occupied.shape, jnp.float32)
+  active = jnp.ones(small.num_objects, bool)
+  gains = lambda boxes: mj.scene_gains(cameras, small.token_centers, occupied, uncertainty,  # noqa: E731
+                                       active, token_size=small.token_size,
+                                       occluder_boxes=boxes)
+  np.testing.assert_array_equal(gains(padded.occluder_boxes), gains(small.occluder_boxes))
 
 
 def test_bad_arguments_raise():

@@ -79,6 +79,23 @@ def pad_objects(arrays: SceneArrays, num_objects: int) -> SceneArrays:
   return dataclasses.replace(arrays, **updates)
 
 
+# A padding box far from every scene: it is never nearer than a token, so it hides nothing.
+_FAR_BOX = np.array([[1e6, 1e6, 1e6], [1e6 + 1.0, 1e6 + 1.0, 1e6 + 1.0]], np.float32)
+
+
+def _pad_boxes(scenes: list[SceneArrays]) -> list[SceneArrays]:
+  """Gives every scene the same number of static boxes (padded with far boxes)."""
+  boxes = [arrays.occluder_boxes for arrays in scenes]
+  if all(b is None for b in boxes):
+    return scenes
+  boxes = [np.zeros((0, 2, 3), np.float32) if b is None else np.asarray(b, np.float32)
+           for b in boxes]
+  most = max(b.shape[0] for b in boxes)
+  return [dataclasses.replace(arrays, occluder_boxes=jnp.asarray(np.concatenate(
+      [b, np.broadcast_to(_FAR_BOX, (most - b.shape[0], 2, 3))])))
+          for arrays, b in zip(scenes, boxes)]
+
+
 def stack_scenes(scenes: Sequence[SceneArrays], *, num_objects: int | None = None) -> SceneArrays:
   """Stacks scenes along a new leading axis, padding their objects to one count.
 
@@ -101,7 +118,7 @@ def stack_scenes(scenes: Sequence[SceneArrays], *, num_objects: int | None = Non
     _check_arrays(f"scenes[{i}]", arrays)
   largest = max(arrays.num_objects for arrays in scenes)
   num_objects = largest if num_objects is None else num_objects
-  padded = [pad_objects(arrays, num_objects) for arrays in scenes]
+  padded = _pad_boxes([pad_objects(arrays, num_objects) for arrays in scenes])
   first = padded[0]
   reference = jax.tree_util.tree_structure(first)
   for i, arrays in enumerate(padded[1:], start=1):

@@ -22,6 +22,7 @@ import numpy as np
 import trimesh
 
 from matisse_jax import _checks
+from matisse_jax import visibility
 from matisse_jax.sim import evidence as evidence_lib, live
 from matisse_jax.scene_arrays import SceneArrays
 from matisse_jax.sim.scene import Scene
@@ -58,6 +59,15 @@ class _Progress:
     if self.enabled:
       sys.stderr.write("\n")
       sys.stderr.flush()
+
+
+def _occluding_boxes(scene: Scene, token_size) -> np.ndarray:
+  """[K', 2, 3] the static boxes that can hide a token from a valid candidate."""
+  centers = np.stack([obj.token_centers for obj in scene.objects])  # [O, Q, 3]
+  sizes = np.broadcast_to(np.reshape(token_size, (-1, 1)), centers.shape[:2])
+  positions = np.asarray(scene.positions)[np.asarray(scene.valid)]
+  return visibility.occluding_boxes(scene.static_boxes, positions, centers.reshape(-1, 3),
+                                    sizes.reshape(-1))
 
 
 def precompute(scene: Scene, *, num_samples: int = DEFAULT_NUM_SAMPLES,
@@ -121,4 +131,5 @@ def precompute(scene: Scene, *, num_samples: int = DEFAULT_NUM_SAMPLES,
       object_centers=jnp.asarray(np.stack([obj.center for obj in objects]).astype(np.float32)),
       target=jnp.asarray(scene.target, jnp.float32),
       ell=jnp.asarray(scene.ell, jnp.float32),
-      metric=scene.metric, grid_size=grid, token_grid=tokens)
+      metric=scene.metric, grid_size=grid, token_grid=tokens,
+      occluder_boxes=jnp.asarray(_occluding_boxes(scene, geometry.token_size)))
