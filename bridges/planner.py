@@ -210,8 +210,9 @@ def plan_with_generator(generator: SparseStructureGenerator,
                         first: int = 0, valid=None, metric: str = "euclidean", center=None,
                         evidence_backend: str = "jax", on_copy: str = "warn",
                         device: torch.device | None = None, visibility: dict | None = None,
-                        budget: int | None = None, memory_depth: int | None = None,
-                        alpha=None, lam=None, ell=None, tau_occ=None) -> PlanResult:
+                        occluder_boxes=None, budget: int | None = None,
+                        memory_depth: int | None = None, alpha=None, lam=None, ell=None,
+                        tau_occ=None) -> PlanResult:
   """Plans views of one object with a torch generator, step by step.
 
   See the module docstring for the loop and what it does and does not model.
@@ -240,7 +241,10 @@ def plan_with_generator(generator: SparseStructureGenerator,
     device: torch device for the generator's inputs (default: the device of
       the generator's first parameter, or the CPU).
     visibility: optional options of the token depth buffer
-      (``buffer_size``, ``splats``, ``footprint_scale``).
+      (``buffer_size``, ``splats``).
+    occluder_boxes: optional [K, 2, 3] (min, max) corners of static boxes
+      (world; table top, walls, furniture) that hide the object's tokens
+      behind them in every gain.
     budget, memory_depth, alpha, lam, ell, tau_occ: deprecated loose forms
       of the ``config`` fields (a ``DeprecationWarning``; removed in the next
       release).
@@ -253,7 +257,7 @@ def plan_with_generator(generator: SparseStructureGenerator,
                      "(bridges.SparseStructureGenerator)")
   config, scene, canonical, first, visibility, device = _check_plan_inputs(
       generator, render_view, cameras, cube_center, cube_edge, config, first, valid, metric,
-      center, evidence_backend, device, visibility, budget, memory_depth,
+      center, evidence_backend, device, visibility, occluder_boxes, budget, memory_depth,
       dict(alpha=alpha, lam=lam, ell=ell, tau_occ=tau_occ))
   selected, images, masks, steps, previous = [first], [], [], [], None
   render_s = _render(render_view, first, images, masks)
@@ -303,8 +307,8 @@ class _CanonicalCameras(NamedTuple):
 
 
 def _check_plan_inputs(generator, render_view, cameras, cube_center, cube_edge, config, first,
-                       valid, metric, center, evidence_backend, device, visibility, budget,
-                       memory_depth, loose):
+                       valid, metric, center, evidence_backend, device, visibility,
+                       occluder_boxes, budget, memory_depth, loose):
   """The checked configuration, the :class:`~matisse_jax.PlanningScene` of the
   candidates, their canonical poses, the first view, the depth-buffer options
   and the generator's device."""
@@ -339,7 +343,8 @@ def _check_plan_inputs(generator, render_view, cameras, cube_center, cube_edge, 
       positions=cameras.center, cameras=cameras, valid=valid, token_centers=centers[None],
       token_size=jnp.full((1,), cube_edge / token_grid, jnp.float32),
       target=jnp.zeros(3, jnp.float32) if center is None else jnp.asarray(center, jnp.float32),
-      metric=metric, grid_size=grid_size, token_grid=token_grid)
+      metric=metric, grid_size=grid_size, token_grid=token_grid,
+      occluder_boxes=mj.visibility.check_occluder_boxes(occluder_boxes))
   # Candidate poses in the generator's canonical frame, once (zero-copy out).
   poses = to_torch(cameras.world_from_camera, on_copy="allow").clone()
   poses[:, :3, 3] = (poses[:, :3, 3] - torch.from_numpy(cube_center)) / cube_edge

@@ -183,3 +183,13 @@ def test_loose_planner_arguments_are_deprecated_and_agree_with_a_config(generato
   with pytest.raises(ValueError, match="either config"):
     bridges.plan_with_generator(generator, render, cameras, cube_center=np.zeros(3),
                                 cube_edge=CUBE_EDGE, config=mj.planner_config(), ell=0.3)
+
+
+def test_static_boxes_hide_the_object_from_the_views_behind_them(generator, cameras):
+  free = plan(generator, cameras)
+  # A box that encloses the object's cube hides every token from every view.
+  wall = np.array([[[-0.2, -0.2, -0.2], [0.2, 0.2, 0.2]]], np.float32)
+  hidden = plan(generator, cameras, occluder_boxes=wall)
+  scored = lambda out: [s.gains for s in out.steps if np.any(np.isfinite(s.gains))]  # noqa: E731
+  assert scored(free) and all(np.nanmax(g) > 0 for g in scored(free))
+  assert scored(hidden) and all(np.nanmax(g) == 0 for g in scored(hidden))
