@@ -11,9 +11,9 @@ occupied tokens instead of every pixel:
 
 1. Each occupied token in front of the camera gets the screen box of its
    cube (a conservative box of the perspective projection).
-2. The buffer's cell size is chosen from these boxes: three quarters of
-   them (:data:`SPAN_QUANTILE`) span at most ``splats`` cells per axis, the
-   buffer covers all of them, and a cell is never smaller than a pixel; it is
+2. The buffer's cell size is chosen from these boxes: the largest, or
+   :data:`MEAN_SPANS` times the mean if less, spans ``splats`` cells per
+   axis, the buffer covers all of them, and a cell is never smaller than a pixel; it is
    then rounded up to a power of ``2^(1/8)`` pixels (piecewise constant in
    the pose). The buffer starts on a pixel corner, so with one-pixel cells
    its samples are the pixel centres of the exact rendering.
@@ -64,9 +64,9 @@ DEFAULT_SPLATS = 3
 MAX_SPLATS = 8
 SAMPLE_BUDGET = 2880  # samples per camera the default splats aims at (320 tokens x 3 x 3)
 COMPACTION_MULTIPLE = 64
-SPAN_QUANTILE = 0.9  # the footprint quantile that sets the cell size (splats cells)
+MEAN_SPANS = 1.5  # the cell size is set by at most this many times the mean footprint
 TIE_TOLERANCE = 1e-6  # relative inverse-depth gap under which two entries tie
-CELL_STEPS = 8  # the cell size is rounded up to a power of 2^(1 / CELL_STEPS) pixels
+CELL_STEPS = 8  # the cell size is rounded up to one of CELL_STEPS steps per octave
 
 
 class RaySamples(typing.NamedTuple):
@@ -127,6 +127,19 @@ def _narrow(entry, leave, direction, coefficients):
   return entry, leave
 
 
+def _round_up_to_ladder(x):
+  """Rounds positive float32 ``x`` up to ``m * 2^e`` with ``m`` in {1, 9/8, ..., 15/8}.
+
+  Integer operations on the float's bits: XLA fuses this per-camera scalar
+  into every per-sample loop, where a log2/exp2 pair cost about a third of
+  the kernel.
+  """
+  drop = 23 - int(np.log2(CELL_STEPS))  # mantissa bits below the ladder's steps
+  bits = jax.lax.bitcast_convert_type(x.astype(jnp.float32), jnp.int32)
+  bits = (bits + ((1 << drop) - 1)) & ~((1 << drop) - 1)
+  return jax.lax.bitcast_convert_type(bits, jnp.float32)
+
+
 def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent: jax.Array,
                 boxes: jax.Array | None = None, *, buffer_size: int,
                 splats: int) -> RaySamples:
@@ -185,19 +198,19 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
   origin_v = jnp.floor(jnp.min(jnp.where(in_image, v_lo, big)))
   extent_u = jnp.max(jnp.where(in_image, u_hi, -big)) - origin_u
   extent_v = jnp.max(jnp.where(in_image, v_hi, -big)) - origin_v
-  # The cell is sized by a quantile of the footprints, not the largest: one
-  # near token (or a larger object's tokens) would coarsen the whole buffer.
+  # The cell is sized by the largest footprint, but at most MEAN_SPANS times
+  # the mean one: a few near tokens (or a larger object's tokens) would
+  # otherwise coarsen the whole buffer; they keep their middle S x S cells.
   span = jnp.where(in_image, jnp.maximum(u_hi - u_lo, v_hi - v_lo), 0.0)
-  count = jnp.sum(in_image)
-  rank = jnp.clip(jnp.ceil(SPAN_QUANTILE * count).astype(jnp.int32) - 1, 0, span.shape[0] - 1)
-  sized_by = jnp.sort(span)[span.shape[0] - count + rank]  # the empty spans sort first
+  mean_span = jnp.sum(span) / jnp.maximum(jnp.sum(in_image), 1)
+  sized_by = jnp.minimum(jnp.max(span), MEAN_SPANS * mean_span)
   # The small factor keeps the last cell centre inside the buffer.
   cell = jnp.maximum(jnp.maximum(sized_by / splats, 1.0),
                      jnp.maximum(extent_u, extent_v) * (1.0001 / buffer_size))
-  # Rounded up to a power of 2^(1/8): piecewise constant in the pose, so the
-  # soft visibility of refine is smooth between the steps (its gradient is
-  # exact there) and the hard one keeps one-pixel cells exact.
-  cell = jnp.exp2(jnp.ceil(jnp.log2(cell) * CELL_STEPS) / CELL_STEPS)
+  # Rounded up to a ladder of 8 steps per octave: piecewise constant in the
+  # pose, so the soft visibility of refine is smooth between the steps (its
+  # gradient is exact there), and one-pixel cells stay exact.
+  cell = _round_up_to_ladder(cell)
 
   def covered_cells(low, high, origin):
     """First cell [M] and the count [M] (at most S) of cell centres in [low, high].

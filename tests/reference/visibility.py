@@ -122,11 +122,13 @@ def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int
     return visible
   table = np.array([b[1:] for b in boxes_in], f32)
   origin_u, origin_v = np.floor(table[:, 0].min()), np.floor(table[:, 2].min())
-  spans = np.sort(np.maximum(table[:, 1] - table[:, 0], table[:, 3] - table[:, 2]))
-  sized_by = spans[max(int(np.ceil(f32(0.9) * len(spans))) - 1, 0)]  # the kernel's SPAN_QUANTILE
+  spans = np.maximum(table[:, 1] - table[:, 0], table[:, 3] - table[:, 2])
+  sized_by = min(spans.max(), f32(1.5) * spans.mean())  # at most the kernel's MEAN_SPANS x mean
   extent = max(table[:, 1].max() - origin_u, table[:, 3].max() - origin_v)
   cell = f32(max(sized_by / splats, 1.0, extent * (1.0001 / buffer_size)))
-  cell = np.exp2(np.ceil(np.log2(cell) * f32(8.0)) / f32(8.0))  # a power of 2^(1/8)
+  # Rounded up to 8 steps per octave (m * 2^e, m in 1, 9/8, ..., 15/8).
+  exponent = np.floor(np.log2(cell))
+  cell = f32(np.ceil(cell / 2.0 ** exponent * 8.0 - 1e-6) / 8.0 * 2.0 ** exponent)
 
   def slab_entry(direction, lo, hi):
     """Ray parameter (camera depth) where origin + t * direction enters [lo, hi], or inf."""
