@@ -11,15 +11,15 @@ occupied tokens instead of every pixel:
 
 1. Each occupied token in front of the camera gets the screen box of its
    cube (a conservative box of the perspective projection).
-2. The buffer's cell size is chosen from these boxes: the largest, or
-   :data:`MEAN_SPANS` times the mean if less, spans ``splats`` cells per
-   axis, the buffer covers all of them, and a cell is never smaller than a pixel; it is
-   then rounded up to a power of ``2^(1/8)`` pixels (piecewise constant in
-   the pose). The buffer starts on a pixel corner, so with one-pixel cells
-   its samples are the pixel centres of the exact rendering.
+2. The buffer's cell size is chosen from these boxes: the largest box, or
+   :data:`MEAN_SPANS` times the mean one if less, spans ``splats`` cells per
+   axis; the buffer covers all boxes; a cell is never smaller than a pixel;
+   and the size is rounded up to one of 8 steps per octave (piecewise
+   constant in the pose). The buffer starts on a pixel corner, so with
+   one-pixel cells its samples are the pixel centres of the exact rendering.
 3. Every cell centre in a token's box is a sample, at most
-   ``splats x splats`` per token (a wider box keeps its middle ones). The sample's pixel ray is intersected
-   exactly with the token's cube (a slab test written in inverse depth, so
+   ``splats x splats`` per token (a wider box keeps its middle ones). The
+   sample's pixel ray is intersected exactly with the token's cube (a slab test written in inverse depth, so
    it needs no division per sample): a sample that misses the cube is no
    sample of the token, one that hits it carries the true inverse depth at
    which the ray enters the cube. A ray that meets a static box first is
