@@ -306,10 +306,7 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
   visibility._warn_footprint_scale(footprint_scale)  # pylint: disable=protected-access
   # The default compaction reads the inputs as given (a NumPy array closed
   # over by a jitted function is concrete, its jnp conversion is not).
-  raw_buffer, raw_centers = None, token_centers
-  if max_occupied is None and _checks.is_concrete(token_centers, occupied, occluders, token_size):
-    raw_occupied = np.asarray(occupied, bool)
-    raw_buffer = raw_occupied & (raw_occupied if occluders is None else np.asarray(occluders, bool))
+  raw = (token_centers, occupied, occluders, token_size)
   token_centers = jnp.asarray(token_centers)
   occupied = jnp.asarray(occupied)
   uncertainty = jnp.asarray(uncertainty)
@@ -336,10 +333,14 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
   visibility.check_visibility_inputs(points, in_buffer, per_point)
   visibility.check_options(buffer_size, splats, max_occupied, in_buffer)
   boxes = visibility.check_occluder_boxes(occluder_boxes)
-  if raw_buffer is not None and raw_buffer.shape == (num_objects, num_tokens):
+  if max_occupied is None and _checks.is_concrete(*raw):
+    raw_centers, raw_occupied, raw_occluders, raw_size = raw
+    raw_buffer = np.asarray(raw_occupied, bool)
+    if raw_occluders is not None:
+      raw_buffer = raw_buffer & np.asarray(raw_occluders, bool)
     compacted, bound = visibility._compaction(  # pylint: disable=protected-access
         np.asarray(raw_centers).reshape(-1, 3), raw_buffer.reshape(-1),
-        np.broadcast_to(np.reshape(np.asarray(token_size, np.float32), (-1, 1)),
+        np.broadcast_to(np.reshape(np.asarray(raw_size, np.float32), (-1, 1)),
                         (num_objects, num_tokens)).reshape(-1), None)
   else:
     compacted, bound = in_buffer, max_occupied
