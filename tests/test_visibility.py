@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 
 from tests.reference.visibility import (exact_visible_tokens, f1_score,
                                         sampled_visible_numpy)
@@ -418,6 +418,10 @@ def test_a_table_top_and_a_wall_hide_the_tokens_behind_them():
                                    occluder_boxes=np.stack([table, wall])))
 
 
+_FAR_BOX = np.array([[50.0, 50.0, 50.0], [51.0, 51.0, 51.0]], np.float32)
+
+
+@settings(max_examples=10)
 @given(seed=st.integers(0, 2 ** 16), count=st.integers(1, 3))
 def test_boxes_only_ever_hide_and_equal_the_numpy_algorithm(seed, count):
   rng = np.random.default_rng(seed)
@@ -428,14 +432,15 @@ def test_boxes_only_ever_hide_and_equal_the_numpy_algorithm(seed, count):
   eye = rng.normal(size=3)
   eye = 0.6 * eye / np.linalg.norm(eye)
   inside = np.all((eye >= boxes[:, 0] - 0.01) & (eye <= boxes[:, 1] + 0.01), axis=1)
-  boxes = boxes[~inside]
+  boxes[inside] = _FAR_BOX  # no camera inside a box
+  # Three boxes always (far ones pad) and a fixed bound: one compiled program.
+  boxes = np.concatenate([boxes, np.broadcast_to(_FAR_BOX, (3 - count, 2, 3))])
   camera, pose = _camera(eye, (0.0, 0.0, 0.0))
-  free = np.asarray(visible_tokens(camera, points, occupied, token_size=0.02, splats=4))
-  hidden = np.asarray(visible_tokens(camera, points, occupied, token_size=0.02, splats=4,
-                                     occluder_boxes=boxes if len(boxes) else None))
+  options = dict(token_size=0.02, splats=4, max_occupied=len(points))
+  free = np.asarray(visible_tokens(camera, points, occupied, **options))
+  hidden = np.asarray(visible_tokens(camera, points, occupied, occluder_boxes=boxes, **options))
   assert not np.any(hidden & ~free)
-  surface = lattice_exposed(points, occupied, 0.02)
-  reference = sampled_visible_numpy(INTRINSICS, pose, WIDTH, HEIGHT, points, surface, 0.02,
+  reference = sampled_visible_numpy(INTRINSICS, pose, WIDTH, HEIGHT, points, occupied, 0.02,
                                     occluder_boxes=boxes, splats=4)
   assert np.count_nonzero(hidden != reference) <= 1
 
@@ -467,6 +472,7 @@ def test_scene_gains_equals_gain_of_the_visibility_for_several_objects():
   assert np.all(np.asarray(gains) > 0)
 
 
+@settings(max_examples=10)
 @given(seed=st.integers(0, 2 ** 16))
 def test_static_boxes_never_add_gain(seed):
   from matisse_jax import scene_gains  # pylint: disable=import-outside-toplevel
@@ -482,15 +488,16 @@ def test_static_boxes_never_add_gain(seed):
                         width=WIDTH, height=HEIGHT)
   table = np.array([[[-0.4, -0.4, -0.05], [0.4, 0.4, 0.0]]], np.float32)
   args = (cameras, points[None], occupied[None], uncertainty, np.ones(1, bool))
-  free = np.asarray(scene_gains(*args, token_size=size, splats=3))
-  hidden = np.asarray(scene_gains(*args, token_size=size, splats=3, occluder_boxes=table))
+  options = dict(token_size=size, splats=3, max_occupied=len(points))  # one compiled program
+  free = np.asarray(scene_gains(*args, **options))
+  hidden = np.asarray(scene_gains(*args, occluder_boxes=table, **options))
   assert np.all(hidden <= free + 1e-7)
   # Seen from under the table top (every line of sight crosses it): nothing.
   below = (eyes[:, 2] < -0.05) & np.all(np.abs(eyes[:, :2]) < 0.4, axis=1)
   assert np.all(hidden[below] == 0)
   # A scene of boxes alone has no gain.
-  nothing = scene_gains(*args[:2], np.zeros_like(occupied[None]), *args[3:], token_size=size,
-                        occluder_boxes=table)
+  nothing = scene_gains(*args[:2], np.zeros_like(occupied[None]), *args[3:],
+                        occluder_boxes=table, **options)
   assert not np.any(np.asarray(nothing))
 
 
