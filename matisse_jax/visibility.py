@@ -464,6 +464,23 @@ def _compaction(points, occupied, token_size, max_occupied):
   return jnp.asarray(exposed), min(bound, int(occupied.shape[0]))
 
 
+def _compact_tokens(points, occupied, token_size, max_occupied):
+  """The occupied tokens compacted to M slots (no checks).
+
+  Returns:
+    ``(index, mask, centers, half_extent)``: [M] int32 point index of each
+    slot (``P`` for unused slots), [M] bool used slots, [M, 3] float32 slot
+    centres and [M, 3] half edges.
+  """
+  num_points = points.shape[0]
+  half = 0.5 * jnp.broadcast_to(jnp.asarray(token_size, jnp.float32), (num_points,))
+  index, mask = compact_indices(occupied, max_occupied)
+  gather = jnp.minimum(index, num_points - 1)
+  centers = jnp.asarray(points)[gather].astype(jnp.float32)
+  half_extent = jnp.broadcast_to(half[gather][:, None], (index.shape[0], 3))
+  return index, mask, centers, half_extent
+
+
 def compact_visibility(cameras: Camera, points, occupied, token_size, occluder_boxes=None, *,
                        max_occupied, buffer_size, splats):
   """Visibility of the occupied tokens only, in compacted order (no checks).
@@ -476,29 +493,21 @@ def compact_visibility(cameras: Camera, points, occupied, token_size, occluder_b
     ``(index, visible)``: [M] int32 point index of each compact slot (``P``
     for unused slots) and [N, M] bool visibility of the slots.
   """
-  num_points = points.shape[0]
-  half = 0.5 * jnp.broadcast_to(jnp.asarray(token_size, jnp.float32), (num_points,))
-  index, mask = compact_indices(occupied, max_occupied)
-  gather = jnp.minimum(index, num_points - 1)
-  compact_points = jnp.asarray(points)[gather].astype(jnp.float32)
-  compact_half = jnp.broadcast_to(half[gather][:, None], (index.shape[0], 3))
+  index, mask, centers, half_extent = _compact_tokens(points, occupied, token_size,
+                                                      max_occupied)
   kernel = functools.partial(token_visibility, buffer_size=buffer_size, splats=splats)
   visible = jax.vmap(kernel, in_axes=(0, None, None, None, None))(
-      cameras, compact_points, mask, compact_half, occluder_boxes)
+      cameras, centers, mask, half_extent, occluder_boxes)
   return index, visible
 
 
 def _visible_tokens(camera, points, occupied, token_size, occluder_boxes, *, max_occupied,
                     buffer_size, splats):
   """[P] bool visibility from one camera (no checks); vmap it over cameras."""
-  num_points = points.shape[0]
-  half = 0.5 * jnp.broadcast_to(jnp.asarray(token_size, jnp.float32), (num_points,))
-  index, mask = compact_indices(occupied, max_occupied)
-  gather = jnp.minimum(index, num_points - 1)
-  compact_half = jnp.broadcast_to(half[gather][:, None], (index.shape[0], 3))
-  compact_visible = token_visibility(camera, points[gather].astype(jnp.float32), mask,
-                                     compact_half, occluder_boxes, buffer_size=buffer_size,
-                                     splats=splats)
+  index, mask, centers, half_extent = _compact_tokens(points, occupied, token_size,
+                                                      max_occupied)
+  compact_visible = token_visibility(camera, centers, mask, half_extent, occluder_boxes,
+                                     buffer_size=buffer_size, splats=splats)
   # Back to [P] by a gather: point p reads its compact slot, or a False slot.
   slot = jnp.cumsum(occupied) - 1
   slot = jnp.where(occupied & (slot < index.shape[0]), slot, index.shape[0])
@@ -514,6 +523,26 @@ def _visible_tokens_batched(cameras, points, occupied, token_size, occluder_boxe
   one_camera = functools.partial(_visible_tokens, **options)
   return jax.vmap(one_camera, in_axes=(0, None, None, None, None))(
       cameras, points, occupied, token_size, occluder_boxes)
+
+
+def _checked_inputs(points, occupied, token_size, occluder_boxes, max_occupied, buffer_size,
+                    splats):
+  """The public calls' boundary: checks, default compaction and splats.
+
+  Returns:
+    ``(points, in_buffer, boxes, bound, splats)``: the jnp points, the
+    tokens that enter the buffer, the checked boxes (or None), the static
+    bound and the resolved splats.
+  """
+  checked_points, checked_occupied = jnp.asarray(points), jnp.asarray(occupied)
+  check_visibility_inputs(checked_points, checked_occupied, token_size)
+  check_options(buffer_size, splats, max_occupied, checked_occupied)
+  boxes = check_occluder_boxes(occluder_boxes)
+  # The compaction reads the inputs as given: a NumPy array closed over by a
+  # jitted function is concrete, its jnp conversion inside the trace is not.
+  in_buffer, bound = _compaction(points, occupied, token_size, max_occupied)
+  splats = resolve_splats(splats, bound or checked_points.shape[0])
+  return checked_points, in_buffer, boxes, bound, splats
 
 
 def _warn_footprint_scale(footprint_scale):
@@ -562,15 +591,8 @@ def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
   """
   _warn_footprint_scale(footprint_scale)
   check_camera(cameras, 1)
-  checked_points, checked_occupied = jnp.asarray(points), jnp.asarray(occupied)
-  check_visibility_inputs(checked_points, checked_occupied, token_size)
-  check_options(buffer_size, splats, max_occupied, checked_occupied)
-  boxes = check_occluder_boxes(occluder_boxes)
-  # The compaction reads the inputs as given: a NumPy array closed over by a
-  # jitted function is concrete, its jnp conversion inside the trace is not.
-  in_buffer, bound = _compaction(points, occupied, token_size, max_occupied)
-  splats = resolve_splats(splats, bound or checked_points.shape[0])
-  points = checked_points
+  points, in_buffer, boxes, bound, splats = _checked_inputs(
+      points, occupied, token_size, occluder_boxes, max_occupied, buffer_size, splats)
   visible = _visible_tokens_batched(cameras, points, in_buffer, token_size, boxes,
                                     max_occupied=bound, buffer_size=buffer_size, splats=splats)
   if return_overflow:
@@ -599,15 +621,8 @@ def visible_tokens(camera: Camera, points, occupied, *, token_size, occluder_box
                                   buffer_size=buffer_size, splats=splats)
   _warn_footprint_scale(footprint_scale)
   check_camera(camera, 0)
-  checked_points, checked_occupied = jnp.asarray(points), jnp.asarray(occupied)
-  check_visibility_inputs(checked_points, checked_occupied, token_size)
-  check_options(buffer_size, splats, max_occupied, checked_occupied)
-  boxes = check_occluder_boxes(occluder_boxes)
-  # The compaction reads the inputs as given: a NumPy array closed over by a
-  # jitted function is concrete, its jnp conversion inside the trace is not.
-  in_buffer, bound = _compaction(points, occupied, token_size, max_occupied)
-  splats = resolve_splats(splats, bound or checked_points.shape[0])
-  points = checked_points
+  points, in_buffer, boxes, bound, splats = _checked_inputs(
+      points, occupied, token_size, occluder_boxes, max_occupied, buffer_size, splats)
   return _visible_tokens_one(camera, points, in_buffer, token_size, boxes, max_occupied=bound,
                              buffer_size=buffer_size, splats=splats)
 
