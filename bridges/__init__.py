@@ -27,7 +27,10 @@ from bridges.planner import PlanStep
 from bridges.planner import plan_with_generator
 from bridges.planner import pool_occupancy
 from bridges.planner import world_token_centers
+from bridges.learned import LearnedGenerator
+from bridges.learned import load_generator
 from bridges.protocol import GeneratorOutput
+from bridges.protocol import RenderedView
 from bridges.protocol import SparseStructureGenerator
 from bridges.protocol import ViewBatch
 from bridges.protocol import check_generator_output
@@ -48,9 +51,11 @@ __all__ = (
     "BridgeCopyWarning",
     "CrossAttentionRecorder",
     "GeneratorOutput",
+    "LearnedGenerator",
     "PlanResult",
     "PlanStep",
     "ReferenceGenerator",
+    "RenderedView",
     "SparseStructureGenerator",
     "TransferReport",
     "TransferStats",
@@ -62,6 +67,7 @@ __all__ = (
     "evidence_from_statistics_jax",
     "find_cross_attention",
     "fixed_noise",
+    "load_generator",
     "mass_relative_evidence",
     "mass_relative_evidence_jax",
     "patch_attention_statistics",

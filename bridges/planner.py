@@ -53,8 +53,8 @@ from matisse_jax import planning
 from matisse_jax.attention_evidence import mass_relative_evidence_jax
 from bridges.dlpack import to_jax, to_torch
 from bridges.evidence import mass_relative_evidence
-from bridges.protocol import (GeneratorOutput, SparseStructureGenerator, ViewBatch,
-                              check_generator_output)
+from bridges.protocol import (GeneratorOutput, RenderedView, SparseStructureGenerator,
+                              ViewBatch, check_generator_output)
 
 EVIDENCE_BACKENDS = ("jax", "torch")
 
@@ -72,6 +72,8 @@ class PlanStep:
     occupancy_change: Delta against the previous step's occupancy (None at
       the first step).
     stable: whether the occupancy was stable (``Delta < tau_occ``).
+    occupancy: [G, G, G] bool the generator's decoded occupancy after
+      ``views`` (the reconstruction at this step).
     timings: seconds spent in ``render`` (this step's new view),
       ``generator`` (the torch call), ``transfer`` (DLPack conversions of
       inputs and outputs, and the logits-to-evidence reduction when the
@@ -87,6 +89,7 @@ class PlanStep:
   exploration: np.ndarray  # [N]
   occupancy_change: float | None
   stable: bool
+  occupancy: np.ndarray  # [G, G, G]
   timings: dict
   copies: int
 
@@ -143,16 +146,35 @@ def pool_occupancy(occupancy: jax.Array, token_grid: int) -> jax.Array:
   return jnp.any(blocks, axis=(1, 3, 5)).reshape(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("visibility",))
+@functools.partial(jax.jit, static_argnames=("planner", "visibility"))
 def _score_step(state: mj.PlannerState, scene: mj.PlanningScene, config: mj.PlannerConfig,
-                occupied, uncertainty, *, visibility):
-  """Gains, exploration factors, scores [N] and the greedy choice [] of one step."""
-  gains, _ = planning.visible_uncertainty_gains(
-      scene, occupied[None], uncertainty[None], state.active,
-      max_occupied=scene.num_objects * scene.num_tokens, **dict(visibility))
+                key, *, planner: str, visibility):
+  """Gains, exploration factors, scores [N] and the planner's choice [] of one step.
+
+  The gains are the planner's registry gains (:func:`matisse_jax.planning.candidate_gains`);
+  with depth-buffer ``visibility`` options (Matisse's gain only) they are the
+  evidential gains with those options.
+  """
+  entry = planning.PLANNERS[planner]
+  bound = scene.num_objects * scene.num_tokens
+  if visibility:
+    gains, _ = planning.visible_uncertainty_gains(
+        scene, planning.token_occupancy(state, scene),
+        planning.evidential_token_uncertainty(state, config), state.active,
+        max_occupied=bound, **dict(visibility))
+  elif entry.gains is None:
+    gains = jnp.ones(scene.num_candidates, jnp.float32)
+  else:
+    gains, _ = planning.candidate_gains(state, scene, config, planner=planner,
+                                        max_occupied=bound)
   factor = mj.exploration(state, scene, config)
-  scores = gains * factor
-  return gains, factor, scores, mj.greedy_select(scores, planning.allowed_candidates(state, scene))
+  scores = gains * factor if entry.explore else gains
+  if entry.search == "greedy":
+    choice = mj.greedy_select(scores, planning.allowed_candidates(state, scene))
+  else:
+    choice = planning.select_view(state, scene, config, key, planner=planner,
+                                  max_occupied=bound).view
+  return gains, factor, scores, choice
 
 
 def _loose_config(config, budget, memory_depth, loose) -> mj.PlannerConfig:
@@ -172,29 +194,41 @@ def _loose_config(config, budget, memory_depth, loose) -> mj.PlannerConfig:
   return mj.planner_config(**given, **options)
 
 
-def _as_image(value, index: int) -> tuple[torch.Tensor, torch.Tensor | None]:
-  """An image [3, H, W] float32 tensor (and an optional mask [H, W]) from render_view."""
-  mask = None
+def _as_tensor(item):
+  if item is None or isinstance(item, torch.Tensor):
+    return item
+  if isinstance(item, jax.Array):
+    return to_torch(item, on_copy="allow")
+  return torch.from_numpy(np.array(item))
+
+
+def _as_view(value, index: int) -> RenderedView:
+  """A checked :class:`RenderedView` of torch tensors from what render_view returned."""
   if isinstance(value, tuple):
     if len(value) != 2:
-      raise ValueError(f"render_view({index}) must return an image or (image, mask)")
-    value, mask = value
-  converted = []
-  for item in (value, mask):
-    if item is None or isinstance(item, torch.Tensor):
-      converted.append(item)
-    elif isinstance(item, jax.Array):
-      converted.append(to_torch(item, on_copy="allow"))
-    else:
-      converted.append(torch.from_numpy(np.array(item)))
-  image, mask = converted
+      raise ValueError(f"render_view({index}) must return an image, (image, mask) or a "
+                       "RenderedView")
+    value = RenderedView(image=value[0], mask=value[1])
+  elif not isinstance(value, RenderedView):
+    value = RenderedView(image=value)
+  image, mask, depth, known, intrinsics = (
+      _as_tensor(getattr(value, name)) for name in ("image", "mask", "depth", "known",
+                                                    "intrinsics"))
   if image.dim() != 3 or image.shape[0] != 3:
     raise ValueError(f"render_view({index}) must give an image of shape [3, H, W], got "
                      f"{tuple(image.shape)}")
-  if mask is not None and tuple(mask.shape) != tuple(image.shape[1:]):
-    raise ValueError(f"render_view({index}) mask must have shape {tuple(image.shape[1:])}, "
-                     f"got {tuple(mask.shape)}")
-  return image.to(torch.float32), None if mask is None else mask.to(torch.bool)
+  for name, item in (("mask", mask), ("depth", depth), ("known", known)):
+    if item is not None and tuple(item.shape) != tuple(image.shape[1:]):
+      raise ValueError(f"render_view({index}) {name} must have shape "
+                       f"{tuple(image.shape[1:])}, got {tuple(item.shape)}")
+  if intrinsics is not None and tuple(intrinsics.shape) != (3, 3):
+    raise ValueError(f"render_view({index}) intrinsics must have shape (3, 3), got "
+                     f"{tuple(intrinsics.shape)}")
+  return RenderedView(
+      image=image.to(torch.float32), mask=None if mask is None else mask.to(torch.bool),
+      depth=None if depth is None else depth.to(torch.float32),
+      known=None if known is None else known.to(torch.bool),
+      intrinsics=None if intrinsics is None else intrinsics.to(torch.float32))
 
 
 def _generator_device(generator) -> torch.device:
@@ -210,7 +244,8 @@ def plan_with_generator(generator: SparseStructureGenerator,
                         first: int = 0, valid=None, metric: str = "euclidean", center=None,
                         evidence_backend: str = "jax", on_copy: str = "warn",
                         device: torch.device | None = None, visibility: dict | None = None,
-                        occluder_boxes=None, budget: int | None = None,
+                        occluder_boxes=None, planner: str = "matisse-g", key=None,
+                        scene: mj.PlanningScene | None = None, budget: int | None = None,
                         memory_depth: int | None = None, alpha=None, lam=None, ell=None,
                         tau_occ=None) -> PlanResult:
   """Plans views of one object with a torch generator, step by step.
@@ -221,7 +256,9 @@ def plan_with_generator(generator: SparseStructureGenerator,
     generator: a :class:`bridges.SparseStructureGenerator` (torch).
     render_view: ``render_view(index)`` gives candidate ``index``'s image
       [3, H, W] float in [0, 1] (torch, NumPy or JAX), or ``(image, mask)``
-      with a [H, W] bool mask. Called once per acquired view.
+      with a [H, W] bool mask, or a :class:`bridges.RenderedView` (image,
+      mask, canonical depth, known mask, crop intrinsics: what
+      :class:`bridges.LearnedGenerator` reads). Called once per acquired view.
     cameras: a :class:`matisse_jax.Camera` of batch shape [N], the candidates
       (world coordinates).
     cube_center: [3] centre of the object's canonical cube (world).
@@ -241,10 +278,17 @@ def plan_with_generator(generator: SparseStructureGenerator,
     device: torch device for the generator's inputs (default: the device of
       the generator's first parameter, or the CPU).
     visibility: optional options of the token depth buffer
-      (``buffer_size``, ``splats``).
+      (``buffer_size``, ``splats``; Matisse's gain only).
     occluder_boxes: optional [K, 2, 3] (min, max) corners of static boxes
       (world; table top, walls, furniture) that hide the object's tokens
       behind them in every gain.
+    planner: a name of :data:`matisse_jax.PLANNERS` (default
+      ``"matisse-g"``); its gain, exploration and search pick every view.
+    key: a PRNG key, needed by ``"random"``.
+    scene: optional :class:`matisse_jax.PlanningScene` (or
+      :class:`~matisse_jax.sim.SceneArrays`) of the same candidates and
+      object, scored instead of the one built from ``cameras``; the oracle
+      needs a SceneArrays (it reads the true surface samples).
     budget, memory_depth, alpha, lam, ell, tau_occ: deprecated loose forms
       of the ``config`` fields (a ``DeprecationWarning``; removed in the next
       release).
@@ -255,15 +299,17 @@ def plan_with_generator(generator: SparseStructureGenerator,
   if not isinstance(generator, SparseStructureGenerator):
     raise ValueError("generator must be callable and have token_grid and grid_size "
                      "(bridges.SparseStructureGenerator)")
+  given_scene = scene
   config, scene, canonical, first, visibility, device = _check_plan_inputs(
       generator, render_view, cameras, cube_center, cube_edge, config, first, valid, metric,
       center, evidence_backend, device, visibility, occluder_boxes, budget, memory_depth,
       dict(alpha=alpha, lam=lam, ell=ell, tau_occ=tau_occ))
-  selected, images, masks, steps, previous = [first], [], [], [], None
-  render_s = _render(render_view, first, images, masks)
+  scene, key = _check_planner(planner, key, given_scene, scene, visibility)
+  selected, rendered, steps, previous = [first], [], [], None
+  render_s = _render(render_view, first, rendered)
   while True:
     timings = dict(render=render_s)
-    outputs, copies = _generate(generator, selected, images, masks, canonical, scene, config,
+    outputs, copies = _generate(generator, selected, rendered, canonical, scene, config,
                                 device, evidence_backend, on_copy, timings)
     evidence, features, memory, uncertainty, occupancy, token_occupancy = outputs
     change = stable = None
@@ -277,9 +323,9 @@ def plan_with_generator(generator: SparseStructureGenerator,
     choice, timings["plan"] = -1, 0.0
     if stop is None:
       start = time.perf_counter()
-      gains, factor, scores, choice = _score_step(
-          _planning_state(scene, selected, config.budget), scene, config, token_occupancy,
-          uncertainty, visibility=visibility)
+      state = _planning_state(scene, selected, config.budget, memory, occupancy)
+      gains, factor, scores, choice = _score_step(state, scene, config, key, planner=planner,
+                                                  visibility=visibility)
       choice = int(choice)
       timings["plan"] = time.perf_counter() - start
       gains, factor, scores = (np.asarray(x) for x in (gains, factor, scores))
@@ -287,12 +333,12 @@ def plan_with_generator(generator: SparseStructureGenerator,
         stop = "no_candidates"
     steps.append(PlanStep(views=tuple(selected), choice=choice if stop is None else -1,
                           scores=scores, gains=gains, exploration=factor,
-                          occupancy_change=change, stable=bool(stable), timings=timings,
-                          copies=copies))
+                          occupancy_change=change, stable=bool(stable),
+                          occupancy=np.asarray(occupancy), timings=timings, copies=copies))
     if stop is not None:
       break
     selected.append(choice)
-    render_s = _render(render_view, choice, images, masks)
+    render_s = _render(render_view, choice, rendered)
   return PlanResult(selected=tuple(selected), stop_reason=stop, steps=tuple(steps),
                     memory=memory, evidence=evidence, uncertainty=uncertainty,
                     occupancy=occupancy, token_occupancy=token_occupancy,
@@ -353,7 +399,7 @@ def _check_plan_inputs(generator, render_view, cameras, cube_center, cube_edge, 
   return (config, scene, canonical, first, tuple(sorted((visibility or {}).items())), device)
 
 
-def _generate(generator, selected, images, masks, canonical: _CanonicalCameras, scene,
+def _generate(generator, selected, rendered, canonical: _CanonicalCameras, scene,
               config, device, evidence_backend, on_copy, timings):
   """The generator on every view so far, its outputs in JAX, the memory and occupancy.
 
@@ -367,12 +413,16 @@ def _generate(generator, selected, images, masks, canonical: _CanonicalCameras, 
   """
   frames = torch.tensor(selected, dtype=torch.int64)
   index = frames.to(device)
+
+  def stacked(name):
+    items = [getattr(view, name) for view in rendered]
+    return None if items[0] is None else torch.stack(items).to(device)
+
+  intrinsics = stacked("intrinsics")
   views = ViewBatch(
-      images=torch.stack(images).to(device),
-      world_from_camera=canonical.world_from_camera[index],
-      intrinsics=canonical.intrinsics[index],
-      masks=None if any(m is None for m in masks) else torch.stack(masks).to(device),
-      frames=frames)
+      images=stacked("image"), world_from_camera=canonical.world_from_camera[index],
+      intrinsics=canonical.intrinsics[index] if intrinsics is None else intrinsics,
+      masks=stacked("mask"), frames=frames, depths=stacked("depth"), known=stacked("known"))
   start = time.perf_counter()
   with torch.no_grad():
     output = generator(views)
@@ -399,26 +449,59 @@ def _generate(generator, selected, images, masks, canonical: _CanonicalCameras, 
   return (evidence, features, memory, uncertainty, occupancy, token_occupancy), copies
 
 
-def _planning_state(scene: mj.PlanningScene, selected, budget: int) -> mj.PlannerState:
-  """The :class:`matisse_jax.PlannerState` of the views taken (what the score reads)."""
-  state = mj.init_state(scene, memory_depth=1, budget=budget)
+def _planning_state(scene, selected, budget: int, memory: mj.EvidenceMemory,
+                    occupancy) -> mj.PlannerState:
+  """The :class:`matisse_jax.PlannerState` of the views taken: the rebuilt memory, the
+  generator's occupancy, the acquired candidates and poses (one object)."""
+  state = mj.init_state(scene, memory_depth=memory.evidence.shape[-1], budget=budget)
   views = np.full(budget, -1, np.int32)
   views[:len(selected)] = selected
   poses = np.zeros((budget, 3), np.float32)
   poses[:len(selected)] = np.asarray(scene.positions)[selected]
-  return dataclasses.replace(state, views=jnp.asarray(views), poses=jnp.asarray(poses),
-                             acquired=state.acquired.at[np.asarray(selected)].set(True),
-                             step=jnp.int32(len(selected)))
+  return dataclasses.replace(
+      state, memory=jax.tree_util.tree_map(lambda x: x[None], memory),
+      occupancy=jnp.reshape(occupancy, (1, -1)), views=jnp.asarray(views),
+      poses=jnp.asarray(poses), acquired=state.acquired.at[np.asarray(selected)].set(True),
+      step=jnp.int32(len(selected)))
 
 
-def _render(render_view, index, images, masks) -> float:
+def _check_planner(planner, key, given_scene, built_scene, visibility):
+  """The scene to score (the given one, checked against the built one) and the key."""
+  _checks.check_choice("planner", planner, tuple(mj.PLANNERS))
+  entry = mj.PLANNERS[planner]
+  if visibility and entry.gains is not planning.evidential_gains:
+    raise ValueError(f"visibility options apply to Matisse's gain only, not to {planner!r}")
+  if entry.search == "random" and key is None:
+    raise ValueError(f"planner {planner!r} needs a key (jax.random.PRNGKey)")
+  key = jax.random.PRNGKey(0) if key is None else key
+  if given_scene is None:
+    if entry.gains is planning.coverage_gains:
+      raise ValueError(f"planner {planner!r} reads ground truth: pass scene=SceneArrays")
+    return built_scene, key
+  if not hasattr(given_scene, "planning_scene"):
+    raise ValueError("scene must be a matisse_jax.PlanningScene or a SceneArrays")
+  if (given_scene.num_candidates != built_scene.num_candidates
+      or given_scene.num_objects != 1 or given_scene.token_grid != built_scene.token_grid
+      or given_scene.grid_size != built_scene.grid_size):
+    raise ValueError("scene must hold the same candidates and one object of the generator's "
+                     f"grid sizes; got {given_scene.num_candidates} candidates, "
+                     f"{given_scene.num_objects} objects, T={given_scene.token_grid}, "
+                     f"G={given_scene.grid_size}")
+  if entry.gains is planning.coverage_gains and not hasattr(given_scene, "observed"):
+    raise ValueError(f"planner {planner!r} reads ground truth: pass scene=SceneArrays")
+  return given_scene, key
+
+
+def _render(render_view, index, rendered) -> float:
   start = time.perf_counter()
-  image, mask = _as_image(render_view(index), index)
-  if images and tuple(image.shape) != tuple(images[0].shape):
-    raise ValueError(f"render_view({index}) gave shape {tuple(image.shape)}, the first view "
-                     f"{tuple(images[0].shape)}")
-  images.append(image)
-  masks.append(mask)
+  view = _as_view(render_view(index), index)
+  if rendered and tuple(view.image.shape) != tuple(rendered[0].image.shape):
+    raise ValueError(f"render_view({index}) gave shape {tuple(view.image.shape)}, the first "
+                     f"view {tuple(rendered[0].image.shape)}")
+  if rendered and any((getattr(view, name) is None) != (getattr(rendered[0], name) is None)
+                      for name in ("mask", "depth", "known", "intrinsics")):
+    raise ValueError(f"render_view({index}) must give the same fields as the first view")
+  rendered.append(view)
   return time.perf_counter() - start
 
 

@@ -33,6 +33,11 @@ class ViewBatch:
     intrinsics: [V, 3, 3] float32 pinhole intrinsics in pixels.
     masks: optional [V, H, W] bool object masks.
     frames: [V] int64 frame (candidate) index of each view.
+    depths: optional [V, H, W] float32 z-depth of the object in the
+      canonical frame (cube edges), 0 off the object.
+    known: optional [V, H, W] bool pixels whose ray content is known (the
+      object, or empty space through the whole cube); see
+      ``matisse_jax.sim.generator_views``.
   """
 
   images: torch.Tensor  # [V, 3, H, W]
@@ -40,6 +45,8 @@ class ViewBatch:
   intrinsics: torch.Tensor  # [V, 3, 3]
   masks: torch.Tensor | None = None  # [V, H, W]
   frames: torch.Tensor | None = None  # [V]
+  depths: torch.Tensor | None = None  # [V, H, W]
+  known: torch.Tensor | None = None  # [V, H, W]
 
   @property
   def num_views(self) -> int:
@@ -49,6 +56,28 @@ class ViewBatch:
   def image_size(self) -> tuple[int, int]:
     """``(H, W)``."""
     return tuple(self.images.shape[-2:])
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderedView:
+  """One acquired view as ``render_view`` gives it to :func:`bridges.plan_with_generator`.
+
+  Tensors, NumPy or JAX arrays; only ``image`` is required.
+
+  Attributes:
+    image: [3, H, W] float RGB in [0, 1].
+    mask: optional [H, W] bool object mask.
+    depth: optional [H, W] float canonical z-depth of the object (0 off it).
+    known: optional [H, W] bool pixels whose ray content is known.
+    intrinsics: optional [3, 3] intrinsics of this image (a crop), instead of
+      the candidate camera's; the pose stays the candidate's.
+  """
+
+  image: object
+  mask: object = None
+  depth: object = None
+  known: object = None
+  intrinsics: object = None
 
 
 @dataclasses.dataclass(frozen=True)

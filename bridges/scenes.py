@@ -91,3 +91,48 @@ def render(index: int) -> torch.Tensor:
   The tensor shares memory with :func:`candidate_images` (no copy).
   """
   return torch.from_numpy(candidate_images()[index])
+
+
+def ball_depth_views(num_views: int, *, radius: float = 0.35, distance: float = 2.0,
+                     size: int = 64, elevation: float = 0.5) -> ViewBatch:
+  """V depth views of a ball in the canonical cube, ray-cast analytically (no simulator).
+
+  The input of :class:`bridges.LearnedGenerator` for a fixed case: cameras
+  on a circle of ``distance`` (cube edges) at height ``elevation``, looking
+  at the centre, each an S x S crop whose focal length puts ``[-0.5, 0.5]``
+  at unit distance across the image; depths are the z-depth of a ball of
+  ``radius`` at the origin, masks where a ray hits it, every pixel known.
+
+  Returns:
+    A :class:`~bridges.ViewBatch` with ``depths``, ``masks`` and ``known``.
+  """
+  angles = np.linspace(0.0, 2.0 * np.pi, num_views, endpoint=False)
+  eyes = np.stack([distance * np.cos(angles), distance * np.sin(angles),
+                   np.full(num_views, elevation)], axis=-1).astype(np.float32)
+  poses = np.array(mj.look_at(eyes, np.zeros(3, np.float32)), np.float64)
+  focal = size * 0.5 / (0.5 / distance * 1.8)
+  k = np.array([[focal, 0.0, size / 2], [0.0, focal, size / 2], [0.0, 0.0, 1.0]])
+  pixels = np.arange(size) + 0.5
+  x, y = np.meshgrid((pixels - k[0, 2]) / focal, (pixels - k[1, 2]) / focal)
+  local = np.stack([x, y, np.ones_like(x)], axis=-1)  # z = 1
+  depths, masks = [], []
+  for pose in poses:
+    directions = local @ pose[:3, :3].T
+    origin = pose[:3, 3]
+    # |o + t d|^2 = r^2 with t the z-depth (d has camera z = 1).
+    a = np.einsum("hwi,hwi->hw", directions, directions)
+    b = 2.0 * directions @ origin
+    c = origin @ origin - radius ** 2
+    disc = b * b - 4 * a * c
+    hit = disc > 0
+    depth = np.where(hit, (-b - np.sqrt(np.where(hit, disc, 0.0))) / (2 * a), 0.0)
+    depths.append(depth)
+    masks.append(hit)
+  depth = torch.from_numpy(np.stack(depths).astype(np.float32))
+  mask = torch.from_numpy(np.stack(masks))
+  return ViewBatch(images=depth[:, None].expand(-1, 3, -1, -1).clamp(0, 1).contiguous(),
+                   world_from_camera=torch.from_numpy(poses.astype(np.float32)),
+                   intrinsics=torch.from_numpy(np.broadcast_to(k, (num_views, 3, 3))
+                                               .astype(np.float32).copy()),
+                   masks=mask, frames=torch.arange(num_views), depths=depth,
+                   known=torch.ones_like(mask))

@@ -193,3 +193,37 @@ def test_static_boxes_hide_the_object_from_the_views_behind_them(generator, came
   scored = lambda out: [s.gains for s in out.steps if np.any(np.isfinite(s.gains))]  # noqa: E731
   assert scored(free) and all(np.nanmax(g) > 0 for g in scored(free))
   assert scored(hidden) and all(np.nanmax(g) == 0 for g in scored(hidden))
+
+
+def test_every_registry_planner_plays_through_the_planning_step(generator, cameras):
+  # The greedy planners pick the best score; the others follow their registry entry.
+  occupancy = plan(generator, cameras, planner="occupancy-f")
+  step = occupancy.steps[0]
+  assert step.choice == int(np.nanargmax(np.where(np.arange(NUM_CANDIDATES) == 0, -np.inf,
+                                                  step.scores)))
+  assert step.occupancy.shape == (64, 64, 64) and step.occupancy.dtype == bool
+  first = plan(generator, cameras, planner="random", key=jax_key(0)).selected
+  assert first == plan(generator, cameras, planner="random", key=jax_key(0)).selected
+  assert len(set(first)) == 4
+  horizon = plan(generator, cameras, planner="matisse-rh")
+  assert len(set(horizon.selected)) == 4
+  no_gain = plan(generator, cameras, planner="no-ig")
+  np.testing.assert_array_equal(no_gain.steps[1].gains[1:], 1.0)
+
+
+def jax_key(seed):
+  import jax  # pylint: disable=import-outside-toplevel
+  return jax.random.PRNGKey(seed)
+
+
+def test_planner_arguments_are_checked(generator, cameras):
+  with pytest.raises(ValueError, match="needs a key"):
+    plan(generator, cameras, planner="random")
+  with pytest.raises(ValueError, match="ground truth"):
+    plan(generator, cameras, planner="oracle")
+  with pytest.raises(ValueError, match="planner"):
+    plan(generator, cameras, planner="nope")
+  with pytest.raises(ValueError, match="Matisse's gain only"):
+    plan(generator, cameras, planner="occupancy-f", visibility=dict(splats=3))
+  with pytest.raises(ValueError, match="PlanningScene"):
+    plan(generator, cameras, scene=object())
