@@ -34,7 +34,10 @@ The network:
   :mod:`bridges.sam3d`'s hook reads it, then an MLP: per-view token features;
 * fusion across views: mean and max over the views (order-free);
 * decoder: a small 3D U-Net on the 16^3 token grid (16 -> 8 -> 4 -> 8 ->
-  16), then 4^3 sub-cells per token (a 3D pixel shuffle): 64^3 logits.
+  16), then 4^3 sub-cells per token (a 3D pixel shuffle): 64^3 logits;
+* refinement at 64^3: what the views' rays say of each cell (carved, on the
+  surface, behind it, unknown; :meth:`LearnedGenerator.cell_ray_features`)
+  and the logits, through a per-cell MLP (5 -> 16 -> 1), added to the logits.
 
 The evidence is Stream3D's mass-relative evidence of the attention logits
 (:func:`bridges.mass_relative_evidence`).
@@ -60,6 +63,7 @@ DEFAULT_WEIGHTS = "learned-small"
 INPUT_CHANNELS = 8
 _DEPTH_FREQUENCIES = 4
 _POSITION_FREQUENCIES = 4
+_RAY_CHANNELS = 4  # per cell: carved, on a surface, unknown, behind a surface
 
 
 class _Block(nn.Module):
@@ -121,6 +125,8 @@ class LearnedGenerator(nn.Module):
     crop_size: S, the views' crop size (64), a multiple of ``patch_size``.
     num_registers: register tokens after the class token (4).
     kappa: strength of the relative-mass term of the evidence (8).
+    ray_features: refine the 64^3 logits with the views' per-cell ray
+      features (True).
     return_logits: return the attention logits instead of the evidence.
   """
 
@@ -128,7 +134,7 @@ class LearnedGenerator(nn.Module):
                num_heads: int = 4, top_channels: int = 32, decoder_channels: int = 48,
                latent_channels: int = 8,
                patch_size: int = 8, crop_size: int = 64, num_registers: int = 4,
-               kappa: float = 8.0, return_logits: bool = False):
+               kappa: float = 8.0, ray_features: bool = True, return_logits: bool = False):
     super().__init__()
     if grid_size % token_grid:
       raise ValueError(f"grid_size ({grid_size}) must be a multiple of token_grid "
@@ -140,7 +146,8 @@ class LearnedGenerator(nn.Module):
                        num_heads=num_heads, top_channels=top_channels,
                        decoder_channels=decoder_channels,
                        latent_channels=latent_channels, patch_size=patch_size,
-                       crop_size=crop_size, num_registers=num_registers, kappa=kappa)
+                       crop_size=crop_size, num_registers=num_registers, kappa=kappa,
+                       ray_features=ray_features)
     self.token_grid = token_grid
     self.grid_size = grid_size
     self.channels = channels
@@ -167,6 +174,11 @@ class LearnedGenerator(nn.Module):
     self.fuse = nn.Linear(2 * channels, top_channels)
     self.decoder = _Decoder(top_channels, decoder_channels, self.subcell ** 3)
     self.register_buffer("centers", token_centers(token_grid), persistent=False)
+    self.ray_features = ray_features
+    if ray_features:
+      self.register_buffer("cell_centers", token_centers(grid_size), persistent=False)
+      self.refine = nn.Sequential(nn.Conv3d(1 + _RAY_CHANNELS, 16, 1), nn.SiLU(),
+                                  nn.Conv3d(16, 1, 1))
 
   @property
   def cross_attention(self) -> CrossAttention:
@@ -276,25 +288,76 @@ class LearnedGenerator(nn.Module):
     hidden = hidden + block.mlp(block.norm_mlp(hidden))
     return hidden, logits
 
-  def decode(self, hidden: torch.Tensor) -> torch.Tensor:
-    """[G, G, G] occupancy logits from per-view token states [V, Q, C] (mean and max fused)."""
+  def cell_ray_features(self, views: ViewBatch) -> torch.Tensor:
+    """[4, G, G, G] what the views' rays say of each cell (the geometric channels).
+
+    Each cell centre is projected into every crop and compared with the depth
+    at its pixel (margin: one cell): ``carved`` (some view sees empty space
+    there: its pixel is known and off the object, or the cell lies in front
+    of the surface), and the share of views in which it lies on the
+    surface, is unknown (its pixel is unknown, or it projects off the crop),
+    or lies behind the surface. The same facts space carving uses; the
+    network learns what to make of them.
+    """
+    num_views = views.depths.shape[0]
+    size = self.crop_size
+    pose = views.world_from_camera.to(torch.float32)
+    rotation_t = pose[:, :3, :3].transpose(1, 2)
+    # Rows of the 3 x 4 projection K [R^T | -R^T t]: (u z, v z, z) = P [c, 1].
+    projection = torch.cat([rotation_t, -(rotation_t @ pose[:, :3, 3:])], dim=2)
+    projection = views.intrinsics.to(torch.float32) @ projection  # [V, 3, 4]
+    weights = projection[:, :, :3].reshape(3 * num_views, 3).T  # [3, 3V]
+    image = torch.addmm(projection[:, :, 3].reshape(1, -1), self.cell_centers, weights)
+    image = image.reshape(-1, num_views, 3)  # [cells, V, 3]
+    z = image[..., 2]
+    inside = z > 1e-6
+    col = torch.floor(image[..., 0] / torch.where(inside, z, torch.ones_like(z)))
+    row = torch.floor(image[..., 1] / torch.where(inside, z, torch.ones_like(z)))
+    inside &= (col >= 0) & (col < size) & (row >= 0) & (row < size)
+    # One lookup per cell and view: depth on the object, +inf on a known-empty
+    # ray, -inf where unknown (and at index size^2, the off-crop sentinel).
+    depth = views.depths.to(torch.float32).flatten(1)
+    table = torch.where(views.masks.flatten(1), depth,
+                        torch.where(views.known.flatten(1), torch.inf, -torch.inf))
+    table = torch.cat([table, torch.full((num_views, 1), -torch.inf)], dim=1)
+    index = torch.where(inside, (row * size + col).long(), size * size)
+    offsets = torch.arange(num_views, device=index.device) * (size * size + 1)
+    seen = table.flatten()[index + offsets]  # [cells, V]
+    margin = 1.0 / self.grid_size
+    free = z < seen - margin
+    surface = (z - seen).abs() <= margin
+    unknown = seen == -torch.inf
+    behind = ~(free | surface | unknown)
+    channels = torch.stack([free.any(dim=1).float(), surface.float().mean(dim=1),
+                            unknown.float().mean(dim=1), behind.float().mean(dim=1)])
+    return channels.reshape((_RAY_CHANNELS,) + (self.grid_size,) * 3)
+
+  def decode(self, hidden: torch.Tensor, views: ViewBatch | None = None) -> torch.Tensor:
+    """[G, G, G] occupancy logits from per-view token states [V, Q, C] (mean and max fused),
+    refined with the views' ray features (:meth:`cell_ray_features`) when the model has them."""
     fused = self.fuse(torch.cat([hidden.mean(dim=0), hidden.amax(dim=0)], dim=-1))
     t, s = self.token_grid, self.subcell
     grid = fused.T.reshape(1, self.top_channels, t, t, t)
     cells = self.decoder(grid)[0]  # [s^3, T, T, T], sub-cell index (a, b, c) in C order
     cells = cells.reshape(s, s, s, t, t, t).permute(3, 0, 4, 1, 5, 2)
-    return cells.reshape(self.grid_size, self.grid_size, self.grid_size)
+    logits = cells.reshape(self.grid_size, self.grid_size, self.grid_size)
+    if not self.ray_features:
+      return logits
+    if views is None:
+      raise ValueError("this generator refines with the views' ray features: pass views")
+    stacked = torch.cat([logits[None], self.cell_ray_features(views)])[None]
+    return logits + self.refine(stacked)[0, 0]
 
   def occupancy_logits(self, views: ViewBatch) -> torch.Tensor:
     """[G, G, G] occupancy logits (training uses this; it keeps the graph)."""
     hidden, _ = self.features(views)
-    return self.decode(hidden)
+    return self.decode(hidden, views)
 
   def forward(self, views: ViewBatch) -> GeneratorOutput:
     """Runs the generator on V views (see :class:`bridges.GeneratorOutput`)."""
     with torch.no_grad():
       hidden, logits = self.features(views)
-      occupancy = self.decode(hidden)
+      occupancy = self.decode(hidden, views)
       features = self.to_latent(hidden)
       patch_end = logits.shape[-1]
       if self.return_logits:

@@ -13,17 +13,20 @@ acquired views --render_view--> images [V, 3, H, W]   (torch)
   -> U = evidential_uncertainty(accumulated_evidence(memory), alpha)
   -> occupancy = logits > 0; tokens = any over each (G/T)^3 block
   -> stop when is_stable(previous, current) or V == budget
-  -> gains = scene_gains(candidates, token centres, tokens, U)  (visibility)
-     x exploration_factor(candidates, acquired); greedy_select over the
-     valid candidates not yet acquired -> render it, repeat
+  -> the planning step (matisse_jax.planning) on a PlannerState of that
+     memory and occupancy: the planner's gains (Matisse's: scene_gains of U
+     over the visible tokens), x exploration_factor when it explores, then
+     its search (greedy, receding horizon, random) over the valid candidates
+     not yet acquired -> render it, repeat
 ```
 
 What is and is not modelled, plainly:
 
-* The gain is Matisse's first-order view gain (``scene_gains``: the sum of U
-  over the occupied tokens a candidate sees, by the token depth buffer, over
-  the number of occupied tokens); no evidence is predicted for unseen
-  candidates, and the generator is not run on candidates before choosing.
+* The gain is the planner's first-order view gain (Matisse's ``scene_gains``:
+  the sum of U over the occupied tokens a candidate sees, by the token depth
+  buffer, over the number of occupied tokens); no evidence is predicted for
+  unseen candidates, and the generator is not run on candidates before
+  choosing.
 * The memory is rebuilt from scratch at every step, because mass-relative
   evidence is relative across views: an earlier view's evidence changes
   when a view is added, and ``memory_update`` keeps the max per frame.

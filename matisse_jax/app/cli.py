@@ -2,9 +2,12 @@
 
 * ``matisse demo``: every planner on one YCB object and one tabletop scene
   with the geometric stand-in generator; a table per scene and PNG plots and
-  GLB scenes under ``./matisse-out/``. ``--generator torch-reference`` runs
-  the torch-in-the-loop planner of ``bridges`` instead (needs the ``torch``
-  extra; only that choice imports torch).
+  GLB scenes under ``./matisse-out/``. ``--generator trained`` runs the
+  planners on the object with the trained generator in the loop
+  (:mod:`matisse_jax.app.learned`), ``--generator torch-reference`` the
+  torch-in-the-loop demo of ``bridges`` (both need the ``torch`` extra; only
+  they import torch). ``evaluate`` and ``keyframes`` take ``--generator
+  trained`` too.
 * ``matisse evaluate``: planners x scenes x seeds -> a JSON of runs and a
   per-planner summary.
 * ``matisse keyframes``: Matisse-G keyframe selection against Stream3D's
@@ -26,7 +29,8 @@ from matisse_jax.app import demo as demo_lib
 from matisse_jax.app import evaluation
 from matisse_jax.app import sweep_command
 
-GENERATORS = ("geometric", "torch-reference")
+GENERATORS = ("geometric", "torch-reference", "trained")
+EVALUATION_GENERATORS = ("geometric", "trained")
 
 
 def _add_demo(commands) -> None:
@@ -42,6 +46,9 @@ def _add_demo(commands) -> None:
 def _add_evaluate(commands) -> None:
   evaluate = commands.add_parser("evaluate", help="planners x scenes x seeds to a JSON")
   evaluate.add_argument("--setting", choices=evaluation.SETTINGS, default="object")
+  evaluate.add_argument("--generator", choices=EVALUATION_GENERATORS, default="geometric",
+                        help="geometric stand-in (default), or the trained generator in the "
+                             "loop (object setting; needs the torch extra)")
   evaluate.add_argument("--mesh", action="append", default=None, metavar="NAME_OR_PATH",
                         help="YCB name or mesh path (repeat; default: the setting's "
                              "development set)")
@@ -61,6 +68,9 @@ def _add_keyframes(commands) -> None:
   keyframes = commands.add_parser("keyframes",
                                   help="keyframe selection on a spiral of posed frames")
   keyframes.add_argument("--mesh", required=True, metavar="NAME_OR_PATH")
+  keyframes.add_argument("--generator", choices=EVALUATION_GENERATORS, default="geometric",
+                         help="geometric stand-in (default), or the trained generator in the "
+                              "loop (needs the torch extra)")
   keyframes.add_argument("--frames", type=int, default=96, metavar="N",
                          help="frames of the spiral (default 96)")
   keyframes.add_argument("--budget", type=int, default=None,
@@ -95,6 +105,8 @@ def main(argv=None) -> int:
 def _run_demo(args) -> int:
   if args.generator == "geometric":
     return demo_lib.run(args)
+  if args.generator == "trained":
+    return demo_lib.run_trained(args)
   try:
     torch_demo = importlib.import_module("bridges.demo")
   except ImportError as error:
@@ -112,14 +124,24 @@ def _run_evaluate(args) -> int:
     raise ValueError(f"--budget must be >= 1, got {args.budget}")
   specs = evaluation.scene_specs(args.setting, args.mesh, objects_per_scene=args.objects_per_scene,
                                  scenes=args.scenes)
-  payload = evaluation.evaluate(specs, planners, seeds, budget=args.budget,
-                                progress=not args.no_progress)
+  if args.generator == "trained":
+    from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
+    if args.setting != "object":
+      raise ValueError("--generator trained runs the single-object setting only (a tabletop "
+                       "or room scene needs one generator call per object; not built)")
+    if args.planners.strip() == "all":
+      planners = [p for p in planners if p != evaluation.REFINED_PLANNER]
+    payload = learned.evaluate(specs, planners, seeds, generator=learned.load_trained_generator(),
+                               budget=args.budget, progress=not args.no_progress)
+  else:
+    payload = evaluation.evaluate(specs, planners, seeds, budget=args.budget,
+                                  progress=not args.no_progress)
   payload = dict(setting=args.setting, planners=planners, seeds=seeds, budget=args.budget,
                  **payload)
   path = evaluation.write_json(args.json, payload)
   print(evaluation.format_table(payload["summary"], title=(
       f"{args.setting}: {len(specs)} scenes x {len(seeds)} seeds, budget {args.budget}; "
-      f"{evaluation.STAND_IN}")))
+      f"{payload['generator']}")))
   print(f"wrote {path}")
   return 0
 
@@ -139,14 +161,22 @@ def _run_keyframes(args) -> int:
   plot_path = Path(args.plot) if args.plot else json_path.with_suffix(".png")
   if min(args.width, args.height) < 8:
     raise ValueError(f"--width and --height must be >= 8, got {args.width}x{args.height}")
+  generator, label = None, evaluation.STAND_IN
+  if args.generator == "trained":
+    from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
+    generator = learned.load_trained_generator()
+    label = learned.generator_label(generator)
   scene = trajectory_scene(args.mesh, num_frames=args.frames, width=args.width,
                            height=args.height)
   arrays = sim.precompute(scene)
   config = evaluation.scene_config(arrays, budget=budget)
   initial = int(next(i for i, ok in enumerate(scene.valid) if ok))
-  report = keyframes.keyframe_report(arrays, config, initial_frame=initial)
+  if generator is None:
+    report = keyframes.keyframe_report(arrays, config, initial_frame=initial)
+  else:
+    report = learned.keyframe_report(scene, arrays, generator, config, initial_frame=initial)
   payload = dict(mesh=args.mesh, frames=args.frames, budget=budget, initial_frame=initial,
-                 generator=evaluation.STAND_IN, methods=report)
+                 generator=label, methods=report)
   curves = {name: (list(range(1, len(r["chamfer_mm"]) + 1)), r["chamfer_mm"])
             for name, r in report.items()}
   fits = {name: (r["fit"]["initial"], r["fit"]["plateau"], r["fit"]["scale"])
@@ -154,10 +184,9 @@ def _run_keyframes(args) -> int:
   plateau = {name: r["fit"]["views_to_plateau"] for name, r in report.items()}
   plots.plot_keyframe_curves(plot_path, curves, fits=fits, plateau_views=plateau,
                              title=f"{Path(args.mesh).stem}: {args.frames}-frame spiral",
-                             note=evaluation.STAND_IN)
+                             note=label)
   path = evaluation.write_json(json_path, payload)
-  print(f"{args.mesh}: {args.frames} spiral frames ({int(sum(scene.valid))} valid); "
-        f"{evaluation.STAND_IN}")
+  print(f"{args.mesh}: {args.frames} spiral frames ({int(sum(scene.valid))} valid); {label}")
   print(f"{'method':<12} {'views to plateau':>16} {'stability stop':>14} {'CD at stop':>10} "
         f"{'CD plateau':>10} {'CD last':>8}")
   for name, r in report.items():

@@ -60,7 +60,10 @@ def final_uncertainty(arrays, views, config):
   return np.asarray(uncertainty), np.asarray(planning.token_occupancy(state, arrays))
 
 
-def _write_outputs(out: Path, label: str, scene, arrays, runs, config) -> list[Path]:
+def _write_outputs(out: Path, label: str, scene, arrays, runs, config, *, note=STAND_IN_NOTE,
+                   uncertainty=None) -> list[Path]:
+  """The demo's plots and GLB of one scene; ``uncertainty``: Matisse-G's final
+  ``(uncertainty [O, Q], occupied [O, Q])`` (default: replayed on the stand-in)."""
   from matisse_jax.app import plots  # pylint: disable=import-outside-toplevel
   from matisse_jax.sim import export  # pylint: disable=import-outside-toplevel
 
@@ -69,21 +72,23 @@ def _write_outputs(out: Path, label: str, scene, arrays, runs, config) -> list[P
   written = [
       plots.plot_views(out / f"{label}_views.png", np.asarray(arrays.positions),
                        np.asarray(arrays.valid), np.asarray(arrays.target), views,
-                       surface_points=samples, title=f"{label}: chosen views", note=STAND_IN_NOTE),
+                       surface_points=samples, title=f"{label}: chosen views", note=note),
       plots.plot_metric_per_step(
           out / f"{label}_metrics.png",
           {metric: {run["planner"]: run["metrics_per_view"][metric] for run in runs}
            for metric in evaluation.METRIC_NAMES},
-          title=f"{label}: reconstruction per view", note=STAND_IN_NOTE),
+          title=f"{label}: reconstruction per view", note=note),
       export.scene_glb(out / f"{label}.glb", scene, views),
   ]
   if "matisse-g" in views:
-    uncertainty, occupied = final_uncertainty(arrays, views["matisse-g"], config)
+    if uncertainty is None:
+      uncertainty = final_uncertainty(arrays, views["matisse-g"], config)
+    values, occupied = uncertainty
     written.append(plots.plot_uncertainty(
         out / f"{label}_uncertainty.png", np.asarray(arrays.token_centers).reshape(-1, 3),
-        occupied.reshape(-1), uncertainty.reshape(-1),
+        np.asarray(occupied).reshape(-1), np.asarray(values).reshape(-1),
         title=f"{label}: Matisse-G uncertainty after {len(views['matisse-g'])} views",
-        note=STAND_IN_NOTE))
+        note=note))
   return written
 
 
@@ -121,10 +126,53 @@ def run(args: argparse.Namespace) -> int:
       print(f"  {run_['planner']:<16} views {run_['views']}")
     written += _write_outputs(out, label, scene, arrays, runs, config)
     all_runs += runs
-  written.append(evaluation.write_json(out / "results.json", dict(
-      generator=STAND_IN_NOTE, runs=all_runs, summary=evaluation.summarize(all_runs))))
+  return _finish(out, written, all_runs, STAND_IN_NOTE, start)
+
+
+def _finish(out: Path, written: list, runs: list, note: str, start: float) -> int:
+  """Writes ``results.json`` (labelled with the generator) and lists every file written."""
+  written = written + [evaluation.write_json(out / "results.json", dict(
+      generator=note, runs=runs, summary=evaluation.summarize(runs)))]
   print(f"\nwrote {len(written)} files under {out} in {time.perf_counter() - start:.0f} s:")
   for path in written:
     print(f"  {path.name}")
   sys.stdout.flush()
   return 0
+
+
+def run_trained(args: argparse.Namespace) -> int:
+  """``matisse demo --generator trained``: every compiled planner on the object with the
+  trained generator in the loop (:mod:`matisse_jax.app.learned`); same outputs, labelled."""
+  from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
+
+  planners = evaluation.parse_planners(args.planners)
+  planners = [p for p in planners if p != evaluation.REFINED_PLANNER]
+  if args.budget < 1:
+    raise ValueError(f"--budget must be >= 1, got {args.budget}")
+  generator = learned.load_trained_generator()
+  note = learned.generator_label(generator)
+  out = Path(args.out).resolve()
+  print(f"matisse demo: {note}; the single-object scene only.")
+  start = time.perf_counter()
+  scene = sim.object_scene(args.object)
+  arrays = sim.precompute(scene)
+  config = evaluation.scene_config(arrays, budget=args.budget)
+  name = Path(scene.object_names[0]).stem
+  runs, uncertainty = [], None
+  for planner in planners:
+    run_, result = learned.run_episode(scene, arrays, generator, config, planner=planner,
+                                       seed=args.seed, return_result=True)
+    runs.append(dict(run_, scene=f"object:{name}", setting=scene.setting))
+    if planner == "matisse-g":
+      uncertainty = (np.asarray(result.uncertainty)[None],
+                     np.asarray(result.token_occupancy)[None])
+  print()
+  print(evaluation.format_table(evaluation.summarize(runs), title=(
+      f"object ({name}; {int(np.asarray(arrays.valid).sum())} valid of "
+      f"{arrays.num_candidates} candidates, initial view {runs[0]['views'][0]})")))
+  for run_ in runs:
+    print(f"  {run_['planner']:<16} views {run_['views']} (stop: {run_['stop_reason']}; "
+          f"generator {1000 * run_['generator_time_s']:.0f} ms per call)")
+  written = _write_outputs(out, "object", scene, arrays, runs, config, note=note,
+                           uncertainty=uncertainty)
+  return _finish(out, written, runs, note, start)

@@ -255,7 +255,7 @@ def occupancy_loss(logits, target):
 class TrainRecipe:
   """The optimization (saved in the manifest)."""
 
-  steps: int = 2400
+  steps: int = 1800
   batch: int = 8
   learning_rate: float = 2e-3
   weight_decay: float = 1e-4
@@ -269,13 +269,14 @@ def _checkpoint_path(directory: Path) -> Path:
 
 
 def evaluate_set(model, data: dict, *, views_per_entry=(1, 2, 3, 5, 8), seed: int = 0) -> dict:
-  """Mean loss and IoU over a data set, per view count (the first k views of each entry)."""
+  """Mean loss and IoU over a data set, per view count (the first k views of each entry;
+  counts above the entries' views are skipped)."""
   import torch  # pylint: disable=import-outside-toplevel
 
   results = {}
   count = len(data["depth"])
   with torch.no_grad():
-    for k in views_per_entry:
+    for k in (k for k in views_per_entry if k <= data["depth"].shape[1]):
       losses, ious = [], []
       for index in range(count):
         logits = model.occupancy_logits(view_batch(data, index, np.arange(k)))
@@ -291,11 +292,14 @@ def evaluate_set(model, data: dict, *, views_per_entry=(1, 2, 3, 5, 8), seed: in
 
 
 def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = True,
-          checkpoint_every: int = 200, progress: bool = True, log=None):
+          checkpoint_every: int = 200, progress: bool = True, log=None,
+          stop_after: int | None = None):
   """Trains a :class:`bridges.LearnedGenerator` on ``data``; returns (model, history).
 
   Checkpoints (model, optimizer, step, RNG states, loss history) go to
   ``directory/checkpoint.pt``; with ``resume`` a run continues from it.
+  ``stop_after``: end (with a checkpoint) after this many steps of the
+  recipe, to be resumed later.
   """
   import torch  # pylint: disable=import-outside-toplevel
   from tqdm import tqdm  # pylint: disable=import-outside-toplevel
@@ -330,7 +334,8 @@ def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = Tr
   average = history[-1] if history else None
   with tqdm(total=recipe.steps, initial=start, disable=not progress, file=sys.stderr,
             unit="step", dynamic_ncols=True, desc="train") as bar:
-    for step in range(start, recipe.steps):
+    end = recipe.steps if stop_after is None else min(stop_after, recipe.steps)
+    for step in range(start, end):
       optimizer.zero_grad(set_to_none=True)
       total = 0.0
       for index in rng.choice(count, size=recipe.batch, replace=False):
@@ -339,7 +344,7 @@ def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = Tr
         loss = occupancy_loss(model.occupancy_logits(view_batch(data, index, views)),
                               target_occupancy(data, index)) / recipe.batch
         loss.backward()
-        total += float(loss)
+        total += float(loss.detach())
       torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
       optimizer.step()
       scheduler.step()
@@ -349,7 +354,7 @@ def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = Tr
       bar.update(1)
       if log is not None and (step + 1) % 50 == 0:
         print(f"step {step + 1} loss {total:.4f} ema {average:.4f}", file=log, flush=True)
-      if (step + 1) % checkpoint_every == 0 or step + 1 == recipe.steps:
+      if (step + 1) % checkpoint_every == 0 or step + 1 == end:
         path.parent.mkdir(parents=True, exist_ok=True)
         temporary = path.with_name(path.name + ".partial")
         torch.save(dict(model=model.state_dict(), optimizer=optimizer.state_dict(),

@@ -1,0 +1,292 @@
+"""Planning with the trained generator in the loop (``--generator trained``).
+
+After every acquired view the trained generator (:class:`bridges.LearnedGenerator`,
+the shipped ``learned-small`` weights) runs in torch on all views acquired so
+far, through :func:`bridges.plan_with_generator`: the memory takes its
+mass-relative attention evidence, the reconstruction is its decoded 64^3
+occupancy, and termination reads the change of that occupancy. Planning stays
+in JAX (the planning step of :mod:`matisse_jax.planning`, every planner of
+the registry). Each view reaches the generator as the simulator renders it:
+a 64 x 64 crop around the object's cube (canonical depth, mask, known mask;
+:func:`~matisse_jax.sim.generator_views.generator_view`).
+
+Metrics are the stand-in's (:func:`~matisse_jax.sim.reconstruction_metrics`)
+applied to the generator's occupancy after every view. The single-object
+setting only: a tabletop or room scene would need one generator call per
+object and view, which is not built (a clear error says so).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+
+import jax
+import numpy as np
+
+from matisse_jax import _checks
+from matisse_jax.config import PlannerConfig
+from matisse_jax.episode import PLANNERS
+from matisse_jax.sim.generator_views import generator_view
+from matisse_jax.sim.metrics import DEFAULT_MAX_POINTS, METRIC_NAMES, reconstruction_metrics
+from matisse_jax.sim.precompute import precompute
+from matisse_jax.sim.scene import Scene
+from matisse_jax.sim.sweep import initial_view
+
+TRAINED = "trained"
+DEFAULT_WEIGHTS = "learned-small"
+
+
+def generator_label(generator) -> str:
+  """What produced the numbers, for every table, plot and JSON of a trained-generator run."""
+  manifest = getattr(generator, "manifest", {}) or {}
+  name = manifest.get("name", "untrained")
+  return (f"trained generator '{name}' (bridges.LearnedGenerator; trained on procedural "
+          "solids and 13 YCB objects, none of the evaluated meshes), not SAM 3D Objects")
+
+
+def load_trained_generator(name: str = DEFAULT_WEIGHTS):
+  """The shipped trained generator (imports torch; needs the ``torch`` extra)."""
+  try:
+    import bridges  # pylint: disable=import-outside-toplevel
+  except ImportError as error:
+    raise ValueError("the trained generator needs the torch extra "
+                     f"(pip install 'matisse_jax[torch]'): {error}") from None
+  return bridges.load_generator(name)
+
+
+def _check_scene(scene: Scene) -> None:
+  if scene.setting != "object" or scene.num_objects != 1:
+    raise ValueError("--generator trained runs the single-object setting only (a tabletop or "
+                     "room scene needs one generator call per object; not built)")
+
+
+def view_renderer(scene: Scene, *, object_index: int = 0, crop_size: int = 64):
+  """``render_view(index) -> bridges.RenderedView`` of candidate ``index`` for the generator."""
+  import bridges  # pylint: disable=import-outside-toplevel
+
+  obj = scene.objects[object_index]
+
+  def render_view(index: int):
+    view = generator_view(scene.raycaster, scene.camera(int(index)), object_id=object_index,
+                          cube_center=obj.center, cube_edge=obj.edge, size=crop_size)
+    return bridges.RenderedView(image=view.image, mask=view.mask, depth=view.depth,
+                                known=view.known, intrinsics=view.intrinsics)
+
+  return render_view
+
+
+def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, planner: str,
+                seed: int, max_points: int = DEFAULT_MAX_POINTS, return_result: bool = False):
+  """One episode of ``planner`` with the generator in the loop, as a run record.
+
+  Args:
+    scene: a single-object :class:`~matisse_jax.sim.Scene`.
+    arrays: its :class:`~matisse_jax.sim.SceneArrays` (candidates, truth for the
+      metrics and the oracle).
+    generator: a :class:`bridges.LearnedGenerator` (or any generator that
+      reads :class:`bridges.RenderedView` crops).
+    config: the :class:`~matisse_jax.PlannerConfig`.
+    planner: a name of :data:`~matisse_jax.PLANNERS`.
+    seed: picks the initial view (like the stand-in's runs) and the key.
+    max_points: reconstruction points for the metrics.
+
+  Returns:
+    ``planner``, ``seed``, ``views``, ``metrics`` (final), ``metrics_per_view``,
+    ``stop_reason``, ``plan_time_s`` (mean JAX planning seconds per step),
+    ``generator_time_s`` (mean torch seconds per call) and ``episode_s``;
+    with ``return_result``, ``(record, bridges.PlanResult)``.
+  """
+  import bridges  # pylint: disable=import-outside-toplevel
+
+  _check_scene(scene)
+  _checks.check_choice("planner", planner, tuple(PLANNERS))
+  obj = scene.objects[0]
+  start = time.perf_counter()
+  result = bridges.plan_with_generator(
+      generator, view_renderer(scene), arrays.cameras, cube_center=obj.center,
+      cube_edge=obj.edge, config=config, first=initial_view(arrays, seed),
+      valid=arrays.valid, metric=scene.metric, center=scene.target, planner=planner,
+      key=jax.random.PRNGKey(seed), scene=arrays, on_copy="allow")
+  episode_s = time.perf_counter() - start
+  per_view = {name: [] for name in METRIC_NAMES}
+  for step in result.steps:
+    acquired = np.zeros(arrays.num_candidates, bool)
+    acquired[list(step.views)] = True
+    metrics = reconstruction_metrics(arrays, step.occupancy.reshape(1, -1), acquired,
+                                     max_points=max_points)
+    for name in METRIC_NAMES:
+      per_view[name].append(float(np.asarray(getattr(metrics, name))[0]))
+  plan = [s.timings["plan"] for s in result.steps[:-1]]
+  record = dict(planner=planner, seed=seed, views=[int(v) for v in result.selected],
+              metrics={name: values[-1] for name, values in per_view.items()},
+              metrics_per_view=per_view, stop_reason=result.stop_reason,
+              plan_time_s=float(np.mean(plan)) if plan else 0.0,
+              generator_time_s=float(np.mean([s.timings["generator"] for s in result.steps])),
+                episode_s=episode_s, compile_s=0.0)
+  return (record, result) if return_result else record
+
+
+def generator_fields(scene: Scene, generator, views: Sequence[int], *, alpha: float = 1.0):
+  """The generator's evidence, uncertainty and occupancy after ``views`` (the plots).
+
+  Returns:
+    ``(evidence [V, Q], uncertainty [Q], token occupancy [Q], occupancy [G, G, G])``
+    as NumPy arrays; the uncertainty is ``1 / (1 + E / alpha)`` of the summed
+    evidence (the memory holds every view when ``memory_depth >= V``).
+  """
+  _check_scene(scene)
+  render_view = view_renderer(scene)
+  batch = view_batch(scene, [render_view(int(v)) for v in views], views)
+  output = generator(batch)
+  evidence = output.evidence.numpy()
+  occupancy = output.occupancy_logits.numpy() > 0
+  grid, tokens = occupancy.shape[0], scene.token_grid
+  pool = grid // tokens
+  token_occupancy = occupancy.reshape(tokens, pool, tokens, pool, tokens, pool).any(
+      axis=(1, 3, 5)).reshape(-1)
+  uncertainty = 1.0 / (1.0 + evidence.sum(axis=0) / alpha)
+  return evidence, uncertainty, token_occupancy, occupancy
+
+
+def evaluate(specs: Sequence, planners: Sequence[str], seeds: Sequence[int], *, generator,
+             budget: int = 5, progress: bool = True,
+             max_points: int = DEFAULT_MAX_POINTS) -> dict:
+  """:func:`matisse_jax.app.evaluation.evaluate` with the trained generator in the loop."""
+  from tqdm import tqdm  # pylint: disable=import-outside-toplevel
+  from matisse_jax.app import evaluation  # pylint: disable=import-outside-toplevel
+
+  unknown = [p for p in planners if p not in PLANNERS]
+  if unknown:
+    raise ValueError(f"--generator trained runs the compiled planners only ({', '.join(PLANNERS)}); "
+                     f"not {', '.join(unknown)}")
+  runs = []
+  with tqdm(total=len(specs) * len(planners) * len(seeds), disable=not progress, unit="episode",
+            file=sys.stderr, dynamic_ncols=True) as bar:
+    for spec in specs:
+      scene = spec.build()
+      _check_scene(scene)
+      arrays = precompute(scene, progress=False)
+      config = evaluation.scene_config(arrays, budget=budget)
+      for planner in planners:
+        bar.set_description(f"{spec.label}: {planner}")
+        for seed in seeds:
+          run = run_episode(scene, arrays, generator, config, planner=planner, seed=seed,
+                            max_points=max_points)
+          runs.append(dict(scene=spec.label, setting=scene.setting, **run))
+          bar.update(1)
+  return dict(generator=generator_label(generator), runs=runs,
+              summary=evaluation.summarize(runs))
+
+
+def keyframe_report(scene: Scene, arrays, generator, config: PlannerConfig, *,
+                    initial_frame: int = 0, memory_depth: int = 5, num_keyframes: int = 8,
+                    max_points: int = DEFAULT_MAX_POINTS, progress: bool = True) -> dict:
+  """:func:`matisse_jax.sim.keyframes.keyframe_report` with the trained generator.
+
+  * Matisse-G: :func:`bridges.plan_with_generator` over the frames (the
+    candidates), never stopping early (``tau_occ = 0``) so that the curve
+    covers the whole budget; the reconstruction after ``n`` keyframes is the
+    generator's occupancy from those ``n`` frames; ``stop`` is where the
+    occupancy-stability rule with ``config.tau_occ`` would have ended it.
+  * Stream3D's sequential memory: each frame's evidence is the generator's
+    evidence of that frame alone (one call per frame); the frames enter the
+    memory in order, and after frame ``t`` the memory votes ``K`` frames, from
+    which the generator reconstructs.
+
+  Returns:
+    ``{"matisse-g": record, "sequential": record}`` as the stand-in's report.
+  """
+  import dataclasses  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  import torch  # pylint: disable=import-outside-toplevel
+  from tqdm import tqdm  # pylint: disable=import-outside-toplevel
+  import bridges  # pylint: disable=import-outside-toplevel
+  from matisse_jax.memory import memory_init, memory_update, memory_vote  # pylint: disable=import-outside-toplevel
+  from matisse_jax.sim.keyframes import fit_plateau  # pylint: disable=import-outside-toplevel
+
+  obj = scene.objects[0]
+  render_view = view_renderer(scene)
+  frames = arrays.num_candidates
+  valid = np.asarray(arrays.valid)
+  rendered = {}
+
+  def view(index):
+    if index not in rendered:
+      rendered[index] = render_view(index)
+    return rendered[index]
+
+  def reconstruct(selected):
+    batch = view_batch(scene, [view(int(v)) for v in selected], selected)
+    with torch.no_grad():
+      occupancy = generator(batch).occupancy_logits.numpy().reshape(1, -1) > 0
+    acquired = np.zeros(frames, bool)
+    acquired[list(selected)] = True
+    return reconstruction_metrics(arrays, occupancy, acquired, max_points=max_points)
+
+  unstoppable = dataclasses.replace(config, tau_occ=jnp.zeros_like(config.tau_occ))
+  result = bridges.plan_with_generator(
+      generator, view, arrays.cameras, cube_center=obj.center, cube_edge=obj.edge,
+      config=unstoppable, first=initial_frame, valid=arrays.valid, metric=scene.metric,
+      center=scene.target, scene=arrays, on_copy="allow")
+  greedy = {name: [] for name in METRIC_NAMES}
+  for step in result.steps:
+    acquired = np.zeros(frames, bool)
+    acquired[list(step.views)] = True
+    metrics = reconstruction_metrics(arrays, step.occupancy.reshape(1, -1), acquired,
+                                     max_points=max_points)
+    for name in METRIC_NAMES:
+      greedy[name].append(float(np.asarray(getattr(metrics, name))[0]))
+  changes = [s.occupancy_change for s in result.steps[1:]]
+  stop = next((i + 2 for i, change in enumerate(changes) if change < float(config.tau_occ)),
+              len(result.steps))
+
+  sequential = {name: [] for name in METRIC_NAMES}
+  memory = memory_init(arrays.num_tokens, memory_depth)
+  for frame in tqdm(range(frames), disable=not progress, file=sys.stderr, unit="frame",
+                    desc="sequential memory (trained generator)", dynamic_ncols=True):
+    if valid[frame]:
+      batch = view_batch(scene, [view(frame)], [frame])
+      with torch.no_grad():
+        evidence = generator(batch).evidence.numpy()
+      memory = memory_update(memory, jnp.asarray(evidence), jnp.asarray([frame], jnp.int32))
+    selected = [int(v) for v in np.asarray(memory_vote(memory, num_keyframes,
+                                                       num_frames=frames)) if v >= 0]
+    metrics = reconstruct(selected) if selected else None
+    for name in METRIC_NAMES:
+      sequential[name].append(float("nan") if metrics is None
+                              else float(np.asarray(getattr(metrics, name))[0]))
+
+  report = {}
+  for name, curve, views, stop_at in (
+      ("matisse-g", greedy, list(result.selected), stop),
+      ("sequential", sequential, list(range(frames)), frames)):
+    counts = np.arange(1, len(curve["chamfer_mm"]) + 1)
+    fit = fit_plateau(counts, np.asarray(curve["chamfer_mm"]))
+    report[name] = dict(
+        views=[int(v) for v in views], stop=int(stop_at), **curve,
+        fit=dict(initial=float(fit.initial), plateau=float(fit.plateau),
+                 scale=float(fit.scale), views_to_plateau=int(fit.views_to_plateau),
+                 rms_error=float(fit.rms_error)))
+  return report
+
+
+def view_batch(scene: Scene, rendered, views):
+  """The :class:`bridges.ViewBatch` of rendered crops of candidates ``views``."""
+  import torch  # pylint: disable=import-outside-toplevel
+  import bridges  # pylint: disable=import-outside-toplevel
+
+  obj = scene.objects[0]
+  poses = np.stack([np.asarray(scene.camera(int(v)).world_from_camera, np.float64)
+                    for v in views])
+  poses[:, :3, 3] = (poses[:, :3, 3] - np.asarray(obj.center, np.float64)) / obj.edge
+
+  def stack(name):
+    return torch.from_numpy(np.stack([np.asarray(getattr(r, name)) for r in rendered]))
+
+  return bridges.ViewBatch(images=stack("image").to(torch.float32),
+                           world_from_camera=torch.from_numpy(poses.astype(np.float32)),
+                           intrinsics=stack("intrinsics").to(torch.float32),
+                           masks=stack("mask"), depths=stack("depth").to(torch.float32),
+                           known=stack("known"))
