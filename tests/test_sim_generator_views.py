@@ -69,6 +69,10 @@ def test_the_crop_pose_is_the_camera_in_the_canonical_frame():
   np.testing.assert_allclose(view.world_from_camera[:3, :3], pose[:3, :3], atol=1e-6)
   np.testing.assert_allclose(view.world_from_camera[:3, 3], (pose[:3, 3] - center) / CUBE_EDGE,
                              atol=1e-5)
+  # A camera inside the cube's corners: the crop falls back to the whole image.
+  near = generator_view(Raycaster([OBJECT]), _camera((0.25, 0.0, 0.0)), object_id=0,
+                        cube_center=CUBE_CENTER, cube_edge=CUBE_EDGE, size=32)
+  assert near.mask.any() and np.isfinite(near.intrinsics).all()
   with pytest.raises(ValueError, match="cube_edge"):
     generator_view(Raycaster([OBJECT]), camera, object_id=0, cube_center=center, cube_edge=0.0)
 

@@ -74,17 +74,20 @@ def crop_camera(camera: Camera, cube_center, cube_edge: float, *,
     and [S, S, 2] the real camera's pixel coordinates of the crop's pixel
     centres.
 
-  Raises:
-    ValueError: when a cube corner is not in front of the camera.
+  When a cube corner is not in front of the camera (a camera close to a
+  large object) the cube has no bounded projection; the crop is then the
+  square around the whole image.
   """
   pose = np.asarray(camera.world_from_camera, np.float64)
   k = np.asarray(camera.intrinsics, np.float64)
   corners = np.asarray(cube_center, np.float64) + 0.5 * float(cube_edge) * _CUBE_SIGNS
   local = (corners - pose[:3, 3]) @ pose[:3, :3]
   if np.any(local[:, 2] <= 1e-6):
-    raise ValueError("the object's cube must lie in front of the camera")
-  u = k[0, 0] * local[:, 0] / local[:, 2] + k[0, 2]
-  v = k[1, 1] * local[:, 1] / local[:, 2] + k[1, 2]
+    u = np.array([0.0, camera.width])
+    v = np.array([0.0, camera.height])
+  else:
+    u = k[0, 0] * local[:, 0] / local[:, 2] + k[0, 2]
+    v = k[1, 1] * local[:, 1] / local[:, 2] + k[1, 2]
   side = max(u.max() - u.min(), v.max() - v.min()) * 1.02
   u0 = 0.5 * (u.max() + u.min()) - side / 2
   v0 = 0.5 * (v.max() + v.min()) - side / 2
