@@ -56,7 +56,7 @@ from torch import nn
 
 from bridges.evidence import mass_relative_evidence
 from bridges.protocol import GeneratorOutput, ViewBatch
-from bridges.reference import CrossAttention, token_centers
+from bridges.reference import CrossAttention, patch_grid_features, token_centers
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = "learned-small"
@@ -193,12 +193,7 @@ class LearnedGenerator(nn.Module):
 
   def _anchor_features(self, uv: torch.Tensor) -> torch.Tensor:
     """Gaussian features [..., A] of normalized crop points [..., 2] over the patch grid."""
-    count = self.anchor_grid
-    centres = (torch.arange(count, dtype=uv.dtype, device=uv.device) + 0.5) / count * 2.0 - 1.0
-    sigma = 2.0 / count
-    gx = torch.exp(-(uv[..., 0:1] - centres) ** 2 / (2.0 * sigma * sigma))
-    gy = torch.exp(-(uv[..., 1:2] - centres) ** 2 / (2.0 * sigma * sigma))
-    return (gy[..., :, None] * gx[..., None, :]).flatten(-2)
+    return patch_grid_features(uv, self.anchor_grid, self.anchor_grid)
 
   @staticmethod
   def _fourier(values: torch.Tensor, frequencies: int) -> torch.Tensor:

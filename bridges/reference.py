@@ -121,6 +121,22 @@ class _Backbone(nn.Module):
     self.blocks = nn.ModuleList([_Block(channels, num_heads)])
 
 
+def patch_grid_features(uv: torch.Tensor, rows: int, cols: int) -> torch.Tensor:
+  """Gaussian features [..., rows * cols] of normalized image points [..., 2] over a patch grid.
+
+  Feature ``r * cols + c`` is ``exp(-|uv - centre(r, c)|^2 / (2 sigma^2))``
+  for the patch centre in row ``r`` and column ``c`` (row-major, like the
+  patch tokens; ``sigma = 2 / max(rows, cols)``, one patch), computed as the
+  outer product of the two 1D Gaussians.
+  """
+  ys = (torch.arange(rows, dtype=uv.dtype, device=uv.device) + 0.5) / rows * 2.0 - 1.0
+  xs = (torch.arange(cols, dtype=uv.dtype, device=uv.device) + 0.5) / cols * 2.0 - 1.0
+  sigma = 2.0 / max(rows, cols)
+  gx = torch.exp(-(uv[..., 0:1] - xs) ** 2 / (2.0 * sigma * sigma))  # [..., cols]
+  gy = torch.exp(-(uv[..., 1:2] - ys) ** 2 / (2.0 * sigma * sigma))  # [..., rows]
+  return (gy[..., :, None] * gx[..., None, :]).flatten(-2)
+
+
 def token_centers(token_grid: int) -> torch.Tensor:
   """[T^3, 3] float32 token centres in the canonical cube, C order of [x, y, z]."""
   steps = (torch.arange(token_grid, dtype=torch.float32) + 0.5) / token_grid - 0.5
@@ -218,19 +234,7 @@ class ReferenceGenerator(nn.Module):
     return torch.cat([angles.sin(), angles.cos()], dim=-1).flatten(-2)
 
   def _anchor_features(self, uv: torch.Tensor) -> torch.Tensor:
-    """Gaussian features [..., A] of normalized image points [..., 2] over the patch grid.
-
-    Feature ``r * cols + c`` is ``exp(-|uv - centre(r, c)|^2 / (2 sigma^2))``
-    for the patch centre in row ``r`` and column ``c`` (row-major, like the
-    patch tokens), computed as the outer product of the two 1D Gaussians.
-    """
-    rows, cols = self.anchor_shape
-    ys = (torch.arange(rows, dtype=uv.dtype, device=uv.device) + 0.5) / rows * 2.0 - 1.0
-    xs = (torch.arange(cols, dtype=uv.dtype, device=uv.device) + 0.5) / cols * 2.0 - 1.0
-    sigma = 2.0 / max(rows, cols)
-    gx = torch.exp(-(uv[..., 0:1] - xs) ** 2 / (2.0 * sigma * sigma))  # [..., cols]
-    gy = torch.exp(-(uv[..., 1:2] - ys) ** 2 / (2.0 * sigma * sigma))  # [..., rows]
-    return (gy[..., :, None] * gx[..., None, :]).flatten(-2)
+    return patch_grid_features(uv, *self.anchor_shape)
 
   def project(self, views: ViewBatch) -> tuple[torch.Tensor, torch.Tensor]:
     """Normalized image coordinates [V, Q, 2] of the token centres and in-view flags [V, Q]."""
