@@ -1,7 +1,8 @@
 """Training the learned sparse-structure generator: ``python -m matisse_jax.app.training``.
 
 Reproduces the shipped weights (``bridges/weights/learned-small.pt``) from a
-fixed seed in about 45 minutes on a 2-core CPU. The recipe:
+fixed seed in about an hour on a 2-core CPU (measured: 6.5 min rendering, 54.6 min
+training). The recipe:
 
 * data, and only this data (:data:`TRAINING_YCB` and procedural solids,
   :mod:`matisse_jax.sim.shapes`): ``--shapes`` procedural solids (random
