@@ -30,9 +30,13 @@ def test_the_issue_contract_is_exported():
   assert not missing
 
 
-def test_no_torch_import_in_the_core():
+def test_no_torch_import_in_the_core_or_the_simulator():
+  # The app may use torch for the trained generator (--generator trained, training), and
+  # only inside functions: tests/test_layers.py checks that importing the package loads
+  # no torch.
   import pathlib
   root = pathlib.Path(matisse_jax.__file__).parent
-  offenders = [str(path) for path in root.rglob("*.py")
+  files = [path for path in root.rglob("*.py") if "app" not in path.relative_to(root).parts]
+  offenders = [str(path) for path in files
                if "import torch" in path.read_text() or "from torch" in path.read_text()]
-  assert not offenders
+  assert files and not offenders

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings, strategies as st
+from hypothesis import assume, example, given, settings, strategies as st
 
 
 import matisse_jax as mj
@@ -112,6 +112,7 @@ def test_surrogate_gradient_matches_finite_differences(view_index, offset):
 
 @settings(max_examples=2)
 @given(seed=st.integers(0, 2 ** 16))
+@example(seed=1)
 def test_sharp_surrogate_equals_the_hard_gain(seed):
   for case in (_object, _tabletop):
     _, arrays = case()
@@ -130,8 +131,10 @@ def test_sharp_surrogate_equals_the_hard_gain(seed):
     sharp = [surrogate(v, depth_temperature=1e-7, depth_offset=1e-5, pixel_temperature=1e-3)
              for v in views]
     np.testing.assert_allclose(sharp, hard[views], rtol=1e-3, atol=1e-5)
-    # At the default temperatures it is a different (smooth) function.
-    assert abs(surrogate(views[1]) - hard[views[1]]) > 1e-4
+    # At the default temperatures it is a different (smooth) function: some view differs
+    # (one given view may land where the two agree to 1e-4, as seed 1 showed).
+    smooth = np.array([surrogate(v) for v in views])
+    assert np.max(np.abs(smooth - hard[views])) > 1e-4
 
 
 def _sigmoid(x):

@@ -6,7 +6,7 @@
   planners on the object with the trained generator in the loop
   (:mod:`matisse_jax.app.learned`), ``--generator torch-reference`` the
   torch-in-the-loop demo of ``bridges`` (both need the ``torch`` extra; only
-  they import torch). ``evaluate`` and ``keyframes`` take ``--generator
+  these choices load torch). ``evaluate`` and ``keyframes`` take ``--generator
   trained`` too.
 * ``matisse evaluate``: planners x scenes x seeds -> a JSON of runs and a
   per-planner summary.
