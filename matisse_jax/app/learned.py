@@ -77,6 +77,23 @@ def view_renderer(scene: Scene, *, object_index: int = 0, crop_size: int = 64):
   return render_view
 
 
+def view_metrics(arrays, occupancy, views, *, max_points: int = DEFAULT_MAX_POINTS) -> dict:
+  """``{chamfer_mm, iou, coverage}`` floats of a one-object reconstruction [G, G, G] or
+  [1, G^3] from candidates ``views`` (coverage counts what those views observed)."""
+  acquired = np.zeros(arrays.num_candidates, bool)
+  acquired[list(views)] = True
+  metrics = reconstruction_metrics(arrays, np.reshape(occupancy, (1, -1)), acquired,
+                                   max_points=max_points)
+  return {name: float(np.asarray(getattr(metrics, name))[0]) for name in METRIC_NAMES}
+
+
+def _per_view(steps, arrays, max_points) -> dict[str, list[float]]:
+  """Metric lists, one entry per :class:`bridges.PlanStep` (its views and occupancy)."""
+  rows = [view_metrics(arrays, step.occupancy, step.views, max_points=max_points)
+          for step in steps]
+  return {name: [row[name] for row in rows] for name in METRIC_NAMES}
+
+
 def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, planner: str,
                 seed: int, max_points: int = DEFAULT_MAX_POINTS, return_result: bool = False):
   """One episode of ``planner`` with the generator in the loop, as a run record.
@@ -110,14 +127,7 @@ def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, plann
       valid=arrays.valid, metric=scene.metric, center=scene.target, planner=planner,
       key=jax.random.PRNGKey(seed), scene=arrays, on_copy="allow")
   episode_s = time.perf_counter() - start
-  per_view = {name: [] for name in METRIC_NAMES}
-  for step in result.steps:
-    acquired = np.zeros(arrays.num_candidates, bool)
-    acquired[list(step.views)] = True
-    metrics = reconstruction_metrics(arrays, step.occupancy.reshape(1, -1), acquired,
-                                     max_points=max_points)
-    for name in METRIC_NAMES:
-      per_view[name].append(float(np.asarray(getattr(metrics, name))[0]))
+  per_view = _per_view(result.steps, arrays, max_points)
   plan = [s.timings["plan"] for s in result.steps[:-1]]
   record = dict(planner=planner, seed=seed, views=[int(v) for v in result.selected],
               metrics={name: values[-1] for name, values in per_view.items()},
@@ -220,24 +230,15 @@ def keyframe_report(scene: Scene, arrays, generator, config: PlannerConfig, *,
   def reconstruct(selected):
     batch = view_batch(scene, [view(int(v)) for v in selected], selected)
     with torch.no_grad():
-      occupancy = generator(batch).occupancy_logits.numpy().reshape(1, -1) > 0
-    acquired = np.zeros(frames, bool)
-    acquired[list(selected)] = True
-    return reconstruction_metrics(arrays, occupancy, acquired, max_points=max_points)
+      occupancy = generator(batch).occupancy_logits.numpy() > 0
+    return view_metrics(arrays, occupancy, selected, max_points=max_points)
 
   unstoppable = dataclasses.replace(config, tau_occ=jnp.zeros_like(config.tau_occ))
   result = bridges.plan_with_generator(
       generator, view, arrays.cameras, cube_center=obj.center, cube_edge=obj.edge,
       config=unstoppable, first=initial_frame, valid=arrays.valid, metric=scene.metric,
       center=scene.target, scene=arrays, on_copy="allow")
-  greedy = {name: [] for name in METRIC_NAMES}
-  for step in result.steps:
-    acquired = np.zeros(frames, bool)
-    acquired[list(step.views)] = True
-    metrics = reconstruction_metrics(arrays, step.occupancy.reshape(1, -1), acquired,
-                                     max_points=max_points)
-    for name in METRIC_NAMES:
-      greedy[name].append(float(np.asarray(getattr(metrics, name))[0]))
+  greedy = _per_view(result.steps, arrays, max_points)
   changes = [s.occupancy_change for s in result.steps[1:]]
   stop = next((i + 2 for i, change in enumerate(changes) if change < float(config.tau_occ)),
               len(result.steps))
@@ -255,8 +256,7 @@ def keyframe_report(scene: Scene, arrays, generator, config: PlannerConfig, *,
                                                        num_frames=frames)) if v >= 0]
     metrics = reconstruct(selected) if selected else None
     for name in METRIC_NAMES:
-      sequential[name].append(float("nan") if metrics is None
-                              else float(np.asarray(getattr(metrics, name))[0]))
+      sequential[name].append(float("nan") if metrics is None else metrics[name])
 
   report = {}
   for name, curve, views, stop_at in (

@@ -269,7 +269,7 @@ def _checkpoint_path(directory: Path) -> Path:
   return Path(directory) / "checkpoint.pt"
 
 
-def evaluate_set(model, data: dict, *, views_per_entry=(1, 2, 3, 5, 8), seed: int = 0) -> dict:
+def evaluate_set(model, data: dict, *, views_per_entry=(1, 2, 3, 5, 8)) -> dict:
   """Mean loss and IoU over a data set, per view count (the first k views of each entry;
   counts above the entries' views are skipped)."""
   import torch  # pylint: disable=import-outside-toplevel
@@ -288,7 +288,6 @@ def evaluate_set(model, data: dict, *, views_per_entry=(1, 2, 3, 5, 8), seed: in
         union = (predicted | truth).sum().item()
         ious.append((predicted & truth).sum().item() / max(union, 1))
       results[str(k)] = dict(loss=float(np.mean(losses)), iou=float(np.mean(ious)))
-  del seed
   return results
 
 
