@@ -53,6 +53,7 @@ from matisse_jax.planning import candidate_scores
 from matisse_jax.planning import exploration
 from matisse_jax.planning import init_state
 from matisse_jax.planning import observe
+from matisse_jax.planning import observed_tokens
 from matisse_jax.planning import register_planner
 from matisse_jax.planning import select_view
 from matisse_jax.planning import update_active
@@ -142,6 +143,7 @@ __all__ = (
     "memory_update",
     "memory_vote",
     "observe",
+    "observed_tokens",
     "occupancy_change",
     "pack_cells",
     "pinhole_intrinsics",

@@ -21,9 +21,11 @@ view's precomputed evidence and carving). Planners (a static name of
   first view, then replans. The horizon stays ``config.horizon`` near the
   end of the budget too.
 - ``"random"``: uniform over the valid unacquired candidates (needs a key).
-- ``"occupancy-f"``: the scene gain with ``U = 1`` on never-observed tokens
-  (no evidence yet) and 0 on observed ones, i.e. the object-balanced share
-  of visible never-observed occupied tokens, times ``w``.
+- ``"occupancy-f"``: the scene gain with ``U = 1`` on unobserved tokens and
+  0 on observed ones (a token of the current reconstruction that an
+  acquired view sees, :func:`~matisse_jax.planning.observed_tokens`), i.e.
+  the object-balanced share of visible unobserved occupied tokens, times
+  ``w``.
 - ``"occupancy-rh"``: the receding-horizon search of ``"matisse-rh"`` on the
   gains of ``"occupancy-f"``.
 - ``"no-ig"``: the exploration factor alone (ties go to the smallest index).

@@ -48,12 +48,14 @@ from matisse_jax import occupancy as occupancy_lib
 from matisse_jax import scoring
 from matisse_jax import search
 from matisse_jax import termination
+from matisse_jax import visibility as visibility_lib
 from matisse_jax.camera import Camera
 from matisse_jax.config import PlannerConfig
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.memory import _update as _memory_update
 from matisse_jax.memory import memory_init
-from matisse_jax.memory import _retained as retained_evidence
+from matisse_jax.memory import _accumulated as accumulated_unchecked
+from matisse_jax.memory import _vote as memory_vote_unchecked
 from matisse_jax.uncertainty import evidential_uncertainty
 from matisse_jax.visibility import exposed_tokens
 
@@ -296,14 +298,57 @@ def token_occupancy(state: PlannerState, scene: PlanningScene) -> jax.Array:
                                         token_grid=scene.token_grid)
 
 
+def voted_evidence(state: PlannerState, config: PlannerConfig) -> jax.Array:
+  """[O, Q] accumulated evidence ``E_t[q]`` over the voted views ``V*_t`` (Eq. 3).
+
+  Each object's memory votes its ``config.num_selected`` (K) frames
+  (:func:`~matisse_jax.memory_vote`) and each token sums its retained slots
+  of those frames. While the memory holds at most K distinct frames (every
+  episode of at most K views) this is the sum of every retained slot.
+  """
+  num_frames = state.acquired.shape[0]
+  votes = jax.vmap(lambda memory: memory_vote_unchecked(memory, config.num_selected,
+                                                        num_frames))(state.memory)
+  return accumulated_unchecked(state.memory, votes)
+
+
 def evidential_token_uncertainty(state: PlannerState, config: PlannerConfig) -> jax.Array:
-  """[O, Q] evidential uncertainty ``U = 1 / (1 + E / alpha)`` of the memories (Eq. 5)."""
-  return evidential_uncertainty(retained_evidence(state.memory), config.alpha)
+  """[O, Q] evidential uncertainty ``U = 1 / (1 + E / alpha)`` of the voted evidence (Eq. 5)."""
+  return evidential_uncertainty(voted_evidence(state, config), config.alpha)
 
 
-def unobserved_tokens(state: PlannerState) -> jax.Array:
-  """[O, Q] float32 1 on tokens without evidence yet, 0 elsewhere (occupancy planners)."""
-  return (retained_evidence(state.memory) <= 0).astype(jnp.float32)
+def observed_tokens(state: PlannerState, scene: PlanningScene, *,
+                    max_occupied: int | None) -> jax.Array:
+  """[O, Q] bool tokens of the current reconstruction that an acquired view sees.
+
+  The occupancy baselines' notion of "observed": geometric, the same for
+  every generator. Each acquired candidate's camera renders the current
+  token occupancy (every object and the static boxes in one depth buffer),
+  so a token counts as observed when some view taken so far sees it as the
+  reconstruction stands now. Evidence is not read: a learned generator's
+  attention gives every token some evidence from any view, which would mark
+  everything observed after the first view.
+  """
+  occupied = token_occupancy(state, scene)
+  grid = scene.token_grid
+  occluders = exposed_tokens(occupied.reshape(-1, grid, grid, grid)).reshape(-1)
+  num_points = occluders.shape[0]
+  sizes = jnp.broadcast_to(jnp.reshape(scene.token_size, (-1, 1)), occupied.shape).reshape(-1)
+  cameras = scene.cameras[jnp.maximum(state.views, 0)]  # [B]
+  index, visible = visibility_lib.compact_visibility(
+      cameras, scene.token_centers.reshape(-1, 3), occluders, sizes, scene.occluder_boxes,
+      max_occupied=max_occupied, buffer_size=visibility_lib.DEFAULT_BUFFER_SIZE,
+      splats=visibility_lib.resolve_splats(None, max_occupied or num_points))
+  seen = jnp.any(visible & state.taken[:, None], axis=0)  # [M]
+  # Unused compact slots carry index P and land in the dropped last entry.
+  observed = jnp.zeros(num_points + 1, bool).at[index].max(seen)[:num_points]
+  return observed.reshape(occupied.shape)
+
+
+def unobserved_tokens(state: PlannerState, scene: PlanningScene, *,
+                      max_occupied: int | None) -> jax.Array:
+  """[O, Q] float32 1 on tokens no acquired view sees (:func:`observed_tokens`), 0 elsewhere."""
+  return (~observed_tokens(state, scene, max_occupied=max_occupied)).astype(jnp.float32)
 
 
 def visible_uncertainty_gains(scene: PlanningScene, occupied, uncertainty, active, *,
@@ -336,8 +381,8 @@ def unobserved_gains(state, scene, config, *, max_occupied):
   """The occupancy baselines' gain: visible never-observed occupied tokens."""
   del config
   return visible_uncertainty_gains(scene, token_occupancy(state, scene),
-                                   unobserved_tokens(state), state.active,
-                                   max_occupied=max_occupied)
+                                   unobserved_tokens(state, scene, max_occupied=max_occupied),
+                                   state.active, max_occupied=max_occupied)
 
 
 def uniform_gains(state, scene, config, *, max_occupied):
@@ -391,7 +436,7 @@ _REGISTRY: dict[str, Planner] = {
                           "receding-horizon search on the evidential gains"),
     "random": Planner(None, False, "random", "uniform over the allowed candidates"),
     "occupancy-f": Planner(unobserved_gains, True, "greedy",
-                           "greedy on visible never-observed occupied tokens times w"),
+                           "greedy on visible occupied tokens no acquired view sees, times w"),
     "occupancy-rh": Planner(unobserved_gains, True, "receding-horizon",
                             "receding-horizon search on the occupancy gains"),
     "no-ig": Planner(uniform_gains, True, "greedy", "the exploration factor alone"),
