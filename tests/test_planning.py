@@ -1,5 +1,7 @@
 """The public planning step: a user's own loop, a registered planner, observe's rules."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -50,6 +52,58 @@ def test_a_users_own_loop_equals_run_episode(planner):
   np.testing.assert_array_equal(state.views, result.views)
   np.testing.assert_array_equal(state.occupancy, result.carved)
   np.testing.assert_array_equal(state.memory.evidence, result.memory.evidence)
+
+
+def test_observed_tokens_are_what_the_acquired_views_see_of_the_current_reconstruction():
+  arrays, config = _arrays(), _config()
+  result = mj.run_episode(arrays, config, initial_view=_first(arrays), planner="occupancy-f")
+  state = mj.init_state(arrays, memory_depth=config.memory_depth, budget=config.budget)
+  # Every view's evidence is positive everywhere (as a learned generator's attention is):
+  # "observed" must not read it.
+  evidence = jnp.ones((arrays.num_objects, arrays.num_tokens))
+  views = [int(v) for v in result.views if v >= 0][:2]
+  for view in views:
+    state = mj.observe(state, jnp.int32(view), evidence, result.carved, pose=arrays.positions[view],
+                       tau_occ=0.0)
+  bound = arrays.num_objects * arrays.num_tokens
+  observed = np.asarray(mj.observed_tokens(state, arrays, max_occupied=bound))
+  # The reference: the union of the public kernel's visibility from each acquired camera.
+  occupied = np.asarray(mj.planning.token_occupancy(state, arrays)).reshape(-1)
+  sizes = np.repeat(np.asarray(arrays.token_size), arrays.num_tokens)
+  visible = mj.visible_tokens_batched(arrays.cameras[np.asarray(views)],
+                                      np.asarray(arrays.token_centers).reshape(-1, 3), occupied,
+                                      token_size=sizes, occluder_boxes=arrays.occluder_boxes,
+                                      max_occupied=bound)
+  expected = np.asarray(visible).any(axis=0).reshape(observed.shape)
+  assert expected.any() and not expected.all()
+  np.testing.assert_array_equal(observed, expected)
+  # No view taken: nothing observed.
+  empty = mj.init_state(arrays, memory_depth=2, budget=3)
+  assert not np.asarray(mj.observed_tokens(empty, arrays, max_occupied=bound)).any()
+
+
+def test_the_uncertainty_reads_the_evidence_of_the_voted_views_only():
+  arrays = _arrays()
+  rng = np.random.default_rng(0)
+  state = mj.init_state(arrays, memory_depth=3, budget=2)
+  memory = state.memory
+  for frame in range(12):  # more distinct frames than K: the vote drops some
+    evidence = rng.uniform(0.0, 1.0, (arrays.num_objects, 1, arrays.num_tokens))
+    memory = jax.vmap(mj.memory_update, in_axes=(0, 0, None))(
+        memory, jnp.asarray(evidence, jnp.float32), jnp.asarray([frame], jnp.int32))
+  state = dataclasses.replace(state, memory=memory)
+  config = _config(num_selected=4)
+  got = np.asarray(mj.planning.voted_evidence(state, config))
+  frames, scores = np.asarray(memory.frames), np.asarray(memory.evidence)
+  for o in range(arrays.num_objects):
+    one = jax.tree_util.tree_map(lambda x: x[o], memory)  # pylint: disable=cell-var-from-loop
+    votes = set(np.asarray(mj.memory_vote(one, 4, num_frames=arrays.num_candidates)).tolist())
+    expected = np.where(np.isin(frames[o], list(votes)) & (frames[o] >= 0), scores[o], 0).sum(-1)
+    np.testing.assert_allclose(got[o], expected, rtol=1e-6)
+  assert not np.allclose(got, np.asarray(mj.accumulated_evidence(memory)))
+  # With at most K frames in the memory it is every retained slot.
+  np.testing.assert_allclose(np.asarray(mj.planning.voted_evidence(state, _config(num_selected=12))),
+                             np.asarray(mj.accumulated_evidence(memory)), rtol=1e-6)
 
 
 def test_a_registered_planner_runs_everywhere_by_name():
