@@ -60,13 +60,17 @@ best, averaged over both settings (1.6% above the best on single objects,
 the best on tabletops; lam = 0 is 16% worse on tabletops)."""
 
 
+DEFAULT_TAU_OCC = 0.1
+"""The paper's occupancy-stability threshold (0 turns termination off)."""
+
+
 def planner_config(
     *,
     alpha=1.0,
     lam=DEFAULT_LAM,
     ell=0.5,
     gamma=0.9,
-    tau_occ=0.1,
+    tau_occ=DEFAULT_TAU_OCC,
     memory_depth: int = 5,
     num_selected: int = 8,
     horizon: int = 4,

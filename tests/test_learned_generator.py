@@ -1,7 +1,9 @@
 """The trained generator: shipped weights, quality against carving, evidence, training, the loop."""
 
+import functools
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -10,9 +12,11 @@ torch = pytest.importorskip("torch")
 import bridges  # noqa: E402
 from bridges.learned import LearnedGenerator, load_generator, state_checksum  # noqa: E402
 from bridges.scenes import ball_depth_views  # noqa: E402
+import matisse_jax as mj  # noqa: E402
 from matisse_jax import sim  # noqa: E402
 from matisse_jax.app import cli, learned, training  # noqa: E402
 from matisse_jax.sim.metrics import frames_metrics, reconstruction_metrics  # noqa: E402
+from tests._fixtures import object_case, tabletop_case  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -134,13 +138,51 @@ def test_an_episode_with_the_trained_generator_runs_from_the_cli(tmp_path, capsy
   assert "trained generator" in capsys.readouterr().out
 
 
-def test_the_trained_generator_rejects_multi_object_settings(tmp_path, capsys):
-  with pytest.raises(SystemExit) as raised:
-    cli.main(["evaluate", "--generator", "trained", "--setting", "tabletop", "--json",
-              str(tmp_path / "x.json"), "--no-progress"])
-  assert raised.value.code == 2
-  assert "single-object setting only" in capsys.readouterr().err
-  assert not (tmp_path / "x.json").exists()
+@pytest.fixture(scope="module")
+def small_generator():
+  """An untrained generator of the test scenes' grid sizes (T = 8, G = 32, 32-pixel crops)."""
+  torch.manual_seed(0)
+  return LearnedGenerator(token_grid=8, grid_size=32, channels=16, crop_size=32).eval()
+
+
+@pytest.mark.parametrize("planner", ["matisse-g", "occupancy-f", "oracle"])
+def test_the_scene_driver_equals_the_bridge_planner_on_one_object(small_generator, planner):
+  scene, arrays = object_case()
+  config = mj.planner_config(tau_occ=0.0, budget=3)
+  first = int(np.flatnonzero(np.asarray(arrays.valid))[0])
+  result = learned.plan_scene(scene, arrays, small_generator, config, planner=planner,
+                              first=first, key=jax.random.PRNGKey(0))
+  obj = scene.objects[0]
+  bridge = bridges.plan_with_generator(
+      small_generator, learned.view_renderer(scene, crop_size=32), arrays.cameras,
+      cube_center=obj.center, cube_edge=obj.edge, config=config, first=first,
+      valid=arrays.valid, metric=scene.metric, center=scene.target, planner=planner,
+      scene=arrays, on_copy="allow")
+  assert result["views"] == list(bridge.selected) and len(result["views"]) == 3
+  for occupancy, step in zip(result["occupancy"], bridge.steps):
+    np.testing.assert_array_equal(occupancy[0], np.reshape(step.occupancy, -1))
+
+
+def test_the_scene_driver_runs_every_object_and_freezes_them_one_by_one(small_generator):
+  scene, arrays = tabletop_case()
+  first = int(np.flatnonzero(np.asarray(arrays.valid))[0])
+  run = functools.partial(learned.plan_scene, scene, arrays, small_generator,
+                          planner="matisse-g", first=first, key=jax.random.PRNGKey(0))
+  fixed = run(mj.planner_config(tau_occ=0.0, budget=3))
+  assert fixed["stop_reason"] == "budget" and len(fixed["views"]) == 3
+  assert fixed["updated"].shape == (3, 2) and fixed["updated"].all()
+  # Every object's reconstruction is its own generator call on its own crops.
+  for o in range(2):
+    _, occupancy, _ = learned.SceneGenerator(scene, small_generator)(o, fixed["views"])
+    np.testing.assert_array_equal(fixed["occupancy"][-1][o], occupancy)
+  # A threshold no change reaches from below freezes everything at the second view.
+  frozen = run(mj.planner_config(tau_occ=1e6, budget=3))
+  assert frozen["stop_reason"] == "stable" and len(frozen["views"]) == 2
+  record = learned.run_episode(scene, arrays, small_generator,
+                               mj.planner_config(tau_occ=0.0, budget=2), planner="occupancy-f",
+                               seed=0)
+  assert len(record["metrics_per_view"]["iou"]) == len(record["views"]) == 2
+  assert all(np.isfinite(v) for v in record["metrics"].values())
 
 
 def _ray_features_numpy(views, grid):

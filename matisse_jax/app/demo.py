@@ -164,8 +164,7 @@ def run_trained(args: argparse.Namespace) -> int:
                                        seed=args.seed, return_result=True)
     runs.append(dict(run_, scene=f"object:{name}", setting=scene.setting))
     if planner == "matisse-g":
-      uncertainty = (np.asarray(result.uncertainty)[None],
-                     np.asarray(result.token_occupancy)[None])
+      uncertainty = (result["uncertainty"], result["token_occupancy"])
   print()
   print(evaluation.format_table(evaluation.summarize(runs), title=(
       f"object ({name}; {int(np.asarray(arrays.valid).sum())} valid of "

@@ -35,6 +35,7 @@ import numpy as np
 
 from matisse_jax import _checks
 from matisse_jax.sim.io import atomic_write
+from matisse_jax.config import DEFAULT_TAU_OCC
 from matisse_jax.config import PlannerConfig
 from matisse_jax.config import planner_config
 from matisse_jax.episode import PLANNERS
@@ -233,7 +234,8 @@ def write_json(path, payload) -> Path:
 
 
 ROOM_DEV_SCENES = (("006_mustard_bottle", 0), ("025_mug", 1), ("035_power_drill", 2),
-                   ("003_cracker_box", 3))
+                   ("003_cracker_box", 3), ("021_bleach_cleanser", 4), ("024_bowl", 5),
+                   ("010_potted_meat_can", 6), ("019_pitcher_base", 7))
 """The room development scenes: (YCB object, layout seed)."""
 
 
@@ -294,8 +296,30 @@ def scene_specs(setting: str, meshes: Sequence[str] | None = None, *,
   return specs
 
 
+def config_overrides(*, tau_occ: float | None = None, alpha: float | None = None,
+                     lam: float | None = None) -> dict:
+  """The planner_config fields given (not None), checked, for :func:`scene_config`.
+
+  ``tau_occ = 0`` turns termination off: an object freezes when its
+  occupancy change is below tau_occ, which a change of 0 never is, so every
+  episode spends the whole budget (the paper's fixed-budget protocol).
+  Unset fields keep the paper's values (:data:`~matisse_jax.config.DEFAULT_TAU_OCC`,
+  alpha 1, the default lam).
+  """
+  given = {name: value for name, value in dict(tau_occ=tau_occ, alpha=alpha, lam=lam).items()
+           if value is not None}
+  for name, value in given.items():
+    value = float(value)
+    if not np.isfinite(value) or value < 0 or (name == "alpha" and value == 0) or (
+        name == "lam" and value > 1):
+      bounds = dict(tau_occ=">= 0", alpha="> 0", lam="in [0, 1]")[name]
+      raise ValueError(f"{name} must be a finite number {bounds}, got {value}")
+    given[name] = value
+  return given
+
+
 def evaluate(specs: Sequence[SceneSpec], planners: Sequence[str], seeds: Sequence[int], *,
-             budget: int = 5, progress: bool = True,
+             budget: int = 5, overrides: dict | None = None, progress: bool = True,
              max_points: int = DEFAULT_MAX_POINTS) -> dict:
   """Runs every planner on every scene for every seed.
 
@@ -304,6 +328,8 @@ def evaluate(specs: Sequence[SceneSpec], planners: Sequence[str], seeds: Sequenc
     planners: names from :data:`EVALUATION_PLANNERS`.
     seeds: non-negative ints.
     budget: views per episode, the initial one included.
+    overrides: configuration fields other than the paper's, from
+      :func:`config_overrides` (``tau_occ = 0`` turns termination off).
     progress: show a progress bar on stderr.
     max_points: reconstruction points per object for the metrics.
 
@@ -321,7 +347,7 @@ def evaluate(specs: Sequence[SceneSpec], planners: Sequence[str], seeds: Sequenc
       bar.set_description(f"{spec.label}: precompute")
       scene = spec.build()
       arrays = precompute(scene, progress=False)
-      config = scene_config(arrays, budget=budget)
+      config = scene_config(arrays, budget=budget, **(overrides or {}))
       bar.update(1)
       for planner in planners:
         bar.set_description(f"{spec.label}: {planner}")

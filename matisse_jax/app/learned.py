@@ -2,32 +2,40 @@
 
 After every acquired view the trained generator (:class:`bridges.LearnedGenerator`,
 the shipped ``learned-small`` weights) runs in torch on all views acquired so
-far, through :func:`bridges.plan_with_generator`: the memory takes its
-mass-relative attention evidence, the reconstruction is its decoded 64^3
-occupancy, and termination reads the change of that occupancy. Planning stays
-in JAX (the planning step of :mod:`matisse_jax.planning`, every planner of
-the registry). Each view reaches the generator as the simulator renders it:
-a 64 x 64 crop around the object's cube (canonical depth, mask, known mask;
-:func:`~matisse_jax.sim.generator_views.generator_view`).
+far, once per active object (:func:`plan_scene`): each object's memory takes
+its mass-relative attention evidence, its reconstruction is its decoded 64^3
+occupancy, and termination reads the change of that occupancy, object by
+object. Planning stays in JAX (the public planning step of
+:mod:`matisse_jax.planning`, every planner of the registry, static geometry
+occluding). Each view reaches the generator as the simulator renders it: a
+64 x 64 crop around the object's cube (canonical depth, mask, known mask;
+:func:`~matisse_jax.sim.generator_views.generator_view`). On one object this
+is :func:`bridges.plan_with_generator` (a test checks that they agree).
 
 Metrics are the stand-in's (:func:`~matisse_jax.sim.reconstruction_metrics`)
-applied to the generator's occupancy after every view. The single-object
-setting only: a tabletop or room scene would need one generator call per
-object and view, which is not built (a clear error says so).
+applied to the generator's occupancy after every view, averaged over the
+objects. Every setting runs: single objects, tabletops and rooms.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import sys
 import time
 from collections.abc import Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import PLANNERS
+from matisse_jax.memory import memory_init, memory_update
+from matisse_jax.planning import evidential_token_uncertainty, init_state, select_view
+from matisse_jax.planning import token_occupancy
+from matisse_jax.termination import occupancy_change
 from matisse_jax.sim.generator_views import generator_view
 from matisse_jax.sim.metrics import DEFAULT_MAX_POINTS, METRIC_NAMES, reconstruction_metrics
 from matisse_jax.sim.precompute import precompute
@@ -57,9 +65,10 @@ def load_trained_generator(name: str = DEFAULT_WEIGHTS):
 
 
 def _check_scene(scene: Scene) -> None:
-  if scene.setting != "object" or scene.num_objects != 1:
-    raise ValueError("--generator trained runs the single-object setting only (a tabletop or "
-                     "room scene needs one generator call per object; not built)")
+  """The plots and keyframes read one object."""
+  if scene.num_objects != 1:
+    raise ValueError("this reads one object's generator fields; the scene has "
+                     f"{scene.num_objects} (use plan_scene for a scene of several)")
 
 
 def view_renderer(scene: Scene, *, object_index: int = 0, crop_size: int = 64):
@@ -78,13 +87,13 @@ def view_renderer(scene: Scene, *, object_index: int = 0, crop_size: int = 64):
 
 
 def view_metrics(arrays, occupancy, views, *, max_points: int = DEFAULT_MAX_POINTS) -> dict:
-  """``{chamfer_mm, iou, coverage}`` floats of a one-object reconstruction [G, G, G] or
-  [1, G^3] from candidates ``views`` (coverage counts what those views observed)."""
+  """``{chamfer_mm, iou, coverage}`` object means of a reconstruction [O, G^3] (or one
+  object's [G, G, G]) from candidates ``views`` (coverage counts what those views observed)."""
   acquired = np.zeros(arrays.num_candidates, bool)
   acquired[list(views)] = True
-  metrics = reconstruction_metrics(arrays, np.reshape(occupancy, (1, -1)), acquired,
-                                   max_points=max_points)
-  return {name: float(np.asarray(getattr(metrics, name))[0]) for name in METRIC_NAMES}
+  metrics = reconstruction_metrics(arrays, np.reshape(occupancy, (arrays.num_objects, -1)),
+                                   acquired, max_points=max_points)
+  return {name: float(np.nanmean(np.asarray(getattr(metrics, name)))) for name in METRIC_NAMES}
 
 
 def _per_view(steps, arrays, max_points) -> dict[str, list[float]]:
@@ -94,12 +103,142 @@ def _per_view(steps, arrays, max_points) -> dict[str, list[float]]:
   return {name: [row[name] for row in rows] for name in METRIC_NAMES}
 
 
+class SceneGenerator:
+  """The generator on every object of a scene: one call per object on all views so far.
+
+  Each (view, object) crop is rendered once and kept. Calling it with an
+  object and the views gives that object's ``(evidence [V, Q], occupancy
+  [G^3])`` as NumPy arrays (float32, bool), and the torch seconds it took.
+  """
+
+  def __init__(self, scene: Scene, generator):
+    self.scene, self.generator = scene, generator
+    crop_size = int(getattr(generator, "crop_size", 64))
+    self._renderers = [view_renderer(scene, object_index=o, crop_size=crop_size)
+                       for o in range(scene.num_objects)]
+    self._rendered: dict[tuple[int, int], object] = {}
+
+  def __call__(self, object_index: int, views: Sequence[int]):
+    import torch  # pylint: disable=import-outside-toplevel
+
+    rendered = []
+    for view in views:
+      key = (int(view), object_index)
+      if key not in self._rendered:
+        self._rendered[key] = self._renderers[object_index](int(view))
+      rendered.append(self._rendered[key])
+    batch = view_batch(self.scene, rendered, views, object_index=object_index)
+    start = time.perf_counter()
+    with torch.no_grad():
+      output = self.generator(batch)
+    seconds = time.perf_counter() - start
+    return (output.evidence.numpy().astype(np.float32),
+            (output.occupancy_logits.numpy() > 0).reshape(-1), seconds)
+
+
+@functools.lru_cache(maxsize=None)
+def _select(planner: str):
+  def select(state, scene, config, key):
+    return select_view(state, scene, config, key, planner=planner,
+                       max_occupied=scene.num_objects * scene.num_tokens).view
+
+  return jax.jit(select)
+
+
+def _memories(evidence: Sequence[np.ndarray], views: Sequence[int], memory_depth: int):
+  """[O, Q, D] memories rebuilt from each object's evidence rows [V_o, Q] of ``views``."""
+  memories = []
+  for rows in evidence:
+    memory = memory_init(rows.shape[1], memory_depth)
+    for row, frame in zip(rows, views):
+      memory = memory_update(memory, jnp.asarray(row[None]), jnp.asarray([frame], jnp.int32))
+    memories.append(memory)
+  return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *memories)
+
+
+def _state(arrays, config, views, evidence, frames, occupancy, active):
+  """The :class:`~matisse_jax.PlannerState` of the views taken, every object's memory
+  rebuilt from its evidence rows."""
+  budget = int(config.budget)
+  state = init_state(arrays, memory_depth=config.memory_depth, budget=budget)
+  taken = np.full(budget, -1, np.int32)
+  taken[:len(views)] = views
+  poses = np.zeros((budget, 3), np.float32)
+  poses[:len(views)] = np.asarray(arrays.positions)[views]
+  memories = [_memories([evidence[o]], frames[o], config.memory_depth)
+              for o in range(arrays.num_objects)]
+  return dataclasses.replace(
+      state, memory=jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *memories),
+      occupancy=jnp.asarray(occupancy), active=jnp.asarray(active), views=jnp.asarray(taken),
+      poses=jnp.asarray(poses), acquired=state.acquired.at[np.asarray(views)].set(True),
+      step=jnp.int32(len(views)))
+
+
+def plan_scene(scene: Scene, arrays, generator, config: PlannerConfig, *, planner: str,
+               first: int, key) -> dict:
+  """One episode of ``planner`` on every object of ``scene`` with the generator in the loop.
+
+  The host loop of the public planning step: after every view the generator
+  runs on each active object's crops of all views so far (its evidence is
+  re-read for every view, as in :func:`bridges.plan_with_generator`), each
+  object's memory is rebuilt from those views' evidence and its
+  reconstruction is the decoded occupancy. An object freezes when its
+  occupancy changed by less than ``config.tau_occ`` (not after the first
+  view) and keeps its memory and reconstruction from then on; the episode
+  stops when every object froze, the budget is spent or no candidate is
+  left. The next view is :func:`~matisse_jax.select_view` of ``planner`` on
+  the :class:`~matisse_jax.PlannerState` of all objects, static boxes
+  occluding.
+
+  Returns:
+    ``views`` (candidate indices, ``first`` first), ``occupancy`` (one [O,
+    G^3] bool array per view), ``updated`` ([V, O] bool), ``stop_reason``
+    (``"stable"``, ``"budget"`` or ``"no_candidates"``), ``plan_s`` (JAX
+    seconds per planning step), ``generator_s`` (torch seconds per call),
+    and at the end ``uncertainty`` and ``token_occupancy`` ([O, Q] NumPy).
+  """
+  objects = SceneGenerator(scene, generator)
+  budget = int(config.budget)
+  num_objects = arrays.num_objects
+  active = np.asarray(arrays.real_objects).copy()
+  evidence = [np.zeros((0, arrays.num_tokens), np.float32)] * num_objects
+  frames: list[list[int]] = [[] for _ in range(num_objects)]
+  occupancy = np.zeros((num_objects, arrays.num_cells), bool)
+  views, history, updated, plan_s, generator_s = [int(first)], [], [], [], []
+  while True:
+    update = active.copy()
+    previous = occupancy.copy()
+    for o in np.flatnonzero(update):
+      evidence[o], occupancy[o], seconds = objects(int(o), views)
+      frames[o] = list(views)
+      generator_s.append(seconds)
+    if len(views) > 1:
+      change = np.asarray(occupancy_change(previous, occupancy, batch_dims=1))
+      active &= ~(update & (change < float(config.tau_occ)))
+    history.append(occupancy.copy())
+    updated.append(update)
+    stop = ("stable" if not active.any() else "budget" if len(views) >= budget else None)
+    start = time.perf_counter()
+    state = _state(arrays, config, views, evidence, frames, occupancy, active)
+    if stop is None:
+      choice = int(_select(planner)(state, arrays, config, key))
+      plan_s.append(time.perf_counter() - start)
+      stop = "no_candidates" if choice < 0 else None
+    if stop is not None:
+      return dict(views=views, occupancy=history, updated=np.asarray(updated),
+                  stop_reason=stop, plan_s=float(np.mean(plan_s)) if plan_s else 0.0,
+                  generator_s=float(np.mean(generator_s)),
+                  uncertainty=np.asarray(evidential_token_uncertainty(state, config)),
+                  token_occupancy=np.asarray(token_occupancy(state, arrays)))
+    views.append(choice)
+
+
 def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, planner: str,
                 seed: int, max_points: int = DEFAULT_MAX_POINTS, return_result: bool = False):
-  """One episode of ``planner`` with the generator in the loop, as a run record.
+  """One episode of ``planner`` with the generator in the loop (:func:`plan_scene`), as a run.
 
   Args:
-    scene: a single-object :class:`~matisse_jax.sim.Scene`.
+    scene: a :class:`~matisse_jax.sim.Scene` of any setting.
     arrays: its :class:`~matisse_jax.sim.SceneArrays` (candidates, truth for the
       metrics and the oracle).
     generator: a :class:`bridges.LearnedGenerator` (or any generator that
@@ -107,33 +246,27 @@ def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, plann
     config: the :class:`~matisse_jax.PlannerConfig`.
     planner: a name of :data:`~matisse_jax.PLANNERS`.
     seed: picks the initial view (like the stand-in's runs) and the key.
-    max_points: reconstruction points for the metrics.
+    max_points: reconstruction points per object for the metrics.
 
   Returns:
-    ``planner``, ``seed``, ``views``, ``metrics`` (final), ``metrics_per_view``,
-    ``stop_reason``, ``plan_time_s`` (mean JAX planning seconds per step),
-    ``generator_time_s`` (mean torch seconds per call) and ``episode_s``;
-    with ``return_result``, ``(record, bridges.PlanResult)``.
+    ``planner``, ``seed``, ``views``, ``metrics`` (final object means),
+    ``metrics_per_view``, ``stop_reason``, ``plan_time_s`` (mean JAX
+    planning seconds per step), ``generator_time_s`` (mean torch seconds per
+    call) and ``episode_s``; with ``return_result``, ``(record, plan_scene's
+    result)``.
   """
-  import bridges  # pylint: disable=import-outside-toplevel
-
-  _check_scene(scene)
   _checks.check_choice("planner", planner, tuple(PLANNERS))
-  obj = scene.objects[0]
   start = time.perf_counter()
-  result = bridges.plan_with_generator(
-      generator, view_renderer(scene), arrays.cameras, cube_center=obj.center,
-      cube_edge=obj.edge, config=config, first=initial_view(arrays, seed),
-      valid=arrays.valid, metric=scene.metric, center=scene.target, planner=planner,
-      key=jax.random.PRNGKey(seed), scene=arrays, on_copy="allow")
+  result = plan_scene(scene, arrays, generator, config, planner=planner,
+                      first=initial_view(arrays, seed), key=jax.random.PRNGKey(seed))
   episode_s = time.perf_counter() - start
-  per_view = _per_view(result.steps, arrays, max_points)
-  plan = [s.timings["plan"] for s in result.steps[:-1]]
-  record = dict(planner=planner, seed=seed, views=[int(v) for v in result.selected],
-              metrics={name: values[-1] for name, values in per_view.items()},
-              metrics_per_view=per_view, stop_reason=result.stop_reason,
-              plan_time_s=float(np.mean(plan)) if plan else 0.0,
-              generator_time_s=float(np.mean([s.timings["generator"] for s in result.steps])),
+  rows = [view_metrics(arrays, occupancy, result["views"][:t + 1], max_points=max_points)
+          for t, occupancy in enumerate(result["occupancy"])]
+  per_view = {name: [row[name] for row in rows] for name in METRIC_NAMES}
+  record = dict(planner=planner, seed=seed, views=result["views"],
+                metrics={name: values[-1] for name, values in per_view.items()},
+                metrics_per_view=per_view, stop_reason=result["stop_reason"],
+                plan_time_s=result["plan_s"], generator_time_s=result["generator_s"],
                 episode_s=episode_s, compile_s=0.0)
   return (record, result) if return_result else record
 
@@ -161,7 +294,7 @@ def generator_fields(scene: Scene, generator, views: Sequence[int], *, alpha: fl
 
 
 def evaluate(specs: Sequence, planners: Sequence[str], seeds: Sequence[int], *, generator,
-             budget: int = 5, progress: bool = True,
+             budget: int = 5, overrides: dict | None = None, progress: bool = True,
              max_points: int = DEFAULT_MAX_POINTS) -> dict:
   """:func:`matisse_jax.app.evaluation.evaluate` with the trained generator in the loop."""
   from tqdm import tqdm  # pylint: disable=import-outside-toplevel
@@ -176,9 +309,8 @@ def evaluate(specs: Sequence, planners: Sequence[str], seeds: Sequence[int], *, 
             file=sys.stderr, dynamic_ncols=True) as bar:
     for spec in specs:
       scene = spec.build()
-      _check_scene(scene)
       arrays = precompute(scene, progress=False)
-      config = evaluation.scene_config(arrays, budget=budget)
+      config = evaluation.scene_config(arrays, budget=budget, **(overrides or {}))
       for planner in planners:
         bar.set_description(f"{spec.label}: {planner}")
         for seed in seeds:
@@ -208,12 +340,10 @@ def keyframe_report(scene: Scene, arrays, generator, config: PlannerConfig, *,
   Returns:
     ``{"matisse-g": record, "sequential": record}`` as the stand-in's report.
   """
-  import dataclasses  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import torch  # pylint: disable=import-outside-toplevel
   from tqdm import tqdm  # pylint: disable=import-outside-toplevel
   import bridges  # pylint: disable=import-outside-toplevel
-  from matisse_jax.memory import memory_init, memory_update, memory_vote  # pylint: disable=import-outside-toplevel
+  from matisse_jax.memory import memory_vote  # pylint: disable=import-outside-toplevel
   from matisse_jax.sim.keyframes import fit_plateau  # pylint: disable=import-outside-toplevel
 
   obj = scene.objects[0]
@@ -272,12 +402,12 @@ def keyframe_report(scene: Scene, arrays, generator, config: PlannerConfig, *,
   return report
 
 
-def view_batch(scene: Scene, rendered, views):
-  """The :class:`bridges.ViewBatch` of rendered crops of candidates ``views``."""
+def view_batch(scene: Scene, rendered, views, *, object_index: int = 0):
+  """The :class:`bridges.ViewBatch` of rendered crops of candidates ``views`` (one object)."""
   import torch  # pylint: disable=import-outside-toplevel
   import bridges  # pylint: disable=import-outside-toplevel
 
-  obj = scene.objects[0]
+  obj = scene.objects[object_index]
   poses = np.stack([np.asarray(scene.camera(int(v)).world_from_camera, np.float64)
                     for v in views])
   poses[:, :3, 3] = (poses[:, :3, 3] - np.asarray(obj.center, np.float64)) / obj.edge
