@@ -13,6 +13,9 @@
 * ``matisse keyframes``: Matisse-G keyframe selection against Stream3D's
   sequential memory on a spiral of posed frames.
 * ``matisse sweep``: a vectorized hyperparameter sweep (one compiled call).
+* ``matisse report``: rewrites the docs' result tables from the JSON of
+  ``evaluate`` (:mod:`matisse_jax.app.report`), with paired bootstrap
+  intervals against Matisse-G.
 
 Bad arguments and unreadable or degenerate meshes exit with code 2 and one
 message; output files are written atomically, so a failed run leaves none.
@@ -31,6 +34,8 @@ from matisse_jax.app import sweep_command
 
 GENERATORS = ("geometric", "torch-reference", "trained")
 EVALUATION_GENERATORS = ("geometric", "trained")
+REPORT_DOCS = ("README.md", "docs/results.md", "docs/keyframes.md")
+"""The files whose result tables ``matisse report`` regenerates by default."""
 
 
 def _add_demo(commands) -> None:
@@ -60,6 +65,13 @@ def _add_evaluate(commands) -> None:
   evaluate.add_argument("--seeds", default="0", help="comma-separated seeds (initial view, "
                                                      "random draws)")
   evaluate.add_argument("--budget", type=int, default=5, help="views per episode")
+  evaluate.add_argument("--tau-occ", type=float, default=None, metavar="TAU",
+                        help="termination threshold (default 0.1; 0: termination off, every "
+                             "episode spends the whole budget)")
+  evaluate.add_argument("--alpha", type=float, default=None,
+                        help="evidence prior strength (default 1)")
+  evaluate.add_argument("--lam", type=float, default=None,
+                        help="exploration strength in [0, 1] (default 0.75)")
   evaluate.add_argument("--json", required=True, metavar="OUT", help="output JSON path")
   evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -90,6 +102,14 @@ def build_parser() -> argparse.ArgumentParser:
   _add_keyframes(commands)
   sweep_command.add_arguments(commands.add_parser("sweep",
                                                   help="a vectorized hyperparameter sweep"))
+  report = commands.add_parser("report", help="the docs' result tables, regenerated from JSON")
+  report.add_argument("results", metavar="RESULTS_DIR",
+                      help="the directory of the JSON files (e.g. benchmarks/results)")
+  report.add_argument("--docs", action="append", default=None, metavar="MD",
+                      help="a Markdown file with generated blocks (repeat; default "
+                           f"{', '.join(REPORT_DOCS)})")
+  report.add_argument("--check", action="store_true",
+                      help="write nothing; exit 1 when a block is out of date")
   return parser
 
 
@@ -122,25 +142,26 @@ def _run_evaluate(args) -> int:
   seeds = evaluation.parse_seeds(args.seeds)
   if args.budget < 1:
     raise ValueError(f"--budget must be >= 1, got {args.budget}")
+  overrides = evaluation.config_overrides(tau_occ=args.tau_occ, alpha=args.alpha, lam=args.lam)
   specs = evaluation.scene_specs(args.setting, args.mesh, objects_per_scene=args.objects_per_scene,
                                  scenes=args.scenes)
   if args.generator == "trained":
     from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
-    if args.setting != "object":
-      raise ValueError("--generator trained runs the single-object setting only (a tabletop "
-                       "or room scene needs one generator call per object; not built)")
     if args.planners.strip() == "all":
       planners = [p for p in planners if p != evaluation.REFINED_PLANNER]
     payload = learned.evaluate(specs, planners, seeds, generator=learned.load_trained_generator(),
-                               budget=args.budget, progress=not args.no_progress)
+                               budget=args.budget, overrides=overrides,
+                               progress=not args.no_progress)
   else:
     payload = evaluation.evaluate(specs, planners, seeds, budget=args.budget,
-                                  progress=not args.no_progress)
+                                  overrides=overrides, progress=not args.no_progress)
+  tau_occ = overrides.get("tau_occ", evaluation.DEFAULT_TAU_OCC)
   payload = dict(setting=args.setting, planners=planners, seeds=seeds, budget=args.budget,
-                 **payload)
+                 tau_occ=tau_occ, config=overrides, **payload)
   path = evaluation.write_json(args.json, payload)
   print(evaluation.format_table(payload["summary"], title=(
-      f"{args.setting}: {len(specs)} scenes x {len(seeds)} seeds, budget {args.budget}; "
+      f"{args.setting}: {len(specs)} scenes x {len(seeds)} seeds, budget {args.budget}, "
+      f"tau_occ {tau_occ:g}; "
       f"{payload['generator']}")))
   print(f"wrote {path}")
   return 0
@@ -205,7 +226,23 @@ def _run(args: argparse.Namespace) -> int:
     return _run_evaluate(args)
   if args.command == "keyframes":
     return _run_keyframes(args)
+  if args.command == "report":
+    return _run_report(args)
   return sweep_command.run(args)
+
+
+def _run_report(args) -> int:
+  from matisse_jax.app import report  # pylint: disable=import-outside-toplevel
+  stale = []
+  for docs in args.docs or REPORT_DOCS:
+    if not Path(docs).is_file():
+      raise ValueError(f"--docs: no file {docs}")
+    changed = report.regenerate(args.results, docs, check=args.check)
+    stale += [f"{docs}: {name}" for name in changed]
+    verb = "out of date" if args.check else "rewrote"
+    print(f"{docs}: {verb} {len(changed)} block(s)" + (f" ({', '.join(changed)})" if changed
+                                                        else ""))
+  return 1 if args.check and stale else 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,249 @@
+"""Result tables from the JSON of the ``matisse`` commands, with paired bootstrap intervals.
+
+``matisse report benchmarks/results`` rewrites every generated block of the
+docs (``docs/results.md`` by default): a block starts with a line
+``<!-- report: NAME.json -->`` (or ``<!-- report: DIR/ -->``) and ends with
+``<!-- /report -->``, and its body is the table of that result, so no
+result table is edited by hand. ``--check`` only says whether the docs are
+up to date (for CI). A result is an ``evaluate`` JSON (:func:`evaluation_table`),
+a ``sweep`` JSON (:func:`sweep_table`), a directory of ``keyframes`` JSONs
+(:func:`keyframe_table`) or a directory of ``evaluate`` JSONs that differ in
+their configuration (:func:`sensitivity_table`).
+
+The table gives, per planner, the means over scenes x seeds (x objects) of
+Chamfer distance, IoU, coverage and the time per planning step, and the
+paired difference to the reference planner (Matisse-G): the mean over the
+(scene, seed) pairs both planners ran of ``metric(planner) -
+metric(reference)``, with a 95% percentile-bootstrap interval over those
+pairs (:func:`paired_difference`). An interval that excludes 0 is what
+"better" or "worse" means in the docs.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from matisse_jax.sim.io import atomic_write
+
+REFERENCE_PLANNER = "matisse-g"
+RESAMPLES = 10_000
+BLOCK = re.compile(r"(<!-- report: (?P<name>[^ ]+(\.json|/)) -->\n)(?P<body>.*?)(<!-- /report -->)",
+                   re.DOTALL)
+
+
+def paired_difference(values, reference, *, resamples: int = RESAMPLES,
+                      seed: int = 0) -> dict:
+  """Mean of ``values - reference`` over pairs with a 95% percentile-bootstrap interval.
+
+  Args:
+    values: [n] a planner's metric on n (scene, seed) pairs.
+    reference: [n] the reference planner's metric on the same pairs.
+    resamples: bootstrap resamples of the n pairs (with replacement).
+    seed: the resampling seed (the interval is reproducible).
+
+  Returns:
+    ``{"mean", "low", "high", "pairs"}``.
+  """
+  difference = np.asarray(values, np.float64) - np.asarray(reference, np.float64)
+  if difference.ndim != 1 or difference.size == 0:
+    raise ValueError(f"need one value per pair and at least one pair, got shape "
+                     f"{difference.shape}")
+  rng = np.random.default_rng(seed)
+  means = difference[rng.integers(0, difference.size, (resamples, difference.size))].mean(1)
+  low, high = np.percentile(means, [2.5, 97.5])
+  return dict(mean=float(difference.mean()), low=float(low), high=float(high),
+              pairs=int(difference.size))
+
+
+def paired_differences(runs: Sequence[dict], *, reference: str = REFERENCE_PLANNER,
+                       metrics: Sequence[str] = ("chamfer_mm", "iou", "coverage"),
+                       resamples: int = RESAMPLES) -> dict[str, dict[str, dict]]:
+  """Per planner and metric, :func:`paired_difference` against ``reference``.
+
+  Runs pair by ``(scene, seed)``; planners without a common pair, and the
+  reference itself, are left out.
+  """
+  by_planner: dict[str, dict[tuple, dict]] = {}
+  for run in runs:
+    by_planner.setdefault(run["planner"], {})[(run["scene"], run["seed"])] = run["metrics"]
+  if reference not in by_planner:
+    return {}
+  base = by_planner[reference]
+  result = {}
+  for planner, pairs in by_planner.items():
+    common = sorted(set(pairs) & set(base))
+    if planner == reference or not common:
+      continue
+    result[planner] = {
+        metric: paired_difference([pairs[k][metric] for k in common],
+                                  [base[k][metric] for k in common], resamples=resamples)
+        for metric in metrics}
+  return result
+
+
+def _interval(d: dict, digits: int) -> str:
+  text = f"{d['mean']:+.{digits}f} [{d['low']:+.{digits}f}, {d['high']:+.{digits}f}]"
+  return f"**{text}**" if d["low"] > 0 or d["high"] < 0 else text
+
+
+def evaluation_table(payload: dict, *, reference: str = REFERENCE_PLANNER) -> str:
+  """The Markdown table of one ``matisse evaluate`` JSON payload (see the module docstring)."""
+  for key in ("runs", "summary", "generator"):
+    if key not in payload:
+      raise ValueError(f"not a `matisse evaluate` result: no {key!r} field")
+  paired = paired_differences(payload["runs"], reference=reference)
+  scenes = len({run["scene"] for run in payload["runs"]})
+  seeds = len({run["seed"] for run in payload["runs"]})
+  tau = payload.get("tau_occ")
+  protocol = ("fixed budget, termination off" if tau == 0 else
+              f"termination at tau_occ = {tau:g}" if tau is not None else "termination")
+  lines = [
+      f"*{payload.get('setting', '?')}: {scenes} scenes x {seeds} seeds, budget "
+      f"{payload.get('budget', '?')}, {protocol}; generator: {payload['generator']}. "
+      f"Differences are planner minus {reference} over the paired (scene, seed) runs, "
+      f"with 95% bootstrap intervals (CD above 0 or IoU below 0: worse than {reference}); "
+      "bold: the interval excludes 0.*",
+      "",
+      f"| planner | CD (mm) | IoU | coverage | ms/step | CD - {reference} (mm) | "
+      f"IoU - {reference} |",
+      "| --- | --- | --- | --- | --- | --- | --- |",
+  ]
+  for planner, row in payload["summary"].items():
+    diff = paired.get(planner)
+    cd = _interval(diff["chamfer_mm"], 2) if diff else "reference" if planner == reference else ""
+    iou = _interval(diff["iou"], 3) if diff else ""
+    lines.append(f"| {planner} | {row['chamfer_mm']:.2f} | {row['iou']:.3f} | "
+                 f"{row['coverage']:.3f} | {1000 * row['plan_time_s']:.3g} | {cd} | {iou} |")
+  return "\n".join(lines) + "\n"
+
+
+def keyframe_table(payloads: Sequence[dict]) -> str:
+  """The Markdown table of ``matisse keyframes`` JSONs, one row per mesh."""
+  if not payloads:
+    raise ValueError("no keyframe results")
+  generators = sorted({p["generator"] for p in payloads})
+  frames = sorted({p["frames"] for p in payloads})
+  lines = [f"*{len(payloads)} meshes, {'/'.join(map(str, frames))}-frame spirals; generator: "
+           f"{'; '.join(generators)}. CD in mm.*", "",
+           "| mesh | views to plateau: Matisse-G | sequential | CD after 8 views: Matisse-G | "
+           "sequential | Matisse-G stops at (tau_occ 0.1) | CD there | Matisse-G fitted plateau | "
+           "sequential CD after all frames |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+  for p in sorted(payloads, key=lambda p: p["mesh"]):
+    greedy, sequential = p["methods"]["matisse-g"], p["methods"]["sequential"]
+    stop = greedy["stop"]
+    eighth = lambda curve: f"{curve['chamfer_mm'][7]:.2f}" if len(curve["chamfer_mm"]) > 7 else "-"  # pylint: disable=unnecessary-lambda-assignment
+    lines.append(
+        f"| {p['mesh']} | {greedy['fit']['views_to_plateau']} | "
+        f"{sequential['fit']['views_to_plateau']} | {eighth(greedy)} | {eighth(sequential)} | "
+        f"{stop} | {greedy['chamfer_mm'][stop - 1]:.2f} | {greedy['fit']['plateau']:.2f} | "
+        f"{sequential['chamfer_mm'][-1]:.2f} |")
+  return "\n".join(lines) + "\n"
+
+
+def _parameter_label(config: dict) -> str:
+  return ", ".join(f"{k} = {v:g}" for k, v in sorted(config.items())) or "defaults"
+
+
+def sweep_table(payload: dict) -> str:
+  """The Markdown table of a ``matisse sweep`` JSON: one row per configuration and planner."""
+  rows = payload["summary"]
+  best = min(r["chamfer_mm"] for r in rows)
+  lines = [f"*{payload.get('setting', '?')}: {len(payload.get('scenes', []))} scenes x "
+           f"{len(payload.get('seeds', []))} seeds, budget {payload.get('budget', '?')}; "
+           f"generator: {payload['generator']}.*", "",
+           "| configuration | planner | CD (mm) | CD / best | IoU | coverage |",
+           "| --- | --- | --- | --- | --- | --- |"]
+  for r in rows:
+    lines.append(f"| {_parameter_label(r['config'])} | {r['planner']} | {r['chamfer_mm']:.2f} | "
+                 f"{r['chamfer_mm'] / best:.3f} | {r['iou']:.3f} | {r['coverage']:.3f} |")
+  return "\n".join(lines) + "\n"
+
+
+def sensitivity_table(payloads: Sequence[dict], *, planner: str = REFERENCE_PLANNER) -> str:
+  """One row per ``matisse evaluate`` JSON (its ``config`` overrides) for ``planner``."""
+  rows = []
+  for p in payloads:
+    if planner not in p["summary"]:
+      raise ValueError(f"a sensitivity result has no {planner!r} runs")
+    rows.append((p.get("config") or {}, p["summary"][planner]))
+  rows.sort(key=lambda r: sorted(r[0].items()))
+  best = min(row["chamfer_mm"] for _, row in rows)
+  generators = sorted({p["generator"] for p in payloads})
+  lines = [f"*{planner}, {payloads[0].get('setting', '?')} setting, seeds "
+           f"{','.join(map(str, payloads[0].get('seeds', [])))}; generator: "
+           f"{'; '.join(generators)}. One `matisse evaluate` per row (the sweep compiles "
+           "one program and cannot call torch).*", "",
+           "| configuration | CD (mm) | CD / best | IoU | coverage | runs |",
+           "| --- | --- | --- | --- | --- | --- |"]
+  for config, row in rows:
+    lines.append(f"| {_parameter_label(config)} | {row['chamfer_mm']:.2f} | "
+                 f"{row['chamfer_mm'] / best:.3f} | {row['iou']:.3f} | {row['coverage']:.3f} | "
+                 f"{row['runs']} |")
+  return "\n".join(lines) + "\n"
+
+
+def _load(path: Path) -> dict:
+  try:
+    return json.loads(path.read_text())
+  except FileNotFoundError:
+    raise ValueError(f"no result file {path}") from None
+  except json.JSONDecodeError as error:
+    raise ValueError(f"{path} is not valid JSON: {error}") from None
+
+
+def render(path) -> str:
+  """The table of one result: an evaluate or sweep JSON, or a directory of keyframe or
+  evaluate JSONs (a sensitivity study)."""
+  path = Path(path)
+  try:
+    if path.is_dir():
+      payloads = [_load(p) for p in sorted(path.glob("*.json"))]
+      if not payloads:
+        raise ValueError("the directory holds no JSON")
+      if all("methods" in p for p in payloads):
+        return keyframe_table(payloads)
+      return sensitivity_table(payloads)
+    payload = _load(path)
+    if payload.get("command") == "sweep":
+      return sweep_table(payload)
+    return evaluation_table(payload)
+  except (KeyError, IndexError, TypeError) as error:
+    raise ValueError(f"{path}: not a result this command reads ({error!r})") from None
+  except ValueError as error:
+    message = str(error)
+    raise ValueError(message if str(path) in message else f"{path}: {message}") from None
+
+
+def regenerate(results_dir, docs, *, check: bool = False) -> list[str]:
+  """Rewrites the generated blocks of ``docs`` from the JSON files in ``results_dir``.
+
+  Every block is rendered before anything is written, so a missing or bad
+  file leaves the docs untouched.
+
+  Returns:
+    The names of the blocks whose body changed (with ``check``, that would
+    change; nothing is written then).
+  """
+  docs = Path(docs)
+  text = docs.read_text()
+  changed = []
+
+  def replace(match):
+    body = render(Path(results_dir) / match["name"])
+    if body != match["body"]:
+      changed.append(match["name"])
+    return match.group(1) + body + match.group(5)
+
+  new_text = BLOCK.sub(replace, text)
+  if not BLOCK.search(text):
+    raise ValueError(f"{docs} has no generated block (<!-- report: NAME.json --> ... "
+                     "<!-- /report -->)")
+  if changed and not check:
+    atomic_write(docs, lambda stream: stream.write(new_text.encode()))
+  return changed
