@@ -318,7 +318,7 @@ def evidential_token_uncertainty(state: PlannerState, config: PlannerConfig) -> 
 
 
 def observed_tokens(state: PlannerState, scene: PlanningScene, *,
-                    max_occupied: int | None) -> jax.Array:
+                    max_occupied: int | None = None) -> jax.Array:
   """[O, Q] bool tokens of the current reconstruction that an acquired view sees.
 
   The occupancy baselines' notion of "observed": geometric, the same for
@@ -328,6 +328,12 @@ def observed_tokens(state: PlannerState, scene: PlanningScene, *,
   reconstruction stands now. Evidence is not read: a learned generator's
   attention gives every token some evidence from any view, which would mark
   everything observed after the first view.
+
+  Args:
+    state: the :class:`PlannerState` (its ``views`` are the acquired candidates).
+    scene: the :class:`PlanningScene` of those candidates.
+    max_occupied: static bound on the depth buffer's occluders (default
+      ``O * Q``, which drops none).
   """
   occupied = token_occupancy(state, scene)
   grid = scene.token_grid
@@ -346,7 +352,7 @@ def observed_tokens(state: PlannerState, scene: PlanningScene, *,
 
 
 def unobserved_tokens(state: PlannerState, scene: PlanningScene, *,
-                      max_occupied: int | None) -> jax.Array:
+                      max_occupied: int | None = None) -> jax.Array:
   """[O, Q] float32 1 on tokens no acquired view sees (:func:`observed_tokens`), 0 elsewhere."""
   return (~observed_tokens(state, scene, max_occupied=max_occupied)).astype(jnp.float32)
 
@@ -378,7 +384,7 @@ def evidential_gains(state, scene, config, *, max_occupied):
 
 
 def unobserved_gains(state, scene, config, *, max_occupied):
-  """The occupancy baselines' gain: visible never-observed occupied tokens."""
+  """The occupancy baselines' gain: visible occupied tokens no acquired view sees."""
   del config
   return visible_uncertainty_gains(scene, token_occupancy(state, scene),
                                    unobserved_tokens(state, scene, max_occupied=max_occupied),

@@ -194,7 +194,8 @@ def plan_scene(scene: Scene, arrays, generator, config: PlannerConfig, *, planne
     ``views`` (candidate indices, ``first`` first), ``occupancy`` (one [O,
     G^3] bool array per view), ``updated`` ([V, O] bool), ``stop_reason``
     (``"stable"``, ``"budget"`` or ``"no_candidates"``), ``plan_s`` (JAX
-    seconds per planning step), ``generator_s`` (torch seconds per call),
+    seconds per planning step, steady state: steps that compiled are left
+    out; 0 when every step compiled), ``generator_s`` (torch seconds per call),
     and at the end ``uncertainty`` and ``token_occupancy`` ([O, Q] NumPy).
   """
   objects = SceneGenerator(scene, generator)
@@ -221,8 +222,11 @@ def plan_scene(scene: Scene, arrays, generator, config: PlannerConfig, *, planne
     start = time.perf_counter()
     state = _state(arrays, config, views, evidence, frames, occupancy, active)
     if stop is None:
-      choice = int(_select(planner)(state, arrays, config, key))
-      plan_s.append(time.perf_counter() - start)
+      select = _select(planner)
+      compiled = select._cache_size()  # pylint: disable=protected-access
+      choice = int(select(state, arrays, config, key))
+      if select._cache_size() == compiled:  # pylint: disable=protected-access
+        plan_s.append(time.perf_counter() - start)  # steady state: compiling calls left out
       stop = "no_candidates" if choice < 0 else None
     if stop is not None:
       return dict(views=views, occupancy=history, updated=np.asarray(updated),

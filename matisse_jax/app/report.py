@@ -107,7 +107,8 @@ def evaluation_table(payload: dict, *, reference: str = REFERENCE_PLANNER) -> st
       f"{payload.get('budget', '?')}, {protocol}; generator: {payload['generator']}. "
       f"Differences are planner minus {reference} over the paired (scene, seed) runs, "
       f"with 95% bootstrap intervals (CD above 0 or IoU below 0: worse than {reference}); "
-      "bold: the interval excludes 0.*",
+      "bold: the interval excludes 0." + (f" {payload['timing_note']}" if "timing_note" in payload
+                                           else "") + "*",
       "",
       f"| planner | CD (mm) | IoU | coverage | ms/step | CD - {reference} (mm) | "
       f"IoU - {reference} |",
