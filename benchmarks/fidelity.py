@@ -20,7 +20,8 @@ default). Writes ``benchmarks/results/fidelity.json``.
 * ``room-chamfer``: the paper reports one-sided Chamfer distance in its room
   setting. For every run of the room JSONs (``evaluate_room*.json``) the
   reconstruction is rebuilt from the run's views (carving for the stand-in,
-  the trained generator on those views for the trained runs) and both the
+  the trained generator on those views for the trained runs; refined runs,
+  whose poses were rendered live, are left out) and both the
   bidirectional CD (the tables' metric; checked against the JSON) and the
   one-sided CD from the true surface to the reconstruction are computed.
 """
@@ -137,26 +138,30 @@ def _directed_chamfer_mm(arrays, occupancy) -> tuple[float, float]:
 
 
 def room_chamfer_part() -> list[dict]:
+  from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
+
   records = []
   generator = None
+  scenes = {spec.label: spec for spec in evaluation.scene_specs("room")}
+  built, objects_of = {}, {}
   for path in sorted(RESULTS_DIR.glob("evaluate_room*.json")):
     payload = json.loads(path.read_text())
     trained = "trained" in path.stem
     if trained and generator is None:
-      from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
       generator = learned.load_trained_generator()
-    scenes = {spec.label: spec for spec in evaluation.scene_specs("room")}
-    built = {}
     per_planner: dict[str, list[tuple[float, float, float]]] = {}
     for run in payload["runs"]:
+      if "positions" in run:
+        continue  # refined poses are rendered live: their views do not rebuild the run
       if run["scene"] not in built:
         scene = scenes[run["scene"]].build()
-        built[run["scene"]] = (scene, precompute(scene, progress=False),
-                               learned.SceneGenerator(scene, generator) if trained else None)
-      scene, arrays, objects = built[run["scene"]]
+        built[run["scene"]] = (scene, precompute(scene, progress=False))
+      scene, arrays = built[run["scene"]]
       views = run["views"]
       if trained:
-        _, occupancy, _ = objects(0, views)
+        if run["scene"] not in objects_of:
+          objects_of[run["scene"]] = learned.SceneGenerator(scene, generator)
+        _, occupancy, _ = objects_of[run["scene"]](0, views)
       else:
         carved = initial_reconstruction(arrays)
         for v in views:
@@ -167,11 +172,14 @@ def room_chamfer_part() -> list[dict]:
           (both, one_sided, run["metrics"]["chamfer_mm"]))
     for planner, rows in per_planner.items():
       rows = np.asarray(rows)
+      finite = np.all(np.isfinite(rows), axis=1)  # an empty reconstruction: infinite CD
+      rows = rows[finite]
       records.append(report(f"fidelity.room_chamfer.{path.stem}.{planner}",
                             float(rows[:, 1].mean()), "mm", bidirectional=float(rows[:, 0].mean()),
                             json_bidirectional=float(rows[:, 2].mean()),
                             max_recompute_error=float(np.max(np.abs(rows[:, 0] - rows[:, 2]))),
-                            runs=len(rows), generator=payload["generator"]))
+                            runs=len(rows), empty_runs=int(np.sum(~finite)),
+                            generator=payload["generator"]))
   return records
 
 

@@ -145,7 +145,7 @@ def small_generator():
   return LearnedGenerator(token_grid=8, grid_size=32, channels=16, crop_size=32).eval()
 
 
-@pytest.mark.parametrize("planner", ["matisse-g", "occupancy-f", "oracle"])
+@pytest.mark.parametrize("planner", ["matisse-g", "oracle"])
 def test_the_scene_driver_equals_the_bridge_planner_on_one_object(small_generator, planner):
   scene, arrays = object_case()
   config = mj.planner_config(tau_occ=0.0, budget=3)

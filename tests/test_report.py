@@ -144,3 +144,14 @@ def test_keyframe_sweep_and_sensitivity_tables_read_their_json(tmp_path):
     (tmp_path / f"lam_{lam}.json").write_text(json.dumps(one))
   table = report.render(tmp_path)
   assert "| lam = 0 | 3.00 | 1.500 |" in table and "| lam = 1 | 2.00 | 1.000 |" in table
+
+
+def test_runs_with_an_empty_reconstruction_are_counted_and_left_out_of_the_cd():
+  runs = _runs({"matisse-g": lambda i, s: 2.0, "random": lambda i, s: 3.0})
+  runs[-1]["metrics"]["chamfer_mm"] = float("inf")  # random, scene b, seed 1
+  payload = _payload(runs)
+  diff = report.paired_differences(runs)["random"]["chamfer_mm"]
+  assert diff["pairs"] == 3 and diff["mean"] == pytest.approx(1.0)
+  row = next(line for line in report.evaluation_table(payload).splitlines()
+             if line.startswith("| random "))
+  assert "| 3.00 (1 empty) |" in row

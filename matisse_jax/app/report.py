@@ -69,6 +69,8 @@ def paired_differences(runs: Sequence[dict], *, reference: str = REFERENCE_PLANN
   reference itself, are left out.
   """
   by_planner: dict[str, dict[tuple, dict]] = {}
+  # A run whose reconstruction is empty (its views never saw the object) has an infinite
+  # Chamfer distance: pairs with a non-finite value are left out of that metric.
   for run in runs:
     by_planner.setdefault(run["planner"], {})[(run["scene"], run["seed"])] = run["metrics"]
   if reference not in by_planner:
@@ -79,11 +81,20 @@ def paired_differences(runs: Sequence[dict], *, reference: str = REFERENCE_PLANN
     common = sorted(set(pairs) & set(base))
     if planner == reference or not common:
       continue
-    result[planner] = {
-        metric: paired_difference([pairs[k][metric] for k in common],
-                                  [base[k][metric] for k in common], resamples=resamples)
-        for metric in metrics}
+    result[planner] = {}
+    for metric in metrics:
+      finite = [k for k in common
+                if np.isfinite(pairs[k][metric]) and np.isfinite(base[k][metric])]
+      if finite:
+        result[planner][metric] = paired_difference([pairs[k][metric] for k in finite],
+                                                    [base[k][metric] for k in finite],
+                                                    resamples=resamples)
   return result
+
+
+def _milliseconds(seconds: float) -> str:
+  ms = 1000.0 * seconds
+  return f"{ms:.0f}" if ms >= 10 else f"{ms:.1f}"
 
 
 def _interval(d: dict, digits: int) -> str:
@@ -114,12 +125,26 @@ def evaluation_table(payload: dict, *, reference: str = REFERENCE_PLANNER) -> st
       f"IoU - {reference} |",
       "| --- | --- | --- | --- | --- | --- | --- |",
   ]
+  empty_note = False
   for planner, row in payload["summary"].items():
-    diff = paired.get(planner)
-    cd = _interval(diff["chamfer_mm"], 2) if diff else "reference" if planner == reference else ""
-    iou = _interval(diff["iou"], 3) if diff else ""
-    lines.append(f"| {planner} | {row['chamfer_mm']:.2f} | {row['iou']:.3f} | "
-                 f"{row['coverage']:.3f} | {1000 * row['plan_time_s']:.3g} | {cd} | {iou} |")
+    diff = paired.get(planner, {})
+    cd = (_interval(diff["chamfer_mm"], 2) if "chamfer_mm" in diff else
+          "reference" if planner == reference else "")
+    iou = _interval(diff["iou"], 3) if "iou" in diff else ""
+    chamfer = [run["metrics"]["chamfer_mm"] for run in payload["runs"]
+               if run["planner"] == planner]
+    empty = int(np.sum(~np.isfinite(chamfer)))
+    mean_cd = f"{row['chamfer_mm']:.2f}"
+    if empty:
+      empty_note = True
+      mean_cd = f"{np.mean([c for c in chamfer if np.isfinite(c)]):.2f} ({empty} empty)"
+    lines.append(f"| {planner} | {mean_cd} | {row['iou']:.3f} | "
+                 f"{row['coverage']:.3f} | {_milliseconds(row['plan_time_s'])} | {cd} | {iou} |")
+  if empty_note:
+    lines.append("")
+    lines.append("*(k empty): k runs reconstructed nothing (their views never saw the object), "
+                 "so their Chamfer distance is infinite; the CD mean and the CD intervals leave "
+                 "them out, IoU (0 there) and coverage keep them.*")
   return "\n".join(lines) + "\n"
 
 
@@ -148,7 +173,8 @@ def keyframe_table(payloads: Sequence[dict]) -> str:
 
 
 def _parameter_label(config: dict) -> str:
-  return ", ".join(f"{k} = {v:g}" for k, v in sorted(config.items())) or "defaults"
+  return (", ".join(f"{k} = {v:g}" for k, v in sorted(config.items()))
+          or "the defaults (alpha = 1, lam = 0.75)")
 
 
 def sweep_table(payload: dict) -> str:
@@ -189,6 +215,25 @@ def sensitivity_table(payloads: Sequence[dict], *, planner: str = REFERENCE_PLAN
   return "\n".join(lines) + "\n"
 
 
+def room_chamfer_table(payload: dict) -> str:
+  """The one-sided against bidirectional room Chamfer distances of ``benchmarks.fidelity``."""
+  prefix = "fidelity.room_chamfer."
+  records = [r for r in payload["records"] if r["name"].startswith(prefix)]
+  if not records:
+    raise ValueError("no room Chamfer records (python -m benchmarks.fidelity --part room-chamfer)")
+  lines = ["*Rooms, every run of each room JSON rebuilt from its views; one-sided: the mean "
+           "distance from the true surface to the reconstruction (the paper's room metric); "
+           "bidirectional: the tables' metric. mm.*", "",
+           "| result | planner | one-sided CD | bidirectional CD | runs |",
+           "| --- | --- | --- | --- | --- |"]
+  for r in records:
+    result, planner = r["name"][len(prefix):].split(".", 1)
+    empty = f" ({r['empty_runs']} empty left out)" if r.get("empty_runs") else ""
+    lines.append(f"| {result} | {planner} | {r['value']:.2f} | {r['bidirectional']:.2f} | "
+                 f"{r['runs']}{empty} |")
+  return "\n".join(lines) + "\n"
+
+
 def _load(path: Path) -> dict:
   try:
     return json.loads(path.read_text())
@@ -213,6 +258,8 @@ def render(path) -> str:
     payload = _load(path)
     if payload.get("command") == "sweep":
       return sweep_table(payload)
+    if payload.get("benchmark") == "fidelity":
+      return room_chamfer_table(payload)
     return evaluation_table(payload)
   except (KeyError, IndexError, TypeError) as error:
     raise ValueError(f"{path}: not a result this command reads ({error!r})") from None
