@@ -145,15 +145,12 @@ def _select(planner: str):
   return jax.jit(select)
 
 
-def _memories(evidence: Sequence[np.ndarray], views: Sequence[int], memory_depth: int):
-  """[O, Q, D] memories rebuilt from each object's evidence rows [V_o, Q] of ``views``."""
-  memories = []
-  for rows in evidence:
-    memory = memory_init(rows.shape[1], memory_depth)
-    for row, frame in zip(rows, views):
-      memory = memory_update(memory, jnp.asarray(row[None]), jnp.asarray([frame], jnp.int32))
-    memories.append(memory)
-  return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *memories)
+def _memory(evidence: np.ndarray, frames: Sequence[int], memory_depth: int):
+  """One object's [Q, D] memory rebuilt from its evidence rows [V, Q] of ``frames``."""
+  memory = memory_init(evidence.shape[1], memory_depth)
+  for row, frame in zip(evidence, frames):
+    memory = memory_update(memory, jnp.asarray(row[None]), jnp.asarray([frame], jnp.int32))
+  return memory
 
 
 def _state(arrays, config, views, evidence, frames, occupancy, active):
@@ -165,10 +162,10 @@ def _state(arrays, config, views, evidence, frames, occupancy, active):
   taken[:len(views)] = views
   poses = np.zeros((budget, 3), np.float32)
   poses[:len(views)] = np.asarray(arrays.positions)[views]
-  memories = [_memories([evidence[o]], frames[o], config.memory_depth)
+  memories = [_memory(evidence[o], frames[o], config.memory_depth)
               for o in range(arrays.num_objects)]
   return dataclasses.replace(
-      state, memory=jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *memories),
+      state, memory=jax.tree_util.tree_map(lambda *x: jnp.stack(x), *memories),
       occupancy=jnp.asarray(occupancy), active=jnp.asarray(active), views=jnp.asarray(taken),
       poses=jnp.asarray(poses), acquired=state.acquired.at[np.asarray(views)].set(True),
       step=jnp.int32(len(views)))

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from matisse_jax.config import DEFAULT_LAM
 from matisse_jax.sim.io import atomic_write
 
 REFERENCE_PLANNER = "matisse-g"
@@ -148,6 +149,11 @@ def evaluation_table(payload: dict, *, reference: str = REFERENCE_PLANNER) -> st
   return "\n".join(lines) + "\n"
 
 
+def _after_views(curve: dict, views: int) -> str:
+  chamfer = curve["chamfer_mm"]
+  return f"{chamfer[views - 1]:.2f}" if len(chamfer) >= views else "-"
+
+
 def keyframe_table(payloads: Sequence[dict]) -> str:
   """The Markdown table of ``matisse keyframes`` JSONs, one row per mesh."""
   if not payloads:
@@ -163,10 +169,10 @@ def keyframe_table(payloads: Sequence[dict]) -> str:
   for p in sorted(payloads, key=lambda p: p["mesh"]):
     greedy, sequential = p["methods"]["matisse-g"], p["methods"]["sequential"]
     stop = greedy["stop"]
-    eighth = lambda curve: f"{curve['chamfer_mm'][7]:.2f}" if len(curve["chamfer_mm"]) > 7 else "-"  # pylint: disable=unnecessary-lambda-assignment
     lines.append(
         f"| {p['mesh']} | {greedy['fit']['views_to_plateau']} | "
-        f"{sequential['fit']['views_to_plateau']} | {eighth(greedy)} | {eighth(sequential)} | "
+        f"{sequential['fit']['views_to_plateau']} | {_after_views(greedy, 8)} | "
+        f"{_after_views(sequential, 8)} | "
         f"{stop} | {greedy['chamfer_mm'][stop - 1]:.2f} | {greedy['fit']['plateau']:.2f} | "
         f"{sequential['chamfer_mm'][-1]:.2f} |")
   return "\n".join(lines) + "\n"
@@ -174,7 +180,7 @@ def keyframe_table(payloads: Sequence[dict]) -> str:
 
 def _parameter_label(config: dict) -> str:
   return (", ".join(f"{k} = {v:g}" for k, v in sorted(config.items()))
-          or "the defaults (alpha = 1, lam = 0.75)")
+          or f"the defaults (alpha = 1, lam = {DEFAULT_LAM:g})")
 
 
 def sweep_table(payload: dict) -> str:
