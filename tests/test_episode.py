@@ -144,14 +144,17 @@ def test_no_ig_follows_the_exploration_factor():
   assert int(_episode("no-ig").views[1]) == expected
 
 
-def test_occupancy_rh_searches_the_never_observed_gains():
+def test_occupancy_rh_searches_the_unobserved_gains():
   arrays, config, first = _arrays(), _config(), _initial()
-  memory = mj.memory_init(arrays.num_tokens, config.memory_depth)
-  memory = jax.vmap(lambda e: mj.memory_update(memory, e[None], jnp.array([first])))(
-      arrays.evidence[first])
   occupied = reconstruction_tokens(carve_view(initial_reconstruction(arrays), arrays, first),
                                    arrays)
-  never_observed = (mj.accumulated_evidence(memory) <= 0).astype(jnp.float32)
+  # Unobserved: what the first camera does not see of the reconstruction (not "no evidence").
+  seen = mj.visible_tokens_batched(
+      arrays.cameras[np.array([first])], np.asarray(arrays.token_centers).reshape(-1, 3),
+      np.asarray(occupied).reshape(-1),
+      token_size=np.repeat(np.asarray(arrays.token_size), arrays.num_tokens),
+      occluder_boxes=arrays.occluder_boxes, max_occupied=arrays.num_objects * arrays.num_tokens)
+  never_observed = (~np.asarray(seen[0]).reshape(occupied.shape)).astype(np.float32)
   t = arrays.token_grid
   occluders = mj.exposed_tokens(occupied.reshape(-1, t, t, t)).reshape(occupied.shape)
   gains = mj.scene_gains(arrays.cameras, arrays.token_centers, occupied, never_observed,
