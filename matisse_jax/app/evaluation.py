@@ -306,15 +306,9 @@ def config_overrides(*, tau_occ: float | None = None, alpha: float | None = None
   Unset fields keep the paper's values (:data:`~matisse_jax.config.DEFAULT_TAU_OCC`,
   alpha 1, the default lam).
   """
-  given = {name: value for name, value in dict(tau_occ=tau_occ, alpha=alpha, lam=lam).items()
-           if value is not None}
-  for name, value in given.items():
-    value = float(value)
-    if not np.isfinite(value) or value < 0 or (name == "alpha" and value == 0) or (
-        name == "lam" and value > 1):
-      bounds = dict(tau_occ=">= 0", alpha="> 0", lam="in [0, 1]")[name]
-      raise ValueError(f"{name} must be a finite number {bounds}, got {value}")
-    given[name] = value
+  given = {name: float(value) for name, value in
+           dict(tau_occ=tau_occ, alpha=alpha, lam=lam).items() if value is not None}
+  planner_config(**given)  # its checks, before any scene is built
   return given
 
 
