@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml Makefile
 	# torch is pinned for the dev/test install: 2.13.0 is a CPU build that
 	# installs offline here; an unpinned torch would pull a multi-GB CUDA build.
 	$(PY) -m pip install -q "torch==2.13.0"
-	$(PY) -m pip install -q -e ".[dev,torch,train]"
+	$(PY) -m pip install -q -e ".[dev,torch,train,sam3d-code]"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -4,7 +4,8 @@ DLPack exchange between torch and JAX (:func:`to_jax`, :func:`to_torch`),
 the sparse-structure generator protocol, Stream3D's mass-relative evidence
 from cross-attention (in torch, and re-exported, the JAX twin of the core's
 :mod:`matisse_jax.attention_evidence`), a forward-hook adapter for SAM 3D
-Objects' flow model, a small reference torch generator, and the planning
+Objects' flow model and ``SAM3DGenerator`` around Meta's own SS-stage
+classes, a small reference torch generator, and the planning
 loop that runs a torch generator step by step with planning in JAX.
 
 This package imports torch; ``matisse_jax`` never does. See
@@ -41,6 +42,10 @@ from bridges.sam3d import attention_evidence
 from bridges.sam3d import cross_attention_logits
 from bridges.sam3d import find_cross_attention
 from bridges.sam3d import fixed_noise
+from bridges.sam3d_generator import ConditionLayout
+from bridges.sam3d_generator import SAM3DGenerator
+from bridges.sam3d_generator import condition_layout
+from bridges.sam3d_generator import load_checkpoint_dir
 from matisse_jax.attention_evidence import evidence_from_statistics_jax
 from matisse_jax.attention_evidence import mass_relative_evidence_jax
 from matisse_jax.attention_evidence import patch_attention_statistics_jax
@@ -49,6 +54,7 @@ __all__ = (
     "AttentionEvidence",
     "BridgeCopyError",
     "BridgeCopyWarning",
+    "ConditionLayout",
     "CrossAttentionRecorder",
     "GeneratorOutput",
     "LearnedGenerator",
@@ -56,17 +62,20 @@ __all__ = (
     "PlanStep",
     "ReferenceGenerator",
     "RenderedView",
+    "SAM3DGenerator",
     "SparseStructureGenerator",
     "TransferReport",
     "TransferStats",
     "ViewBatch",
     "attention_evidence",
     "check_generator_output",
+    "condition_layout",
     "cross_attention_logits",
     "evidence_from_statistics",
     "evidence_from_statistics_jax",
     "find_cross_attention",
     "fixed_noise",
+    "load_checkpoint_dir",
     "load_generator",
     "mass_relative_evidence",
     "mass_relative_evidence_jax",

@@ -56,8 +56,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="the generator returns raw attention logits; evidence in JAX")
 
 
-def run(options: argparse.Namespace) -> None:
-  """Runs the torch-in-the-loop demo with parsed options."""
+def run(options: argparse.Namespace, *, generator=None, label: str | None = None) -> None:
+  """Runs the torch-in-the-loop demo with parsed options.
+
+  Args:
+    options: ``budget`` and ``logits``.
+    generator: the generator in the loop (default: the reference generator).
+    label: what to call it in the output.
+  """
 
   positions = mj.spherical_cap_positions(center=np.zeros(3), radius=0.6, half_angle_deg=75.0,
                                          count=30)
@@ -66,7 +72,10 @@ def run(options: argparse.Namespace) -> None:
                                   height=SIZE)
   camera_from_world = np.asarray(cameras.camera_from_world)
   k = np.asarray(cameras.intrinsics)
-  generator = bridges.ReferenceGenerator(return_logits=options.logits)
+  if generator is None:
+    generator = bridges.ReferenceGenerator(return_logits=options.logits)
+    label = "the reference torch generator (random, untrained weights)"
+  print(f"generator: {label}")
 
   bridges.reset_transfer_stats()
   start = time.perf_counter()

@@ -174,8 +174,11 @@ class CrossAttentionRecorder:
     batch_rows: optional slice or list of batch rows to keep (e.g. the
       conditional half when both branches share one batched call); ``None``
       averages over all rows.
-    num_query_tokens: optional number of leading query tokens to keep (when
-      the stream concatenates more tokens than the 4096 shape tokens).
+    num_query_tokens: optional number of query tokens to keep, from
+      ``query_offset`` on (when the stream concatenates more tokens than the
+      4096 shape tokens).
+    query_offset: first query token kept (the shape tokens' offset when the
+      flow model merges several latents into one stream).
     query_chunk: query tokens per chunk of the recomputation (memory bound).
     keep_logits: also keep each view's full logits (for tests and small
       models; SAM3D's are about 360 MB per view in float32).
@@ -183,9 +186,10 @@ class CrossAttentionRecorder:
 
   def __init__(self, module: torch.nn.Module, *, patch_start: int = DINO_PATCH_START,
                patch_end: int = DINO_PATCH_END, call_index: int = 0, batch_rows=None,
-               num_query_tokens: int | None = None, query_chunk: int = 1024,
-               keep_logits: bool = False):
+               num_query_tokens: int | None = None, query_offset: int = 0,
+               query_chunk: int = 1024, keep_logits: bool = False):
     for name, value, minimum in (("call_index", call_index, 0), ("query_chunk", query_chunk, 1),
+                                 ("query_offset", query_offset, 0),
                                  ("patch_start", patch_start, 0), ("patch_end", patch_end, 1)):
       if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{name} must be a Python int >= {minimum}, got {value!r}")
@@ -200,6 +204,7 @@ class CrossAttentionRecorder:
     self.call_index = call_index
     self.batch_rows = batch_rows
     self.num_query_tokens = num_query_tokens
+    self.query_offset = query_offset
     self.query_chunk = query_chunk
     self.keep_logits = keep_logits
     self._handle = None
@@ -236,6 +241,19 @@ class CrossAttentionRecorder:
   def captured(self, view: int) -> bool:
     return int(view) in self._mass
 
+  def reset(self) -> None:
+    """Forgets every recorded view (the hook stays as it is)."""
+    self._view, self._calls = None, 0
+    self._mass, self._confidence, self._logits = {}, {}, {}
+
+  def recorded_mass(self, view: int) -> torch.Tensor:
+    """[Q] patch mass of a recorded view (mean over heads and batch rows)."""
+    return self._mass[int(view)]
+
+  def recorded_confidence(self, view: int) -> torch.Tensor:
+    """[Q] entropy confidence of a recorded view."""
+    return self._confidence[int(view)]
+
   @property
   def views(self) -> list[int]:
     return sorted(self._mass)
@@ -261,12 +279,14 @@ class CrossAttentionRecorder:
     if self.batch_rows is not None:
       x = x[self.batch_rows]
       context = context[self.batch_rows] if context.dim() == 3 and context.shape[0] > 1 else context
-    num_tokens = x.shape[1] if self.num_query_tokens is None else self.num_query_tokens
-    if num_tokens > x.shape[1]:
-      raise ValueError(f"num_query_tokens ({num_tokens}) exceeds the {x.shape[1]} query tokens")
+    first = self.query_offset
+    num_tokens = x.shape[1] - first if self.num_query_tokens is None else self.num_query_tokens
+    if first + num_tokens > x.shape[1]:
+      raise ValueError(f"query tokens [{first}, {first + num_tokens}) exceed the {x.shape[1]} "
+                       "query tokens of the call")
     masses, confidences, logits = [], [], []
-    for start in range(0, num_tokens, self.query_chunk):
-      chunk = slice(start, min(start + self.query_chunk, num_tokens))
+    for start in range(first, first + num_tokens, self.query_chunk):
+      chunk = slice(start, min(start + self.query_chunk, first + num_tokens))
       chunk_logits = cross_attention_logits(module, x, context, query_slice=chunk)
       if not self.patch_end <= chunk_logits.shape[-1]:
         raise ValueError(f"patch_end ({self.patch_end}) exceeds the {chunk_logits.shape[-1]} "
@@ -328,8 +348,8 @@ def attention_evidence(model: torch.nn.Module, warmup_step: Callable[[int], obje
                        latent: str = DEFAULT_LATENT, patch_start: int = DINO_PATCH_START,
                        patch_end: int = DINO_PATCH_END, kappa: float = 8.0,
                        call_index: int = 0, batch_rows=None,
-                       num_query_tokens: int | None = None, query_chunk: int = 1024,
-                       keep_logits: bool = False) -> AttentionEvidence:
+                       num_query_tokens: int | None = None, query_offset: int = 0,
+                       query_chunk: int = 1024, keep_logits: bool = False) -> AttentionEvidence:
   """Per-view evidence from ``...backbone.blocks[block].cross_attn[latent]``.
 
   Hooks the module, runs ``warmup_step(v)`` for each view ``v`` in
@@ -350,7 +370,8 @@ def attention_evidence(model: torch.nn.Module, warmup_step: Callable[[int], obje
     kappa: strength of the relative-mass term.
     call_index: which call of the module per view is the conditional one.
     batch_rows: optional batch rows of that call to keep.
-    num_query_tokens: optional number of leading query tokens to keep.
+    num_query_tokens: optional number of query tokens to keep.
+    query_offset: first query token kept.
     query_chunk: query tokens per recomputation chunk.
     keep_logits: also return the recomputed logits.
 
@@ -367,8 +388,8 @@ def attention_evidence(model: torch.nn.Module, warmup_step: Callable[[int], obje
   module = find_cross_attention(model, block=block, latent=latent)
   with CrossAttentionRecorder(module, patch_start=patch_start, patch_end=patch_end,
                               call_index=call_index, batch_rows=batch_rows,
-                              num_query_tokens=num_query_tokens, query_chunk=query_chunk,
-                              keep_logits=keep_logits) as recorder:
+                              num_query_tokens=num_query_tokens, query_offset=query_offset,
+                              query_chunk=query_chunk, keep_logits=keep_logits) as recorder:
     for view in range(num_views):
       recorder.start_view(view)
       with torch.no_grad():

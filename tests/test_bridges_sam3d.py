@@ -206,7 +206,7 @@ def test_a_step_that_never_reaches_the_block_is_an_error():
   assert not bridges.find_cross_attention(model)._forward_hooks
 
 
-def test_only_the_leading_query_tokens_are_kept_on_request():
+def test_only_the_requested_query_tokens_are_kept():
   model, conditions, noise = make()
   module = bridges.find_cross_attention(model)
   run = lambda view: model.warmup(noise, conditions[view])  # noqa: E731
@@ -216,6 +216,14 @@ def test_only_the_leading_query_tokens_are_kept_on_request():
                                     patch_end=NUM_CONDITION, num_query_tokens=8)
   torch.testing.assert_close(head.mass, full.mass[:, :8])
   torch.testing.assert_close(head.confidence, full.confidence[:, :8])
+  # A shape latent merged behind 4 other tokens in one stream.
+  middle = bridges.attention_evidence(model, run, 2, patch_start=PATCH_START,
+                                      patch_end=NUM_CONDITION, num_query_tokens=8,
+                                      query_offset=4, query_chunk=3)
+  torch.testing.assert_close(middle.mass, full.mass[:, 4:12])
+  with pytest.raises(ValueError, match="exceed"):
+    bridges.attention_evidence(model, run, 1, patch_start=PATCH_START, patch_end=NUM_CONDITION,
+                               num_query_tokens=8, query_offset=full.mass.shape[1] - 4)
   assert not module._forward_hooks
 
 

@@ -5,8 +5,10 @@
   GLB scenes under ``./matisse-out/``. ``--generator trained`` runs the
   planners on the object with the trained generator in the loop
   (:mod:`matisse_jax.app.learned`), ``--generator torch-reference`` the
-  torch-in-the-loop demo of ``bridges`` (both need the ``torch`` extra; only
-  these choices load torch). ``evaluate`` and ``keyframes`` take ``--generator
+  torch-in-the-loop demo of ``bridges``, ``--generator sam3d --checkpoint DIR``
+  the same loop with SAM 3D Objects' SS stage (``bridges.SAM3DGenerator``;
+  exit code 2 naming what is missing without the code, the weights or a
+  GPU). These need the ``torch`` extra; only these choices load torch. ``evaluate`` and ``keyframes`` take ``--generator
   trained`` too.
 * ``matisse evaluate``: planners x scenes x seeds -> a JSON of runs and a
   per-planner summary.
@@ -32,7 +34,7 @@ from matisse_jax.app import demo as demo_lib
 from matisse_jax.app import evaluation
 from matisse_jax.app import sweep_command
 
-GENERATORS = ("geometric", "torch-reference", "trained")
+GENERATORS = ("geometric", "torch-reference", "trained", "sam3d")
 EVALUATION_GENERATORS = ("geometric", "trained")
 REPORT_DOCS = ("README.md", "docs/results.md", "docs/keyframes.md")
 """The files whose result tables ``matisse report`` regenerates by default."""
@@ -46,6 +48,11 @@ def _add_demo(commands) -> None:
   demo.add_argument("--logits", action="store_true",
                     help="torch-reference only: the generator returns raw attention logits "
                          "and the evidence is computed in JAX")
+  demo.add_argument("--checkpoint", default=None, metavar="DIR",
+                    help="sam3d only: SAM 3D Objects' checkpoint directory (pipeline.yaml "
+                         "and the weights)")
+  demo.add_argument("--device", default="cuda",
+                    help="sam3d only: torch device (default cuda; SAM 3D needs a large GPU)")
 
 
 def _add_evaluate(commands) -> None:
@@ -53,7 +60,7 @@ def _add_evaluate(commands) -> None:
   evaluate.add_argument("--setting", choices=evaluation.SETTINGS, default="object")
   evaluate.add_argument("--generator", choices=EVALUATION_GENERATORS, default="geometric",
                         help="geometric stand-in (default), or the trained generator in the "
-                             "loop (object setting; needs the torch extra)")
+                             "loop (every setting; needs the torch extra)")
   evaluate.add_argument("--mesh", action="append", default=None, metavar="NAME_OR_PATH",
                         help="YCB name or mesh path (repeat; default: the setting's "
                              "development set)")
@@ -127,6 +134,8 @@ def _run_demo(args) -> int:
     return demo_lib.run(args)
   if args.generator == "trained":
     return demo_lib.run_trained(args)
+  if args.generator == "sam3d":
+    return _run_sam3d_demo(args)
   try:
     torch_demo = importlib.import_module("bridges.demo")
   except ImportError as error:
@@ -134,6 +143,25 @@ def _run_demo(args) -> int:
           f"(pip install 'matisse_jax[torch]'): {error}", file=sys.stderr)
     return 2
   torch_demo.run(args)
+  return 0
+
+
+def _run_sam3d_demo(args) -> int:
+  """The torch-in-the-loop demo with SAM 3D Objects' SS stage; exit 2 naming what is missing."""
+  try:
+    sam3d_generator = importlib.import_module("bridges.sam3d_generator")
+    torch_demo = importlib.import_module("bridges.demo")
+  except ImportError as error:
+    print(f"matisse: --generator sam3d needs the torch and sam3d-code extras "
+          f"(pip install 'matisse_jax[torch,sam3d-code]'): {error}", file=sys.stderr)
+    return 2
+  missing = sam3d_generator.sam3d_requirements(args.checkpoint, device=args.device)
+  if missing:
+    print(f"matisse: --generator sam3d needs {'; '.join(missing)}", file=sys.stderr)
+    return 2
+  generator = sam3d_generator.SAM3DGenerator(args.checkpoint, device=args.device)
+  torch_demo.run(args, generator=generator,
+                 label=f"SAM 3D Objects' SS stage from {args.checkpoint} on {args.device}")
   return 0
 
 
