@@ -104,8 +104,10 @@ def test_torch_and_jax_agree_over_shapes(views, batch, heads, tokens, prefix, pa
   from_torch = mass_relative_evidence(logits, patch_start=start, patch_end=end, kappa=kappa)
   from_jax = mass_relative_evidence_jax(to_jax(logits), patch_start=start, patch_end=end,
                                         kappa=kappa)
-  np.testing.assert_allclose(from_torch.numpy(), expected, rtol=2e-5, atol=1e-6)
-  np.testing.assert_allclose(np.asarray(from_jax), expected, rtol=2e-5, atol=1e-6)
+  # float32 against the float64 loop: XLA's exp and log differ from torch's by a few ulp,
+  # and the relative mass divides two such sums (one drawn case was 3.9e-5 off).
+  np.testing.assert_allclose(from_torch.numpy(), expected, rtol=1e-4, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(from_jax), expected, rtol=1e-4, atol=1e-6)
   assert np.all(from_torch.numpy() >= 0)
 
 

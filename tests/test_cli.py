@@ -94,7 +94,7 @@ def test_demo_with_the_torch_reference_generator(capsys):
 
 def test_bad_arguments_exit_with_usage(capsys):
   # The one run of ``python -m matisse_jax.cli`` as a process (its exit code).
-  result = _matisse("demo", "--generator", "sam3d")
+  result = _matisse("demo", "--generator", "no-such-generator")
   assert result.returncode == 2
   assert "invalid choice" in result.stderr
   with pytest.raises(SystemExit) as raised:
