@@ -83,20 +83,28 @@ def pad_objects(arrays: SceneArrays, num_objects: int) -> SceneArrays:
 _FAR_BOX = np.array([[1e6, 1e6, 1e6], [1e6 + 1.0, 1e6 + 1.0, 1e6 + 1.0]], np.float32)
 
 
-def _pad_boxes(scenes: list[SceneArrays]) -> list[SceneArrays]:
-  """Gives every scene the same number of static boxes (padded with far boxes)."""
+def _pad_boxes(scenes: list[SceneArrays], num_boxes: int | None = None) -> list[SceneArrays]:
+  """Gives every scene the same number of static boxes (padded with far boxes).
+
+  ``num_boxes``: the static box count after padding; default the largest
+  scene's (scenes without boxes stay without when none has any).
+  """
   boxes = [arrays.occluder_boxes for arrays in scenes]
-  if all(b is None for b in boxes):
+  if all(b is None for b in boxes) and not num_boxes:
     return scenes
   boxes = [np.zeros((0, 2, 3), np.float32) if b is None else np.asarray(b, np.float32)
            for b in boxes]
-  most = max(b.shape[0] for b in boxes)
+  largest = max(b.shape[0] for b in boxes)
+  most = largest if num_boxes is None else int(num_boxes)
+  if most < largest:
+    raise ValueError(f"num_boxes ({most}) must be >= the largest scene's {largest} boxes")
   return [dataclasses.replace(arrays, occluder_boxes=jnp.asarray(np.concatenate(
       [b, np.broadcast_to(_FAR_BOX, (most - b.shape[0], 2, 3))])))
           for arrays, b in zip(scenes, boxes)]
 
 
-def stack_scenes(scenes: Sequence[SceneArrays], *, num_objects: int | None = None) -> SceneArrays:
+def stack_scenes(scenes: Sequence[SceneArrays], *, num_objects: int | None = None,
+                 num_boxes: int | None = None) -> SceneArrays:
   """Stacks scenes along a new leading axis, padding their objects to one count.
 
   Args:
@@ -105,6 +113,8 @@ def stack_scenes(scenes: Sequence[SceneArrays], *, num_objects: int | None = Non
       metric.
     num_objects: static object count O after padding; default the largest
       scene's.
+    num_boxes: static count of occluder boxes after padding (with far boxes
+      that hide nothing); default the largest scene's.
 
   Returns:
     A :class:`~matisse_jax.sim.SceneArrays` whose array leaves have a
@@ -118,7 +128,7 @@ def stack_scenes(scenes: Sequence[SceneArrays], *, num_objects: int | None = Non
     _check_arrays(f"scenes[{i}]", arrays)
   largest = max(arrays.num_objects for arrays in scenes)
   num_objects = largest if num_objects is None else num_objects
-  padded = _pad_boxes([pad_objects(arrays, num_objects) for arrays in scenes])
+  padded = _pad_boxes([pad_objects(arrays, num_objects) for arrays in scenes], num_boxes)
   first = padded[0]
   reference = jax.tree_util.tree_structure(first)
   for i, arrays in enumerate(padded[1:], start=1):

@@ -1,16 +1,24 @@
 """Checkpoint and resume of a sweep with orbax-checkpoint.
 
 A sweep (:func:`matisse_jax.sim.sweep.sweep`) saves its state after every
-chunk: the host arrays of all results so far (filled for the completed
+chunk: the result arrays of every process so far (filled for the completed
 chunks) and a small JSON record. Layout of the (absolute) directory::
 
   DIR/
     <step>/             one orbax step per saved state; step = completed chunks
-      state/            the result arrays (orbax StandardSave, OCDBT)
+      state/            the result arrays (orbax StandardSave, OCDBT), [P, N * L, ...]:
+                        process i's L episodes at [i * L, (i + 1) * L)
       meta/metadata     JSON: fingerprint, completed_chunks, total_chunks,
                         description (grid, scenes, planners, seeds, chunk size),
-                        digest (SHA-256 of the saved arrays)
+                        processes (N), digests (SHA-256 of each process's arrays)
     <step>.orbax-checkpoint-tmp-*   a save in progress (never loaded)
+
+With N processes (``jax.distributed``), every process writes its own shard
+of the global arrays and orbax's multi-process checkpointing renames the
+step into place only after every process has finished writing (process 0
+writes the JSON record). A checkpoint resumes only with the process count
+that saved it (:class:`ProcessCountError` otherwise): the shards are the
+processes' episodes.
 
 Orbax writes each step into a temporary directory and renames it when the
 save is complete, so a process killed mid-save leaves only a temporary
@@ -32,9 +40,27 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
+import jax
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from matisse_jax.sim import processes
 
 DEFAULT_MAX_TO_KEEP = 2
+_PROCESS_AXIS = "processes"
+
+
+class ProcessCountError(ValueError):
+  """The checkpoint was saved by another number of processes than this sweep runs."""
+
+
+def _process_mesh() -> Mesh:
+  """One device of every process, in process order: process i holds shard i."""
+  firsts = {}
+  for device in sorted(jax.devices(), key=lambda d: d.id):
+    firsts.setdefault(device.process_index, device)
+  return Mesh(np.asarray([firsts[i] for i in range(jax.process_count())], dtype=object),
+              (_PROCESS_AXIS,))
 
 
 def array_digest(arrays: Mapping[str, np.ndarray]) -> str:
@@ -74,22 +100,28 @@ class SweepCheckpoint:
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
                                            enable_async_checkpointing=False)
     self._manager = ocp.CheckpointManager(self.directory, options=options)
+    self._sharding = NamedSharding(_process_mesh(), PartitionSpec(None, _PROCESS_AXIS))
+
+  def _global_shape(self, local_shape) -> tuple:
+    """[P, L, ...] of one process -> [P, N * L, ...] of all."""
+    return (local_shape[0], jax.process_count() * local_shape[1]) + tuple(local_shape[2:])
 
   def steps(self) -> list[int]:
     """The complete saved steps, oldest first."""
     return sorted(self._manager.all_steps())
 
   def restore_latest(self, template: Mapping[str, np.ndarray]):
-    """The latest complete state, checked against this sweep.
+    """The latest complete state of this process's shard, checked against this sweep.
 
     Args:
-      template: name -> array of the expected shapes and dtypes.
+      template: name -> [P, L, ...] array of this process's shapes and dtypes.
 
     Returns:
       ``None`` when no step is saved, else ``(completed_chunks, arrays)``
       with ``arrays`` a dict of numpy arrays like ``template``.
 
     Raises:
+      ProcessCountError: it was saved by another number of processes.
       ValueError: the checkpoint belongs to another sweep, or it cannot be
         read, or its arrays do not match their digest.
     """
@@ -104,16 +136,26 @@ class SweepCheckpoint:
     except Exception as error:  # orbax and tensorstore raise many kinds
       raise ValueError(f"checkpoint {where} is corrupt: its metadata cannot be read "
                        f"({type(error).__name__}: {error})") from error
+    saved_by, count = int(meta.get("processes", 1)), jax.process_count()
+    if saved_by != count:
+      raise ProcessCountError(
+          f"checkpoint {where} was saved by {saved_by} process(es) and this sweep runs "
+          f"{count}: a sweep resumes only with the process count that saved it; resume with "
+          f"{saved_by} process(es) or start over in an empty checkpoint directory")
     if meta.get("fingerprint") != self.fingerprint:
       raise ValueError(
           f"checkpoint {where} belongs to another sweep (different grid, scenes, planners, "
           f"seeds or chunk size): saved {json.dumps(meta.get('description'))}, this sweep "
           f"{json.dumps(self.description)}")
     template = {name: np.zeros(value.shape, value.dtype) for name, value in template.items()}
+    abstract = {name: jax.ShapeDtypeStruct(self._global_shape(value.shape), value.dtype,
+                                           sharding=self._sharding)
+                for name, value in template.items()}
     try:
       restored = self._manager.restore(
-          step, args=ocp.args.Composite(state=ocp.args.StandardRestore(template)))
-      arrays = {name: np.asarray(value) for name, value in dict(restored.state).items()}
+          step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+      arrays = {name: np.array(value.addressable_data(0))  # writable
+                for name, value in dict(restored.state).items()}
     except Exception as error:
       raise ValueError(f"checkpoint {where} is corrupt: its arrays cannot be read "
                        f"({type(error).__name__}: {error})") from error
@@ -122,7 +164,8 @@ class SweepCheckpoint:
           arrays[name].dtype != value.dtype:
         raise ValueError(f"checkpoint {where} is corrupt: array {name!r} is missing or has "
                          f"the wrong shape or dtype")
-    if array_digest(arrays) != meta.get("digest"):
+    digests = meta.get("digests") or []
+    if len(digests) != count or array_digest(arrays) != digests[jax.process_index()]:
       raise ValueError(f"checkpoint {where} is corrupt: its arrays do not match their digest")
     completed = meta.get("completed_chunks")
     if completed != step:
@@ -132,16 +175,30 @@ class SweepCheckpoint:
 
   def save(self, completed_chunks: int, arrays: Mapping[str, np.ndarray], *,
            total_chunks: int) -> None:
-    """Saves the state after ``completed_chunks`` chunks and waits until it is written."""
+    """Saves the state after ``completed_chunks`` chunks and waits until it is written.
+
+    Every process calls it with its own [P, L, ...] arrays; the step is
+    complete once all of them have written theirs.
+
+    Raises:
+      ProcessGroupError: another process stopped during the save (the
+        step stays a temporary directory, never loaded).
+    """
     ocp = self._ocp
     arrays = {name: np.asarray(value) for name, value in arrays.items()}
+    digests = processes.allgather_json(array_digest(arrays))
     meta = dict(fingerprint=self.fingerprint, completed_chunks=int(completed_chunks),
                 total_chunks=int(total_chunks), description=self.description,
-                digest=array_digest(arrays))
-    self._manager.save(int(completed_chunks), args=ocp.args.Composite(
-        state=ocp.args.StandardSave(arrays), meta=ocp.args.JsonSave(meta)), force=True)
-    self._manager.wait_until_finished()
+                processes=jax.process_count(), digests=digests)
+    state = {name: jax.make_array_from_process_local_data(
+        self._sharding, value, self._global_shape(value.shape))
+             for name, value in arrays.items()}
+    with processes.collective(f"saving checkpoint step {completed_chunks}"):
+      self._manager.save(int(completed_chunks), args=ocp.args.Composite(
+          state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)), force=True)
+      self._manager.wait_until_finished()
 
   def close(self) -> None:
-    self._manager.wait_until_finished()
-    self._manager.close()
+    with processes.collective("closing the checkpoint"):
+      self._manager.wait_until_finished()
+      self._manager.close()

@@ -64,6 +64,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from matisse_jax import _checks
 from matisse_jax.sim import checkpoint as checkpoint_lib
+from matisse_jax.sim import processes
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import PLANNERS, run_episode
 from matisse_jax.memory import EvidenceMemory
@@ -203,9 +204,13 @@ class SweepResult:
 
 
 def _mesh(devices) -> Mesh:
-  devices = list(jax.devices() if devices is None else devices)
+  """The batch mesh over this process's devices (default ``jax.local_devices()``)."""
+  devices = list(jax.local_devices() if devices is None else devices)
   if not devices:
     raise ValueError("devices must hold at least one device")
+  if any(device.process_index != jax.process_index() for device in devices):
+    raise ValueError("devices must be this process's own devices (jax.local_devices()): each "
+                     "process plays its own share of the episodes")
   return Mesh(np.asarray(devices, dtype=object), (BATCH_AXIS,))
 
 
@@ -300,24 +305,70 @@ def _put(mesh: Mesh, value: np.ndarray, spec: PartitionSpec):
 
 
 def _get(tree):
-  """Host numpy copies of (possibly multi-host) global arrays."""
-  if jax.process_count() > 1:
-    from jax.experimental import multihost_utils  # noqa: PLC0415
-    return jax.tree_util.tree_map(np.asarray, multihost_utils.process_allgather(tree,
-                                                                              tiled=True))
+  """Host numpy copies of arrays on this process's mesh."""
   return jax.tree_util.tree_map(np.asarray, jax.device_get(tree))
 
 
-def _fingerprint(stacked, configs, planners, seeds, options) -> str:
-  digest = hashlib.sha256()
-  for tree in (stacked, configs):
-    digest.update(str(jax.tree_util.tree_structure(tree)).encode())
-    for leaf in jax.tree_util.tree_leaves(tree):
-      value = np.ascontiguousarray(np.asarray(leaf))
-      digest.update(f"{value.dtype.str}{value.shape}".encode())
-      digest.update(value.tobytes())
+def _tree_digest(tree) -> str:
+  """SHA-256 (hex) of a pytree's structure, dtypes, shapes and bytes."""
+  digest = hashlib.sha256(str(jax.tree_util.tree_structure(tree)).encode())
+  for leaf in jax.tree_util.tree_leaves(tree):
+    value = np.ascontiguousarray(np.asarray(leaf))
+    digest.update(f"{value.dtype.str}{value.shape}".encode())
+    digest.update(value.tobytes())
+  return digest.hexdigest()
+
+
+def _fingerprint(scene_digests, configs, planners, seeds, options) -> str:
+  digest = hashlib.sha256(json.dumps(list(scene_digests)).encode())
+  digest.update(_tree_digest(configs).encode())
   digest.update(json.dumps([list(planners), list(seeds), options], sort_keys=True).encode())
   return digest.hexdigest()
+
+
+def process_episodes(num_configs: int, num_scenes: int, num_seeds: int,
+                     num_processes: int | None = None,
+                     process_index: int | None = None) -> np.ndarray:
+  """The episodes one process plays (the same for every planner).
+
+  The E = C * S * K episodes of a planner, taken scene by scene (order
+  scene, configuration, seed), are split into ``num_processes`` contiguous
+  blocks of sizes differing by at most one, so that a process needs only
+  the few scenes of its block (:func:`process_scenes`).
+
+  Args:
+    num_configs, num_scenes, num_seeds: C, S, K.
+    num_processes, process_index: default ``jax.process_count()`` and
+      ``jax.process_index()``.
+
+  Returns:
+    [E_i] int64 flat episode indices ``(c * S + s) * K + k``, increasing
+    (``arange(E)`` for one process).
+  """
+  count = jax.process_count() if num_processes is None else int(num_processes)
+  index = jax.process_index() if process_index is None else int(process_index)
+  total = num_configs * num_scenes * num_seeds
+  if count > total:
+    raise ValueError(f"{count} processes for {total} episodes per planner: use at most "
+                     f"{total} processes")
+  ranks = np.arange(index * total // count, (index + 1) * total // count)
+  scene, config, seed = np.unravel_index(ranks, (num_scenes, num_configs, num_seeds))
+  return np.sort(np.ravel_multi_index((config, scene, seed),
+                                      (num_configs, num_scenes, num_seeds)))
+
+
+def process_scenes(num_configs: int, num_scenes: int, num_seeds: int,
+                   num_processes: int | None = None,
+                   process_index: int | None = None) -> list[int]:
+  """The scenes whose episodes one process plays (see :func:`process_episodes`).
+
+  A multi-process caller builds only these scenes and passes None for the
+  others to :func:`sweep`.
+  """
+  episodes = process_episodes(num_configs, num_scenes, num_seeds, num_processes,
+                              process_index)
+  _, scene, _ = np.unravel_index(episodes, (num_configs, num_scenes, num_seeds))
+  return sorted(set(int(s) for s in scene))
 
 
 def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse-g",),
@@ -368,19 +419,34 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
   Returns:
     A :class:`SweepResult`.
   """
-  stacked, configs, planners, seeds = _check_sweep(scenes, configs, planners, seeds, method,
-                                                   chunk_size, resume, checkpoint_dir)
+  scenes, configs, planners, seeds = _check_sweep(scenes, configs, planners, seeds, method,
+                                                  chunk_size, resume, checkpoint_dir)
   mesh = _mesh(devices)
-  max_occupied, fallback_bound = _occluder_bounds(stacked, max_occupied)
-  plan = _episode_plan(stacked, configs, seeds, len(planners), chunk_size, mesh.devices.size)
-  results = _empty_results(configs, len(planners), plan.num_episodes, stacked, keep_memory)
+  num_configs = configs.batch_shape[0]
+  shard = process_episodes(num_configs, len(scenes), len(seeds))
+  own = process_scenes(num_configs, len(scenes), len(seeds))
+  for s in own:
+    if scenes[s] is None:
+      raise ValueError(f"scenes[{s}] is None, but process {jax.process_index()} plays its "
+                       "episodes (see process_scenes)")
+  layout = _scene_layout(scenes, own, seeds)
+  stacked = stack_scenes([scenes[s] for s in own], num_objects=layout.object_mask.shape[1],
+                         num_boxes=layout.num_boxes)
+  max_occupied, fallback_bound = _occluder_bounds(layout.object_mask, stacked.num_tokens,
+                                                  max_occupied)
+  plan = _episode_plan(num_configs, layout, seeds, shard, own, len(planners), chunk_size,
+                       mesh.devices.size)
+  results = _empty_results(configs, len(planners), plan.shard_size, stacked,
+                           keep_memory)
   options = dict(chunk=plan.chunk, keep_memory=bool(keep_memory),
                  max_occupied=int(max_occupied), fallback=fallback_bound, method=method,
                  max_points=max_points)
+  fingerprint = _fingerprint(layout.digests, configs, planners, seeds, options)
+  _check_processes_agree(fingerprint, mesh.devices.size)
   store, completed = None, 0
   if checkpoint_dir is not None:
     store, completed, results = _open_checkpoint(
-        checkpoint_dir, stacked, configs, planners, seeds, options, plan, results, resume,
+        checkpoint_dir, fingerprint, configs, planners, seeds, plan, results, resume,
         max_to_keep, scene_names, progress)
   replicated = PartitionSpec()
   on_mesh = [jax.tree_util.tree_map(lambda leaf: _put(mesh, np.asarray(leaf), replicated), tree)
@@ -400,19 +466,25 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
   finally:
     if store is not None:
       store.close()
-  return _result(results, planners, seeds, plan.starts, np.asarray(stacked.real_objects),
-                 (configs.batch_shape[0], plan.starts.shape[0], len(seeds)), fallback_chunks)
+  results, fallback_chunks = _gather_results(results, fallback_chunks, plan)
+  return _result(results, planners, seeds, layout.starts, layout.object_mask,
+                 (num_configs, len(scenes), len(seeds)), fallback_chunks)
 
 
 def _check_sweep(scenes, configs, planners, seeds, method, chunk_size, resume, checkpoint_dir):
-  """The checked, stacked scenes, [C] configurations, planners and seeds of a sweep."""
+  """The checked scenes (a list of S SceneArrays or None), [C] configurations, planners, seeds."""
   if isinstance(scenes, SceneArrays):
-    stacked = scenes
-    if np.ndim(stacked.valid) != 2:
+    if np.ndim(scenes.valid) != 2:
       raise ValueError("scenes must be a sequence of SceneArrays or a stacked SceneArrays "
                        "(valid of shape [S, N])")
+    scenes = [scene_at(scenes, s) for s in range(np.shape(scenes.valid)[0])]
   else:
-    stacked = stack_scenes(scenes)
+    scenes = list(scenes)
+    if not scenes:
+      raise ValueError("scenes must be a non-empty sequence of SceneArrays")
+    for i, arrays in enumerate(scenes):
+      if arrays is not None:
+        _checks.check_type(f"scenes[{i}]", arrays, SceneArrays)
   _checks.check_type("configs", configs, PlannerConfig)
   if configs.batch_shape == ():
     configs = jax.tree_util.tree_map(lambda leaf: jnp.reshape(leaf, (1,)), configs)
@@ -431,18 +503,77 @@ def _check_sweep(scenes, configs, planners, seeds, method, chunk_size, resume, c
     raise ValueError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
   if resume and checkpoint_dir is None:
     raise ValueError("resume=True needs a checkpoint_dir")
-  return stacked, configs, planners, seeds
+  return scenes, configs, planners, seeds
 
 
-def _occluder_bounds(stacked: SceneArrays, max_occupied) -> tuple[int, int | None]:
-  """The depth buffer's bound and, for ``"auto"``, the full bound to fall back to."""
-  object_mask = np.asarray(stacked.real_objects)
-  full_bound = int(object_mask.sum(axis=1).max()) * stacked.num_tokens
+class _SceneLayout(NamedTuple):
+  """What every process knows of all S scenes (gathered from the processes that hold them)."""
+
+  object_mask: np.ndarray  # [S, O] bool real objects, O the largest object count
+  num_boxes: int | None  # static occluder boxes per scene after padding
+  starts: np.ndarray  # [S, K] int32 initial views
+  digests: list  # [S] SHA-256 of each scene's arrays
+
+
+def _scene_layout(scenes, own, seeds) -> _SceneLayout:
+  """The layout of all scenes from this process's ``own`` scenes and the other processes'."""
+  mine = {}
+  for s in own:
+    arrays = scenes[s]
+    if np.ndim(arrays.valid) != 1:
+      raise ValueError(f"scenes[{s}] must be one unbatched scene")
+    boxes = arrays.occluder_boxes
+    mine[str(s)] = dict(
+        mask=[bool(v) for v in np.asarray(arrays.real_objects)],
+        boxes=None if boxes is None else int(np.shape(boxes)[0]),
+        starts=[initial_view(arrays, seed) for seed in seeds], digest=_tree_digest(arrays),
+        statics=[arrays.metric, arrays.grid_size, arrays.token_grid, arrays.num_candidates,
+                 arrays.num_samples])
+  known = {}
+  for index, infos in enumerate(processes.allgather_json(mine)):
+    for s, info in infos.items():
+      if known.setdefault(int(s), info) != info:
+        raise ValueError(f"processes disagree on scenes[{s}] (process {index} holds other "
+                         "arrays): every process must build the same scenes")
+  infos = [known[s] for s in range(len(scenes))]
+  for s, info in enumerate(infos):
+    if info["statics"] != infos[0]["statics"]:
+      raise ValueError(f"scenes must share metric, grid_size, token_grid, num_candidates and "
+                       f"num_samples: scenes[0] has {infos[0]['statics']}, scenes[{s}] "
+                       f"has {info['statics']}")
+  width = max(len(info["mask"]) for info in infos)
+  mask = np.zeros((len(infos), width), bool)
+  for s, info in enumerate(infos):
+    mask[s, :len(info["mask"])] = info["mask"]
+  boxes = [info["boxes"] for info in infos if info["boxes"] is not None]
+  return _SceneLayout(object_mask=mask, num_boxes=max(boxes) if boxes else None,
+                      starts=np.asarray([info["starts"] for info in infos], np.int32),
+                      digests=[info["digest"] for info in infos])
+
+
+def _check_processes_agree(fingerprint: str, num_devices: int) -> None:
+  """Every process runs the same sweep on as many devices (one gather; nothing for one)."""
+  seen = processes.allgather_json([fingerprint, num_devices])
+  if any(entry != seen[0] for entry in seen):
+    raise ValueError(
+        f"the {len(seen)} processes do not run the same sweep (grid, planners, seeds, options "
+        f"or local device count differ; devices per process: {[e[1] for e in seen]}): run "
+        "the same command with the same devices in every process")
+
+
+def _occluder_bounds(object_mask: np.ndarray, num_tokens: int,
+                     max_occupied) -> tuple[int, int | None]:
+  """The depth buffer's bound and, for ``"auto"``, the full bound to fall back to.
+
+  ``object_mask``: [S, O] the real objects of every scene of the sweep.
+  """
+  most_objects = int(object_mask.sum(axis=1).max())
+  full_bound = most_objects * num_tokens
   if max_occupied is None:
     return full_bound, None
   if max_occupied == "auto":
-    per_object = -(-int(AUTO_OCCLUDER_SHARE * stacked.num_tokens) // 64) * 64
-    bound = min(full_bound, per_object * int(object_mask.sum(axis=1).max()))
+    per_object = -(-int(AUTO_OCCLUDER_SHARE * num_tokens) // 64) * 64
+    bound = min(full_bound, per_object * most_objects)
     return bound, (full_bound if bound < full_bound else None)
   if isinstance(max_occupied, bool) or not isinstance(max_occupied, (int, np.integer)) \
       or max_occupied < 1:
@@ -451,14 +582,18 @@ def _occluder_bounds(stacked: SceneArrays, max_occupied) -> tuple[int, int | Non
 
 
 class _EpisodePlan(NamedTuple):
-  """Which episodes run in which chunk. E episodes per planner, K seeds, S scenes."""
+  """Which episodes this process runs in which chunk. E episodes per planner (all
+  processes), E_i of them this process's, L = the largest E_i, K seeds, S scenes."""
 
   config_index: np.ndarray  # [E] int32
-  scene_index: np.ndarray  # [E] int32
+  scene_index: np.ndarray  # [E] int32 global scene of each episode
   seed_index: np.ndarray  # [E] int32
   starts: np.ndarray  # [S, K] int32 initial views
   keys: np.ndarray  # [K, 2] PRNG keys
-  chunk: int  # episodes per compiled call (a multiple of the device count)
+  shard: np.ndarray  # [E_i] this process's episodes (process_episodes)
+  shard_size: int  # L: the results of every process are padded to L episodes
+  local_scene: np.ndarray  # [S] int32 index of each scene in this process's stack, or -1
+  chunk: int  # episodes per compiled call (a multiple of the local device count)
   chunks_per_planner: int
   metrics_batch: int  # reconstructions per call of the metrics program
   total_chunks: int
@@ -467,28 +602,36 @@ class _EpisodePlan(NamedTuple):
   def num_episodes(self) -> int:
     return self.config_index.size
 
+  def chunk_episodes(self, j: int) -> int:
+    """The real episodes of this process in its chunk ``j`` of a planner."""
+    return int(np.clip(self.shard.size - j * self.chunk, 0, self.chunk))
 
-def _episode_plan(stacked, configs, seeds, num_planners, chunk_size, num_devices):
-  """The (configuration, scene, seed) episodes in C order, and their chunks."""
-  num_configs, num_scenes = configs.batch_shape[0], np.asarray(stacked.real_objects).shape[0]
-  starts = np.asarray([[initial_view(scene_at(stacked, s), seed) for seed in seeds]
-                       for s in range(num_scenes)], np.int32)  # [S, K]
+
+def _episode_plan(num_configs, layout: _SceneLayout, seeds, shard, own, num_planners,
+                  chunk_size, num_devices) -> _EpisodePlan:
+  """The (configuration, scene, seed) episodes in C order, this process's shard, its chunks."""
+  num_scenes = layout.starts.shape[0]
   keys = np.stack([np.asarray(jax.random.PRNGKey(seed)) for seed in seeds])  # [K, 2]
   grid = np.meshgrid(np.arange(num_configs), np.arange(num_scenes), np.arange(len(seeds)),
                      indexing="ij")
   config_index, scene_index, seed_index = (g.reshape(-1).astype(np.int32) for g in grid)
-  chunk = min(int(chunk_size), config_index.size)
+  count = jax.process_count()
+  shard_size = -(-config_index.size // count)
+  chunk = min(int(chunk_size), shard_size)
   chunk = -(-chunk // num_devices) * num_devices
-  chunks_per_planner = -(-config_index.size // chunk)
+  chunks_per_planner = -(-shard_size // chunk)
+  local_scene = np.full(num_scenes, -1, np.int32)
+  local_scene[own] = np.arange(len(own))
   return _EpisodePlan(
       config_index=config_index, scene_index=scene_index, seed_index=seed_index,
-      starts=starts, keys=keys, chunk=chunk, chunks_per_planner=chunks_per_planner,
+      starts=layout.starts, keys=keys, shard=shard, shard_size=shard_size,
+      local_scene=local_scene, chunk=chunk, chunks_per_planner=chunks_per_planner,
       metrics_batch=min(chunk, -(-METRICS_BATCH // num_devices) * num_devices),
       total_chunks=chunks_per_planner * num_planners)
 
 
 def _empty_results(configs, num_planners, num_episodes, stacked, keep_memory) -> dict:
-  """The result arrays [P, E, ...] a sweep fills (and checkpoints), zeros."""
+  """The result arrays [P, L, ...] this process fills (and checkpoints), zeros."""
   # A stacked SceneArrays: every leaf has a leading scene axis, [S, O] object mask.
   num_objects, num_tokens = np.shape(stacked.real_objects)[1], stacked.num_tokens
   budget, depth = configs.budget, configs.memory_depth
@@ -502,28 +645,31 @@ def _empty_results(configs, num_planners, num_episodes, stacked, keep_memory) ->
           for name, (shape, dtype) in shapes.items()}
 
 
-def _open_checkpoint(checkpoint_dir, stacked, configs, planners, seeds, options,
+def _open_checkpoint(checkpoint_dir, fingerprint, configs, planners, seeds,
                      plan: _EpisodePlan, results, resume, max_to_keep, scene_names, progress):
-  """The checkpoint store, the chunks already done and the results restored from it."""
+  """The checkpoint store, the chunks already done and this process's results restored."""
   num_scenes = plan.starts.shape[0]
   description = dict(planners=list(planners), seeds=list(seeds),
                      configs=configs.batch_shape[0],
                      scenes=list(scene_names) if scene_names is not None else num_scenes,
-                     chunk=plan.chunk, episodes=plan.num_episodes)
-  store = checkpoint_lib.SweepCheckpoint(
-      checkpoint_dir, fingerprint=_fingerprint(stacked, configs, planners, seeds, options),
-      description=description, max_to_keep=max_to_keep)
+                     chunk=plan.chunk, episodes=plan.num_episodes,
+                     processes=jax.process_count())
+  store = checkpoint_lib.SweepCheckpoint(checkpoint_dir, fingerprint=fingerprint,
+                                         description=description, max_to_keep=max_to_keep)
   if store.steps() and not resume:
     store.close()
     raise ValueError(f"checkpoint_dir {store.directory} already holds checkpoints "
                      f"{store.steps()}: pass resume=True or choose an empty directory")
-  restored = store.restore_latest(results) if resume else None
+  try:
+    restored = store.restore_latest(results) if resume else None
+  except ValueError:
+    store.close()
+    raise
   if restored is None:
     return store, 0, results
   completed, results = restored
   if progress is not None:
-    chunk, per_planner = plan.chunk, plan.chunks_per_planner
-    progress(sum(min(chunk, plan.num_episodes - (step % per_planner) * chunk)
+    progress(sum(plan.chunk_episodes(step % plan.chunks_per_planner)
                  for step in range(completed)))
   return store, completed, results
 
@@ -531,7 +677,7 @@ def _open_checkpoint(checkpoint_dir, stacked, configs, planners, seeds, options,
 def _run_chunk(step: int, mesh, on_mesh, plan: _EpisodePlan, planners, results, *,
                max_occupied, fallback_bound, method, keep_memory,
                max_points) -> tuple[int, int]:
-  """Plays chunk ``step`` and writes its views and metrics into ``results``.
+  """Plays this process's chunk ``step`` and writes its views and metrics into ``results``.
 
   Returns:
     ``(reran, episodes)``: 1 when ``max_occupied="auto"`` had to rerun the chunk
@@ -539,13 +685,18 @@ def _run_chunk(step: int, mesh, on_mesh, plan: _EpisodePlan, planners, results, 
   """
   stacked_on_mesh, configs_on_mesh = on_mesh
   p, j = divmod(step, plan.chunks_per_planner)
-  episodes = np.arange(j * plan.chunk, (j + 1) * plan.chunk)
-  real = episodes < plan.num_episodes
-  episodes = np.where(real, episodes, 0)
+  positions = np.arange(j * plan.chunk, (j + 1) * plan.chunk)  # into this process's shard
+  real = positions < plan.shard.size
+  if not real.any():  # a shorter shard: nothing left to play in this chunk
+    return 0, 0
+  positions = np.where(real, positions, 0)
+  episodes = plan.shard[positions]
   batch = PartitionSpec(BATCH_AXIS)
-  scenes, seeds = plan.scene_index[episodes], plan.seed_index[episodes]
+  seeds = plan.seed_index[episodes]
+  starts = plan.starts[plan.scene_index[episodes], seeds]
+  scenes = plan.local_scene[plan.scene_index[episodes]]
   inputs = (stacked_on_mesh, configs_on_mesh, _put(mesh, plan.config_index[episodes], batch),
-            _put(mesh, scenes, batch), _put(mesh, plan.starts[scenes, seeds], batch),
+            _put(mesh, scenes, batch), _put(mesh, starts, batch),
             _put(mesh, plan.keys[seeds], batch))
   out = _get(_compiled_plan(mesh, planners[p], max_occupied, method, keep_memory)(*inputs))
   reran = 0
@@ -558,8 +709,24 @@ def _run_chunk(step: int, mesh, on_mesh, plan: _EpisodePlan, planners, results, 
                             plan.metrics_batch))
   for name in results:
     values = out[name]
-    results[name][p, episodes[real]] = values if name in _METRIC_NAMES else values[real]
+    results[name][p, positions[real]] = values if name in _METRIC_NAMES else values[real]
   return reran, int(real.sum())
+
+
+def _gather_results(results: dict, fallback_chunks: int, plan: _EpisodePlan):
+  """The [P, E, ...] results of all processes (one gather) and their fallback chunks."""
+  gathered = processes.allgather_arrays(
+      dict(results, fallback_chunks=np.asarray([fallback_chunks], np.int32)))
+  count = gathered["fallback_chunks"].shape[0]
+  num_scenes, num_seeds = plan.starts.shape
+  num_configs = plan.num_episodes // (num_scenes * num_seeds)
+  merged = {}
+  for name, value in results.items():
+    merged[name] = np.zeros((value.shape[0], plan.num_episodes) + value.shape[2:], value.dtype)
+    for index in range(count):
+      episodes = process_episodes(num_configs, num_scenes, num_seeds, count, index)
+      merged[name][:, episodes] = gathered[name][index][:, :episodes.size]
+  return merged, int(gathered["fallback_chunks"].sum())
 
 
 def _result(results, planners, seeds, starts, object_mask, grid,
