@@ -27,6 +27,16 @@ Bad arguments and unreadable or degenerate meshes exit with code 2 and one
 message, before anything is written. Every argument (the grid values
 against the planner configuration's checks, and every given mesh) is
 checked before the first scene is built.
+
+Several processes (``--coordinator HOST:PORT --num-processes N --process-id
+I``, or the environment: ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` /
+``JAX_PROCESS_ID``, SLURM, Open MPI; :mod:`matisse_jax.sim.processes`) run
+the same command: each builds only the scenes of its share of the episodes
+(:func:`matisse_jax.sim.sweep.process_scenes`), the results are gathered
+once, and process 0 alone shows progress and writes the JSON, the table and
+the PNG. When another process stops, a process exits with code 1 and one
+message (or JAX's heartbeat ends it); ``--resume`` then continues from the
+last checkpoint that every process completed.
 """
 
 from __future__ import annotations
@@ -44,6 +54,8 @@ import numpy as np
 from matisse_jax.app.evaluation import STAND_IN
 from matisse_jax.sim.io import atomic_write_all
 from matisse_jax.episode import PLANNERS
+from matisse_jax.sim import checkpoint as checkpoint_lib
+from matisse_jax.sim import processes
 from matisse_jax.sim import sweep as sweep_lib
 from matisse_jax.sim.scene import SETTINGS
 
@@ -98,6 +110,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "run_episode); default: max_occupied='auto', a smaller buffer with "
                            "an exact fallback (see matisse_jax.sim.sweep.sweep)")
   parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+  group = parser.add_argument_group(
+      "several processes", "the same command in every process; default: the process group "
+      "of the environment (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID; "
+      "SLURM; Open MPI), else one process")
+  group.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                     help="address of process 0's coordinator")
+  group.add_argument("--num-processes", type=int, default=None, metavar="N",
+                     help="number of processes")
+  group.add_argument("--process-id", type=int, default=None, metavar="I",
+                     help="this process, in [0, N)")
+  group.add_argument("--heartbeat-timeout", type=int,
+                     default=processes.DEFAULT_HEARTBEAT_TIMEOUT, metavar="SECONDS",
+                     help="a process that hears nothing from another for this long stops "
+                          "(JAX's heartbeat; default %(default)s)")
 
 
 def _parse_grid(items) -> dict[str, list[float]]:
@@ -350,35 +376,79 @@ def _write_outputs(payload, json_path: Path) -> Path:
 
 
 def run(args) -> int:
-  """Runs ``matisse sweep`` from parsed arguments; returns the exit code (2: bad input)."""
+  """Runs ``matisse sweep`` from parsed arguments; returns the exit code (2: bad input).
+
+  In a group of several processes, a process whose peer stopped prints one
+  message and ends at once with code 1 (``os._exit``: JAX's shutdown would
+  wait for the lost process).
+  """
   try:
     return _run(args)
   except UsageError as error:
     print(f"matisse sweep: error: {error}", file=sys.stderr)
     return 2
+  except processes.ProcessGroupError as error:
+    print(f"matisse sweep: error: {error}; the checkpoint keeps the last chunk that every "
+          "process saved: start every process again with --resume", file=sys.stderr)
+    import jax  # noqa: PLC0415
+
+    if jax.distributed.is_initialized():
+      sys.stdout.flush()
+      sys.stderr.flush()
+      os._exit(1)
+    return 1
+
+
+def _join_group(args) -> tuple[int, int]:
+  """Joins the process group of the arguments or the environment: ``(process, count)``."""
+  if args.heartbeat_timeout < 1:
+    raise UsageError(f"--heartbeat-timeout must be >= 1, got {args.heartbeat_timeout}")
+  try:
+    group = processes.process_group(args.coordinator, args.num_processes, args.process_id)
+  except ValueError as error:
+    raise UsageError(str(error)) from None
+  if group is None:
+    return 0, 1
+  processes.initialize(group, heartbeat_timeout=args.heartbeat_timeout)
+  return group.process_id, group.num_processes
 
 
 def _run(args) -> int:
+  process, count = _join_group(args)  # before any JAX computation
   grid, planners, seeds, specs = _check_args(args)
   from tqdm import tqdm  # noqa: PLC0415
 
   from matisse_jax.config import planner_config  # noqa: PLC0415
 
-  def progress(items, desc):
-    return tqdm(items, desc=desc, disable=args.no_progress, file=sys.stderr)
+  quiet = args.no_progress or process != 0
 
+  def progress(items, desc):
+    return tqdm(items, desc=desc, disable=quiet, file=sys.stderr)
+
+  num_configs = math.prod(len(values) for values in grid.values())
+  try:
+    own = sweep_lib.process_scenes(num_configs, len(specs), len(seeds), count, process)
+    if args.resume:  # before the scenes are built
+      checkpoint_lib.check_process_count(args.checkpoint)
+  except ValueError as error:
+    raise UsageError(str(error)) from None
   if not args.no_compile_cache:
     sweep_lib.enable_compilation_cache(args.compile_cache)
-  names, arrays = _build_scenes(specs, args.samples, progress)
-  first = arrays[0]
+  names = [name for name, _ in specs]
+  _, built = _build_scenes([specs[s] for s in own], args.samples, progress)
+  arrays = [None] * len(specs)
+  for s, scene in zip(own, built):
+    arrays[s] = scene
   try:
-    base = planner_config(ell=float(first.ell), budget=args.budget,
+    base = planner_config(ell=float(built[0].ell), budget=args.budget,
                           horizon=args.horizon)
     configs, points = sweep_lib.config_grid(base, **grid)
   except ValueError as error:
     raise UsageError(f"--grid: {error}") from None
-  episodes = len(planners) * len(points) * len(names) * len(seeds)
-  bar = tqdm(total=episodes, desc="episodes", disable=args.no_progress, file=sys.stderr)
+  episodes = len(planners) * len(sweep_lib.process_episodes(num_configs, len(specs), len(seeds),
+                                                            count, process))
+  desc = "episodes" if count == 1 else f"episodes of process {process} (of {count})"
+  bar = tqdm(total=episodes, desc=desc, disable=quiet, file=sys.stderr)
   try:
     result = sweep_lib.sweep(arrays, configs, planners=planners, seeds=seeds,
                              chunk_size=args.chunk_size, checkpoint_dir=args.checkpoint,
@@ -389,6 +459,8 @@ def _run(args) -> int:
     raise UsageError(str(error)) from None
   finally:
     bar.close()
+  if process != 0:
+    return 0
   payload = _payload(args, names, points, grid, result)
   json_path = Path(args.json)
   png_path = _write_outputs(payload, json_path)

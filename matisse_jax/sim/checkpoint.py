@@ -110,6 +110,36 @@ class SweepCheckpoint:
     """The complete saved steps, oldest first."""
     return sorted(self._manager.all_steps())
 
+  def _latest_meta(self):
+    """``(step, path, metadata)`` of the latest complete step, or None."""
+    step = self._manager.latest_step()
+    if step is None:
+      return None
+    where = self.directory / str(step)
+    try:
+      meta = self._manager.restore(
+          step, args=self._ocp.args.Composite(meta=self._ocp.args.JsonRestore()))
+      return step, where, dict(meta.meta)
+    except Exception as error:  # orbax and tensorstore raise many kinds
+      raise ValueError(f"checkpoint {where} is corrupt: its metadata cannot be read "
+                       f"({type(error).__name__}: {error})") from error
+
+  @staticmethod
+  def _check_process_count(where, meta) -> None:
+    saved_by, count = int(meta.get("processes", 1)), jax.process_count()
+    if saved_by != count:
+      raise ProcessCountError(
+          f"checkpoint {where} was saved by {saved_by} process(es) and this sweep runs "
+          f"{count}: a sweep resumes only with the process count that saved it; resume with "
+          f"{saved_by} process(es) or start over in an empty checkpoint directory")
+
+  def check_process_count(self) -> None:
+    """Raises :class:`ProcessCountError` when the latest step was saved by another
+    number of processes (nothing to check without a step)."""
+    latest = self._latest_meta()
+    if latest is not None:
+      self._check_process_count(latest[1], latest[2])
+
   def restore_latest(self, template: Mapping[str, np.ndarray]):
     """The latest complete state of this process's shard, checked against this sweep.
 
@@ -126,22 +156,11 @@ class SweepCheckpoint:
         read, or its arrays do not match their digest.
     """
     ocp = self._ocp
-    step = self._manager.latest_step()
-    if step is None:
+    latest = self._latest_meta()
+    if latest is None:
       return None
-    where = self.directory / str(step)
-    try:
-      meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
-      meta = dict(meta.meta)
-    except Exception as error:  # orbax and tensorstore raise many kinds
-      raise ValueError(f"checkpoint {where} is corrupt: its metadata cannot be read "
-                       f"({type(error).__name__}: {error})") from error
-    saved_by, count = int(meta.get("processes", 1)), jax.process_count()
-    if saved_by != count:
-      raise ProcessCountError(
-          f"checkpoint {where} was saved by {saved_by} process(es) and this sweep runs "
-          f"{count}: a sweep resumes only with the process count that saved it; resume with "
-          f"{saved_by} process(es) or start over in an empty checkpoint directory")
+    step, where, meta = latest
+    self._check_process_count(where, meta)
     if meta.get("fingerprint") != self.fingerprint:
       raise ValueError(
           f"checkpoint {where} belongs to another sweep (different grid, scenes, planners, "
@@ -165,7 +184,7 @@ class SweepCheckpoint:
         raise ValueError(f"checkpoint {where} is corrupt: array {name!r} is missing or has "
                          f"the wrong shape or dtype")
     digests = meta.get("digests") or []
-    if len(digests) != count or array_digest(arrays) != digests[jax.process_index()]:
+    if len(digests) != jax.process_count() or array_digest(arrays) != digests[jax.process_index()]:
       raise ValueError(f"checkpoint {where} is corrupt: its arrays do not match their digest")
     completed = meta.get("completed_chunks")
     if completed != step:
@@ -202,3 +221,17 @@ class SweepCheckpoint:
     with processes.collective("closing the checkpoint"):
       self._manager.wait_until_finished()
       self._manager.close()
+
+
+def check_process_count(directory) -> None:
+  """Raises :class:`ProcessCountError` when ``directory``'s latest step was saved by
+  another number of processes than this run has (a cheap check before a resumed
+  sweep builds its scenes; nothing happens when the directory does not exist or
+  holds no step)."""
+  if not Path(directory).is_dir():
+    return
+  store = SweepCheckpoint(directory, fingerprint="", description={})
+  try:
+    store.check_process_count()
+  finally:
+    store.close()
