@@ -18,13 +18,16 @@ that runs as one ``jit``-compiled, ``vmap``-ed program:
   batched switch becomes a select), so one call per planner costs less.
 * **Seeds** pick the initial view (:func:`initial_view`) and the key of the
   ``"random"`` planner (``jax.random.PRNGKey(seed)``).
-* **Sharding**: the batch axis is split over a ``jax.sharding.Mesh`` of all
-  devices (``shard_map``; the stacked scenes and configurations are
-  replicated); every device runs the same per-episode program, so the
-  results equal a single-device run. On several hosts, call
-  ``jax.distributed.initialize()`` in every process first: ``jax.devices()``
-  is then the global device list, the mesh spans all hosts and the results
-  are gathered to every process.
+* **Sharding**: the batch axis is split over a ``jax.sharding.Mesh`` of this
+  process's devices (``shard_map``; the stacked scenes and configurations
+  are replicated); every device runs the same per-episode program, so the
+  results equal a single-device run.
+* **Processes**: in a group of N processes (``jax.distributed``; see
+  :mod:`matisse_jax.sim.processes`), each process plays its own contiguous
+  block of every planner's episodes (:func:`process_episodes`) on its own
+  devices and needs only the scenes of that block (:func:`process_scenes`);
+  the results are gathered to every process once, at the end. The results
+  equal a single-process run.
 * **Chunking**: the batch runs in chunks of ``chunk_size`` episodes (rounded
   up to a multiple of the device count; the last chunk is padded with
   repeats of episode 0, whose results are dropped). Memory grows with the
@@ -382,9 +385,11 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
   """Plays every (planner, configuration, scene, seed) episode; one compiled call per chunk.
 
   Args:
-    scenes: a sequence of unbatched :class:`~matisse_jax.sim.SceneArrays`
+    scenes: a sequence of S unbatched :class:`~matisse_jax.sim.SceneArrays`
       (stacked and padded here) or the output of
-      :func:`~matisse_jax.sim.batch.stack_scenes`.
+      :func:`~matisse_jax.sim.batch.stack_scenes`. With several processes,
+      the scenes not in this process's :func:`process_scenes` may be None
+      (every process must build the same others).
     configs: a :class:`~matisse_jax.PlannerConfig` with [C] float leaves (see
       :func:`config_grid`) or unbatched (C = 1).
     planners: names from :data:`~matisse_jax.episode.PLANNERS`; one compiled
@@ -393,9 +398,11 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
       keys ``"random"`` with ``jax.random.PRNGKey(k)``.
     chunk_size: episodes per compiled call (rounded up to a multiple of the
       device count, capped at the sweep's size). Memory grows with it.
-    devices: the devices of the mesh; default ``jax.devices()``.
+    devices: the devices of the mesh, this process's own; default
+      ``jax.local_devices()``.
     checkpoint_dir: directory saving the state after each chunk (see
-      :mod:`matisse_jax.sim.checkpoint`); None saves nothing.
+      :mod:`matisse_jax.sim.checkpoint`); None saves nothing. With several
+      processes, the same directory on a file system that all of them see.
     resume: continue from the last complete checkpoint in ``checkpoint_dir``
       (a fresh start when it holds none). Without it, a directory that
       already holds checkpoints is refused.
@@ -417,7 +424,14 @@ def sweep(scenes, configs: PlannerConfig, *, planners: Sequence[str] = ("matisse
       description.
 
   Returns:
-    A :class:`SweepResult`.
+    A :class:`SweepResult` (the same in every process).
+
+  Raises:
+    ValueError: bad input, or the processes do not run the same sweep.
+    checkpoint.ProcessCountError: ``resume`` with a checkpoint saved by
+      another number of processes.
+    processes.ProcessGroupError: a collective failed, most likely because
+      another process stopped.
   """
   scenes, configs, planners, seeds = _check_sweep(scenes, configs, planners, seeds, method,
                                                   chunk_size, resume, checkpoint_dir)
