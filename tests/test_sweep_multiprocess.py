@@ -29,9 +29,12 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from matisse_jax.app import sweep_command
+from matisse_jax.sim import processes
+from matisse_jax.sim import sweep as sweep_lib
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANNERS = ("matisse-g", "random")
@@ -192,3 +195,52 @@ def test_resuming_with_another_process_count_exits_2_with_one_message(runs, tmp_
   assert code == 2, err
   assert err.count("error") == 1 and "saved by 2 process" in err and "runs 1" in err, err
   assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("count", [1, 2, 3, 8])
+def test_the_processes_split_every_planner_s_episodes_scene_by_scene(count):
+  num_configs, num_scenes, num_seeds = 2, 4, 2
+  blocks = [sweep_lib.process_episodes(num_configs, num_scenes, num_seeds, count, i)
+            for i in range(count)]
+  assert sorted(np.concatenate(blocks).tolist()) == list(range(16))
+  assert max(b.size for b in blocks) - min(b.size for b in blocks) <= 1
+  for i, block in enumerate(blocks):
+    _, scenes, _ = np.unravel_index(block, (num_configs, num_scenes, num_seeds))
+    assert sweep_lib.process_scenes(num_configs, num_scenes, num_seeds, count, i) == \
+        sorted(set(scenes.tolist()))
+  with pytest.raises(ValueError, match="at most 16 processes"):
+    sweep_lib.process_episodes(num_configs, num_scenes, num_seeds, 17, 0)
+
+
+_SLURM = dict(SLURM_JOB_ID="7", SLURM_STEP_NODELIST="node[01-02]", SLURM_NTASKS="2",
+              SLURM_PROCID="1", SLURM_LOCALID="0")
+
+
+@pytest.mark.parametrize("arguments, environ, expected", [
+    (("h:1", 2, 1), {}, ("h:1", 2, 1, "arguments")),
+    (("h:1", 1, 0), {}, None),
+    ((None, None, None), {}, None),
+    ((None, None, None), dict(JAX_COORDINATOR_ADDRESS="10.0.0.1:1234", JAX_NUM_PROCESSES="3",
+                              JAX_PROCESS_ID="2"), ("10.0.0.1:1234", 3, 2, "JAX_* variables")),
+    ((None, None, None), _SLURM, (None, 2, 1, "SLURM")),
+    ((None, None, None), dict(OMPI_MCA_orte_hnp_uri="x", OMPI_COMM_WORLD_SIZE="4",
+                              OMPI_COMM_WORLD_RANK="3"), (None, 4, 3, "Open MPI")),
+    (("h:1", 2, 0), _SLURM, ("h:1", 2, 0, "arguments")),
+])
+def test_the_process_group_comes_from_arguments_then_variables_then_the_cluster(
+    arguments, environ, expected):
+  group = processes.process_group(*arguments, environ=environ)
+  assert (group if group is None else tuple(group)) == expected
+
+
+@pytest.mark.parametrize("arguments, environ, message", [
+    (("h:1", 2, None), {}, "go together"),
+    (("h", 2, 0), {}, "HOST:PORT"),
+    (("h:1", 2, 2), {}, r"--process-id must be in \[0, 2\)"),
+    ((None, None, None), dict(JAX_NUM_PROCESSES="2"), "set all of"),
+    ((None, None, None), dict(JAX_COORDINATOR_ADDRESS="h:1", JAX_NUM_PROCESSES="two",
+                              JAX_PROCESS_ID="0"), "must be ints"),
+])
+def test_a_malformed_process_group_is_refused_with_one_message(arguments, environ, message):
+  with pytest.raises(ValueError, match=message):
+    processes.process_group(*arguments, environ=environ)
