@@ -34,6 +34,14 @@ candidates N (cube grid 2^3, 3^3, 4^3), tokens Q (8^3, 16^3, with
 G = 4 T), the horizon L of Matisse-RH (1 to 4) and the number of objects O
 (tabletop scenes of 1 to 4 objects), each on a small batch.
 
+Processes (``--processes 1,2``, alone): one sweep (``--process-objects``
+objects x ``--process-configs`` alpha values, Matisse-G, chunks of
+``--process-chunk``) in 1, then 2, ... local processes of one CPU device
+each (``jax.distributed``, gloo; ``benchmarks/_sweep_worker.py``), in one
+run: episodes per second for each count and its ratio to the first, the
+compile time apart, the seconds of every checkpoint save (per chunk) and of
+the final gather (once per sweep); writes ``sweep_processes.json``.
+
 All numbers come from the geometric stand-in generator on this machine's
 CPU. Run: ``python -m benchmarks.sweep`` (writes
 ``benchmarks/results/sweep.json`` and ``sweep.png``).
@@ -279,6 +287,85 @@ def _plot(series, path):
   print(f"wrote {path}")
 
 
+def _free_port() -> int:
+  import socket  # noqa: PLC0415
+
+  with socket.socket() as sock:
+    sock.bind(("127.0.0.1", 0))
+    return sock.getsockname()[1]
+
+
+def _run_processes(count: int, spec: dict, tmp: str) -> list[dict]:
+  """Runs the sweep of ``spec`` in ``count`` local processes (1 CPU device each)."""
+  spec = dict(spec, processes=count, coordinator=f"127.0.0.1:{_free_port()}",
+              checkpoints=[os.path.join(tmp, f"{count}-{name}") for name in ("a", "b")])
+  spec_path = os.path.join(tmp, f"spec-{count}.json")
+  with open(spec_path, "w") as stream:
+    json.dump(spec, stream)
+  env = {k: v for k, v in os.environ.items()
+         if not k.startswith(("JAX_COORDINATOR", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID",
+                              "SLURM_", "OMPI_"))}
+  env.update(PYTHONPATH=os.getcwd(), JAX_PLATFORMS="cpu")
+  env.pop("XLA_FLAGS", None)
+  outs = [os.path.join(tmp, f"out-{count}-{i}.json") for i in range(count)]
+  group = [subprocess.Popen([sys.executable, "-m", "benchmarks._sweep_worker", spec_path,
+                             str(i), outs[i]], env=env) for i in range(count)]
+  codes = [process.wait() for process in group]
+  if any(codes):
+    raise RuntimeError(f"a process of the {count}-process sweep failed: exit codes {codes}")
+  return [json.loads(open(out).read()) for out in outs]
+
+
+def _processes(args):
+  """Episodes per second of one sweep in 1, 2, ... local processes, with the overheads."""
+  counts = [int(c) for c in args.processes.split(",")]
+  spec = dict(objects=args.process_objects, alphas=list(ALPHAS[:args.process_configs]),
+              budget=5, chunk=args.process_chunk, resolution=args.resolution,
+              grid_size=args.grid_size, token_grid=args.token_grid)
+  episodes = spec["objects"] * len(spec["alphas"])
+  records = [report("load average at start (1 min)", os.getloadavg()[0], "",
+                    note="other processes share this machine's 2 cores")]
+  rates, views = {}, {}
+  with tempfile.TemporaryDirectory() as tmp:
+    for count in counts:
+      workers = _run_processes(count, spec, tmp)
+      # The final gather makes every process wait for the slowest: process 0's wall time is
+      # the sweep's.
+      lead = workers[0]
+      chunks = max(w["chunks"] for w in workers)
+      rates[count] = episodes / lead["steady_s"]
+      views[count] = lead["views"]
+      saves = [s for w in workers for s in w["save_s"]]
+      gathers = [g for w in workers for g in w["gather_s"]]
+      records.append(report(f"processes={count}/episodes per s", rates[count], "episodes/s",
+                            episodes=episodes, steady_s=round(lead["steady_s"], 3),
+                            chunks_per_process=chunks, chunk_size=spec["chunk"],
+                            devices_per_process=1))
+      records.append(report(f"processes={count}/compile (first call - steady)",
+                            lead["first_call_s"] - lead["steady_s"], "s"))
+      records.append(report(f"processes={count}/checkpoint save per chunk",
+                            float(np.mean(saves)), "s",
+                            max_s=round(max(saves), 4),
+                            sweep_with_checkpoints_s=round(lead["checkpointed_s"], 3),
+                            extra_per_chunk_s=round(
+                                (lead["checkpointed_s"] - lead["steady_s"]) / chunks, 4),
+                            share_of_a_steady_chunk=round(
+                                float(np.mean(saves)) / (lead["steady_s"] / chunks), 3)))
+      records.append(report(f"processes={count}/gather per sweep", float(np.mean(gathers)),
+                            "s", per_chunk_s=round(float(np.mean(gathers)) / chunks, 6),
+                            share_of_the_sweep=round(float(np.mean(gathers)) / lead["steady_s"],
+                                                     4)))
+  for count in counts[1:]:
+    if views[count] != views[counts[0]]:
+      raise AssertionError(f"{count} processes chose other views than {counts[0]}")
+    records.append(report(f"ratio processes={count}/processes={counts[0]} (episodes per s)",
+                          rates[count] / rates[counts[0]], "x"))
+  write_results("sweep_processes", records, load_average=os.getloadavg(), planner="matisse-g",
+                sweep=spec, process_counts=counts,
+                note=("geometric stand-in generator; local processes of 1 CPU device each "
+                      "on one 2-core machine, gloo collectives; no cluster"))
+
+
 def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--resolution", type=int, default=128, help="image width and height")
@@ -298,7 +385,19 @@ def main(argv=None):
                       help="episodes timed in (d), the eager step loop")
   parser.add_argument("--step-loops-only", action="store_true",
                       help="only time (c) against (d) on --eager-episodes episodes")
+  parser.add_argument("--processes", default=None, metavar="N,M,...",
+                      help="only time one sweep in N, M, ... local processes (episodes per "
+                           "s, checkpoint and gather overhead); writes sweep_processes.json")
+  parser.add_argument("--process-objects", type=int, default=8,
+                      help="development objects of the --processes sweep")
+  parser.add_argument("--process-configs", type=int, default=4,
+                      help="alpha values of the --processes sweep")
+  parser.add_argument("--process-chunk", type=int, default=4,
+                      help="chunk size of the --processes sweep")
   args = parser.parse_args(argv)
+  if args.processes:
+    _processes(args)
+    return
   if args.step_loops_only:
     _step_loops_only(args)
     return
