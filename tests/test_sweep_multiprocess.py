@@ -9,14 +9,17 @@ test process:
 * process 1 of 2 (1 device each) is SIGKILLed after its first checkpoint:
   process 0 exits non-zero with one message, every checkpoint step left is
   complete or a temporary directory, and a 2-process ``--resume`` gives the
-  JSON of the 1-process run;
+  JSON of the 1-process run (this is the 2 processes x 1 device check: its
+  episodes were played by the killed run and the resumed one);
 * a 1-process ``--resume`` of that 2-process checkpoint exits with code 2
   and one message, writing nothing.
 
-The kill and resume runs use the random planner, which compiles in a third
-of Matisse-G's time (every process but process 0 compiles anew: JAX's
+The kill and resume runs use the random planner, which compiles faster
+than Matisse-G (every process but process 0 compiles anew: JAX's
 persistent cache is written by process 0 only and keyed by device); the
-assembly of the configuration axis is checked by the Matisse-G run.
+assembly of the configuration axis is checked by the Matisse-G run. The
+process group itself (arguments, variables, SLURM, Open MPI) and the split
+of the episodes are checked in this process.
 """
 
 import json
@@ -46,6 +49,14 @@ STEPS = 4  # chunks per process with 1 device each: 8 episodes / 2 processes / c
 TIMEOUT = 240  # seconds for one run of the processes (compiling on a loaded 2-core machine)
 _GROUP_VARIABLES = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID",
                     "SLURM_JOB_ID", "OMPI_MCA_orte_hnp_uri")
+
+
+def _in_this_process(argv) -> int:
+  """``matisse sweep`` in this process, as one process whatever the environment says."""
+  with pytest.MonkeyPatch.context() as patch:
+    for name in _GROUP_VARIABLES:
+      patch.delenv(name, raising=False)
+    return sweep_command.main(argv)
 
 
 def _free_port() -> int:
@@ -146,8 +157,8 @@ def runs(tmp_path_factory):
   reference = base / "reference"
   reference.mkdir()
   try:
-    code = sweep_command.main([*SWEEP, "--planners", ",".join(PLANNERS),
-                               "--no-compile-cache", "--json", str(reference / "out.json")])
+    code = _in_this_process([*SWEEP, "--planners", ",".join(PLANNERS),
+                             "--no-compile-cache", "--json", str(reference / "out.json")])
     assert code == 0
     assert _wait(sharded_group, sharded) == [0, 0], _errors(sharded)
   finally:
@@ -188,9 +199,9 @@ def test_a_killed_process_stops_the_other_and_resume_equals_an_uninterrupted_run
 
 
 def test_resuming_with_another_process_count_exits_2_with_one_message(runs, tmp_path, capsys):
-  code = sweep_command.main([*SWEEP, "--planners", PLANNERS[1], "--no-compile-cache", "--json",
-                             str(tmp_path / "out.json"), "--checkpoint", str(runs["checkpoint"]),
-                             "--resume"])
+  code = _in_this_process([*SWEEP, "--planners", PLANNERS[1], "--no-compile-cache", "--json",
+                           str(tmp_path / "out.json"), "--checkpoint", str(runs["checkpoint"]),
+                           "--resume"])
   err = capsys.readouterr().err
   assert code == 2, err
   assert err.count("error") == 1 and "saved by 2 process" in err and "runs 1" in err, err
