@@ -73,13 +73,14 @@ def _env(devices: int) -> dict:
   return env
 
 
-def _start(directory: Path, cache: Path, *extra, processes=2, devices=1):
+def _start(directory: Path, cache: Path, *extra, processes=2, devices=1, progress=False):
   """Starts the processes of one sweep; their output goes to files in ``directory``."""
   directory.mkdir(parents=True, exist_ok=True)
   group = []
   port = _free_port()
+  sweep = [arg for arg in SWEEP if arg != "--no-progress"] if progress else SWEEP
   for index in range(processes):
-    argv = [sys.executable, "-m", "matisse_jax.app.sweep_command", *SWEEP, "--compile-cache",
+    argv = [sys.executable, "-m", "matisse_jax.app.sweep_command", *sweep, "--compile-cache",
             str(cache), "--json", str(directory / "out.json"), *extra]
     if processes > 1:
       argv += ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes),
@@ -149,7 +150,7 @@ def runs(tmp_path_factory):
   base = tmp_path_factory.mktemp("multiprocess")
   cache = base / "cache"
   sharded = base / "sharded"
-  sharded_group = _start(sharded, cache, "--planners", PLANNERS[0], devices=2)
+  sharded_group = _start(sharded, cache, "--planners", PLANNERS[0], devices=2, progress=True)
   record = {}
   faults = threading.Thread(target=_kill_and_resume, args=(base, cache, record))
   faults.start()
@@ -173,9 +174,11 @@ def test_two_processes_with_two_devices_each_equal_one_process(runs):
   assert len(expected["runs"]) == 8 and len({str(r["views"]) for r in expected["runs"]}) > 1
   assert _runs(sharded / "out.json", PLANNERS[0]) == expected
   assert (sharded / "out.png").is_file()
-  # Process 0 alone writes and prints the table.
+  # Process 0 alone writes, prints the table and shows progress bars.
   assert "wrote" in (sharded / "0.out").read_text()
   assert "wrote" not in (sharded / "1.out").read_text()
+  assert "episodes of process 0 (of 2)" in (sharded / "0.err").read_text()
+  assert "%|" not in (sharded / "1.err").read_text()
 
 
 def test_a_killed_process_stops_the_other_and_resume_equals_an_uninterrupted_run(runs):
