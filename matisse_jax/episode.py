@@ -106,12 +106,13 @@ class EpisodeResult:
 
 
 def observe_precomputed(state: planning.PlannerState, arrays: SceneArrays, view, *, tau_occ,
-                        occluders=0) -> planning.PlannerState:
+                        occluders=0, freezable=None) -> planning.PlannerState:
   """:func:`~matisse_jax.observe` with candidate ``view``'s precomputed evidence and carving."""
   index = jnp.maximum(view, 0)
   return planning.observe(state, view, arrays.evidence[index],
                           carve(state.occupancy, arrays.free_bits[index]),
-                          pose=arrays.positions[index], tau_occ=tau_occ, occluders=occluders)
+                          pose=arrays.positions[index], tau_occ=tau_occ, occluders=occluders,
+                          freezable=freezable)
 
 
 def _result(state: planning.PlannerState) -> EpisodeResult:

@@ -233,7 +233,7 @@ def update_active(active, deltas, updated, *, tau_occ, has_previous) -> jax.Arra
 
 
 def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
-            occluders=0) -> PlannerState:
+            occluders=0, freezable=None) -> PlannerState:
   """The state after acquiring ``view``: memory, reconstruction, termination.
 
   The view updates the active objects only: their memories take the view's
@@ -252,6 +252,10 @@ def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
     tau_occ: scalar occupancy-stability threshold.
     occluders: [] int the depth buffer's occluder count of the planning step
       that chose the view (its running maximum is kept).
+    freezable: [O] bool the objects the termination test may freeze, or None
+      (every object). The view still updates every active object; the
+      multi-group episode (:func:`~matisse_jax.run_grouped_episode`) freezes
+      only the objects of the group being reconstructed.
 
   Returns:
     The next :class:`PlannerState`.
@@ -271,7 +275,9 @@ def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
   has_previous = state.step > 0
   delta = jnp.where(update & has_previous,
                     termination._occupancy_change(state.occupancy, occupancy, batch_dims=1), 0.0)
-  active = update_active(state.active, delta, update, tau_occ=tau_occ, has_previous=has_previous)
+  testable = update if freezable is None else update & jnp.asarray(freezable, bool)
+  active = update_active(state.active, delta, testable, tau_occ=tau_occ,
+                         has_previous=has_previous)
   step = state.step + take.astype(jnp.int32)
   row = jnp.minimum(state.step, state.budget - 1)
 
