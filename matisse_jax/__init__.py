@@ -31,6 +31,13 @@ from matisse_jax.config import PlannerConfig
 from matisse_jax.config import planner_config
 from matisse_jax.episode import EpisodeResult
 from matisse_jax.episode import run_episode
+from matisse_jax.grouping import GroupedEpisodeResult
+from matisse_jax.grouping import group_center
+from matisse_jax.grouping import group_deadlines
+from matisse_jax.grouping import group_objects
+from matisse_jax.grouping import group_view
+from matisse_jax.grouping import next_group
+from matisse_jax.grouping import run_grouped_episode
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.memory import accumulated_evidence
 from matisse_jax.memory import fuse_features
@@ -112,6 +119,7 @@ __all__ = (
     "Camera",
     "EpisodeResult",
     "EvidenceMemory",
+    "GroupedEpisodeResult",
     "PLANNERS",
     "Planner",
     "PlannerConfig",
@@ -135,6 +143,10 @@ __all__ = (
     "exposed_tokens",
     "fuse_features",
     "greedy_select",
+    "group_center",
+    "group_deadlines",
+    "group_objects",
+    "group_view",
     "init_state",
     "is_stable",
     "look_at",
@@ -142,6 +154,7 @@ __all__ = (
     "memory_init",
     "memory_update",
     "memory_vote",
+    "next_group",
     "observe",
     "observed_tokens",
     "occupancy_change",
@@ -155,6 +168,7 @@ __all__ = (
     "refine_view",
     "register_planner",
     "run_episode",
+    "run_grouped_episode",
     "scene_gains",
     "scene_information_gain",
     "select_view",
