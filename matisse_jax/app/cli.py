@@ -32,6 +32,7 @@ from pathlib import Path
 
 from matisse_jax.app import demo as demo_lib
 from matisse_jax.app import evaluation
+from matisse_jax.app import robot
 from matisse_jax.app import sweep_command
 
 GENERATORS = ("geometric", "torch-reference", "trained", "sam3d")
@@ -57,7 +58,10 @@ def _add_demo(commands) -> None:
 
 def _add_evaluate(commands) -> None:
   evaluate = commands.add_parser("evaluate", help="planners x scenes x seeds to a JSON")
-  evaluate.add_argument("--setting", choices=evaluation.SETTINGS, default="object")
+  evaluate.add_argument("--setting", choices=evaluation.SETTINGS + (robot.SETTING,),
+                        default="object",
+                        help="robot: many objects reconstructed group by group, grouping on "
+                             "and off (docs/robot.md)")
   evaluate.add_argument("--generator", choices=EVALUATION_GENERATORS, default="geometric",
                         help="geometric stand-in (default), or the trained generator in the "
                              "loop (every setting; needs the torch extra)")
@@ -71,7 +75,8 @@ def _add_evaluate(commands) -> None:
   evaluate.add_argument("--planners", default="all", help="comma-separated planners, or all")
   evaluate.add_argument("--seeds", default="0", help="comma-separated seeds (initial view, "
                                                      "random draws)")
-  evaluate.add_argument("--budget", type=int, default=5, help="views per episode")
+  evaluate.add_argument("--budget", type=int, default=None,
+                        help="views per episode (default 5; robot: 19 for all groups)")
   evaluate.add_argument("--tau-occ", type=float, default=None, metavar="TAU",
                         help="termination threshold (default 0.1; 0: termination off, every "
                              "episode spends the whole budget)")
@@ -166,6 +171,9 @@ def _run_sam3d_demo(args) -> int:
 
 
 def _run_evaluate(args) -> int:
+  if args.setting == robot.SETTING:
+    return robot.run(args)
+  args.budget = 5 if args.budget is None else args.budget
   planners = evaluation.parse_planners(args.planners)
   seeds = evaluation.parse_seeds(args.seeds)
   if args.budget < 1:
