@@ -185,6 +185,22 @@ def test_the_scene_driver_runs_every_object_and_freezes_them_one_by_one(small_ge
   assert all(np.isfinite(v) for v in record["metrics"].values())
 
 
+def test_the_scene_driver_plays_groups_in_sequence_and_freezes_only_the_current_group(
+    small_generator):
+  scene, arrays = tabletop_case()
+  groups = dict(object_groups=np.array([0, 1]), candidate_groups=np.array([0] * 5 + [1] * 5))
+  run = functools.partial(learned.plan_scene, scene, arrays, small_generator, planner="random",
+                          first=2, key=jax.random.PRNGKey(0), **groups)
+  fixed = run(mj.planner_config(tau_occ=0.0, budget=5))
+  # The shares of 5 views by group size (3 then 2), each view among its group's candidates.
+  assert fixed["view_groups"] == [0, 0, 0, 1, 1] and fixed["updated"].all()
+  assert groups["candidate_groups"][fixed["views"]].tolist() == fixed["view_groups"]
+  # Object 1 cannot freeze during group 0; it freezes at group 1's first view.
+  frozen = run(mj.planner_config(tau_occ=1e6, budget=5))
+  assert frozen["stop_reason"] == "stable" and frozen["view_groups"] == [0, 0, 1]
+  assert frozen["updated"].tolist() == [[True, True], [True, True], [False, True]]
+
+
 def _ray_features_numpy(views, grid):
   """Straightforward per-view reference of LearnedGenerator.cell_ray_features."""
   axis = (np.arange(grid) + 0.5) / grid - 0.5

@@ -32,6 +32,7 @@ import numpy as np
 from matisse_jax import _checks
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import PLANNERS
+from matisse_jax.grouping import group_deadlines, group_view, next_group
 from matisse_jax.memory import memory_init, memory_update
 from matisse_jax.planning import evidential_token_uncertainty, init_state, select_view
 from matisse_jax.planning import token_occupancy
@@ -145,6 +146,20 @@ def _select(planner: str):
   return jax.jit(select)
 
 
+@functools.lru_cache(maxsize=None)
+def _select_in_group(planner: str):
+  """The grouped episode's step (:func:`~matisse_jax.run_grouped_episode`): the group the
+  episode is on, and its view (-1 when every group is finished)."""
+  def select(state, scene, config, key, object_groups, candidate_groups, group, deadlines):
+    group = next_group(state, scene, object_groups, candidate_groups, group, deadlines=deadlines)
+    view_state, view_scene = group_view(state, scene, object_groups, candidate_groups, group)
+    view = select_view(view_state, view_scene, config, key, planner=planner,
+                       max_occupied=scene.num_objects * scene.num_tokens).view
+    return group, jnp.where(group < scene.num_objects, view, -1)
+
+  return jax.jit(select)
+
+
 def _memory(evidence: np.ndarray, frames: Sequence[int], memory_depth: int):
   """One object's [Q, D] memory rebuilt from its evidence rows [V, Q] of ``frames``."""
   memory = memory_init(evidence.shape[1], memory_depth)
@@ -172,7 +187,7 @@ def _state(arrays, config, views, evidence, frames, occupancy, active):
 
 
 def plan_scene(scene: Scene, arrays, generator, config: PlannerConfig, *, planner: str,
-               first: int, key) -> dict:
+               first: int, key, object_groups=None, candidate_groups=None) -> dict:
   """One episode of ``planner`` on every object of ``scene`` with the generator in the loop.
 
   The host loop of the public planning step: after every view the generator
@@ -187,10 +202,18 @@ def plan_scene(scene: Scene, arrays, generator, config: PlannerConfig, *, planne
   the :class:`~matisse_jax.PlannerState` of all objects, static boxes
   occluding.
 
+  With ``object_groups`` [O] and ``candidate_groups`` [N] (the robot
+  setting, docs/robot.md) the groups are played in sequence as in
+  :func:`~matisse_jax.run_grouped_episode`: each step is on the group that
+  :func:`~matisse_jax.next_group` gives, its view is chosen on
+  :func:`~matisse_jax.group_view`, every active object takes the view and only
+  the group's objects may freeze. ``first`` is taken for group 0.
+
   Returns:
     ``views`` (candidate indices, ``first`` first), ``occupancy`` (one [O,
     G^3] bool array per view), ``updated`` ([V, O] bool), ``stop_reason``
-    (``"stable"``, ``"budget"`` or ``"no_candidates"``), ``plan_s`` (JAX
+    (``"stable"``, ``"budget"`` or ``"no_candidates"``), ``view_groups`` (the
+    group of each view; all 0 without groups), ``plan_s`` (JAX
     seconds per planning step, steady state: steps that compiled are left
     out; 0 when every step compiled), ``generator_s`` (torch seconds per call),
     and at the end ``uncertainty`` and ``token_occupancy`` ([O, Q] NumPy).
@@ -203,6 +226,13 @@ def plan_scene(scene: Scene, arrays, generator, config: PlannerConfig, *, planne
   frames: list[list[int]] = [[] for _ in range(num_objects)]
   occupancy = np.zeros((num_objects, arrays.num_cells), bool)
   views, history, updated, plan_s, generator_s = [int(first)], [], [], [], []
+  grouped = object_groups is not None
+  if grouped:
+    object_groups = jnp.asarray(object_groups, jnp.int32)
+    candidate_groups = jnp.asarray(candidate_groups, jnp.int32)
+    deadlines = group_deadlines(object_groups, budget)
+  freezable = np.ones(num_objects, bool)
+  group, view_groups = 0, [0]
   while True:
     update = active.copy()
     previous = occupancy.copy()
@@ -212,26 +242,34 @@ def plan_scene(scene: Scene, arrays, generator, config: PlannerConfig, *, planne
       generator_s.append(seconds)
     if len(views) > 1:
       change = np.asarray(occupancy_change(previous, occupancy, batch_dims=1))
-      active &= ~(update & (change < float(config.tau_occ)))
+      active &= ~(update & freezable & (change < float(config.tau_occ)))
     history.append(occupancy.copy())
     updated.append(update)
     stop = ("stable" if not active.any() else "budget" if len(views) >= budget else None)
     start = time.perf_counter()
     state = _state(arrays, config, views, evidence, frames, occupancy, active)
     if stop is None:
-      select = _select(planner)
+      select = _select_in_group(planner) if grouped else _select(planner)
       compiled = select._cache_size()  # pylint: disable=protected-access
-      choice = int(select(state, arrays, config, key))
+      if grouped:
+        group, choice = select(state, arrays, config, key, object_groups, candidate_groups,
+                               group, deadlines)
+        group, choice = int(group), int(choice)
+        freezable = np.asarray(object_groups) == group
+      else:
+        choice = int(select(state, arrays, config, key))
       if select._cache_size() == compiled:  # pylint: disable=protected-access
         plan_s.append(time.perf_counter() - start)  # steady state: compiling calls left out
       stop = "no_candidates" if choice < 0 else None
     if stop is not None:
       return dict(views=views, occupancy=history, updated=np.asarray(updated),
-                  stop_reason=stop, plan_s=float(np.mean(plan_s)) if plan_s else 0.0,
+                  stop_reason=stop, view_groups=view_groups,
+                  plan_s=float(np.mean(plan_s)) if plan_s else 0.0,
                   generator_s=float(np.mean(generator_s)),
                   uncertainty=np.asarray(evidential_token_uncertainty(state, config)),
                   token_occupancy=np.asarray(token_occupancy(state, arrays)))
     views.append(choice)
+    view_groups.append(group)
 
 
 def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, planner: str,
