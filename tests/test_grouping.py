@@ -2,7 +2,6 @@
 loop (ties, collinear objects, padding, order), the budget shares, the compiled episode
 against a replay with the public step functions, and the robot setting's geometry."""
 
-import dataclasses
 import functools
 import math
 
@@ -15,7 +14,10 @@ from hypothesis import given, settings, strategies as st
 import matisse_jax as mj
 from examples import robot_groups, robot_loop
 from matisse_jax.app import cli
+from matisse_jax.app import report
+from matisse_jax.app import robot as robot_app
 from matisse_jax.episode import observe_precomputed
+from matisse_jax import sim
 from matisse_jax.sim import robot
 from tests._fixtures import tabletop_case
 from tests.reference.grouping import reference_deadlines, reference_groups
@@ -239,6 +241,8 @@ TINY = dict(names=("025_mug", "011_banana", "061_foam_brick", "005_tomato_soup_c
 @functools.lru_cache(maxsize=None)
 def _tiny_robot(radius):
   options = dict(TINY)
+  if not math.isfinite(radius):  # one group: twice the positions a ring, the grouped N
+    options["per_ring"] *= 2
   return robot.robot_scene(options.pop("names"), seed=3, group_radius=radius, **options)
 
 
@@ -265,10 +269,29 @@ def test_the_robot_scene_groups_by_table_and_centres_every_candidate_set_on_its_
     to_center /= np.linalg.norm(to_center, axis=1, keepdims=True)
     np.testing.assert_allclose(forward[members], to_center, atol=1e-5)
     np.testing.assert_allclose(center, np.asarray(mj.group_center(
-        dataclasses.replace(_planning_stub(scene)), jnp.asarray(rs.object_groups), g)),
-        atol=1e-5)
+        _planning_stub(scene), jnp.asarray(rs.object_groups), g)), atol=1e-5)
   off = _tiny_robot(math.inf)
   assert off.num_groups == 1 and np.all(off.candidate_groups == 0)
+  pooled = robot.one_group(rs)
+  assert pooled.num_groups == 1 and pooled.candidate_groups.shape == rs.candidate_groups.shape
+
+
+def test_the_robot_evaluation_plays_every_arm_and_reports_it():
+  built = [(rs, sim.precompute(rs.scene, num_samples=256, progress=False))
+           for rs in (_tiny_robot(0.5), _tiny_robot(math.inf))]
+  payload = robot_app.evaluate(["random"], [0, 1], budget=4, progress=False,
+                               layout_arms=lambda layout: robot_app.arms_of(*built))
+  runs = {(r["grouping"], r["seed"]): r for r in payload["runs"]}
+  assert sorted({arm for arm, _ in runs}) == sorted(robot_app.GROUPINGS)
+  for run in payload["runs"]:
+    assert sum(run["frames_per_group"]) == len(run["views"]) <= 4
+    assert len(run["per_object"]["iou"]) == 4
+    assert np.isclose(run["metrics"]["iou"], np.mean(run["per_object"]["iou"]))
+  for seed in (0, 1):  # pooled starts where on starts, among group 0's candidates
+    assert runs[("pooled", seed)]["views"][0] == runs[("on", seed)]["views"][0]
+  payload.update(setting="robot", budget=4, tau_occ=0.1)
+  table = report.robot_table(payload)
+  assert table.count("| random |") == 3 and "| 025_mug | 0 |" in table
 
 
 def _planning_stub(scene):
@@ -283,7 +306,7 @@ def _planning_stub(scene):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--generator", "trained"], "geometric stand-in only"),
+    (["--objects-per-scene", "2"], "does not apply to --setting robot"),
     (["--planners", "matisse-g+refine"], "compiled planners only"),
     (["--budget", "0"], "--budget must be >= 1"),
 ])

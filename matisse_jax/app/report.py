@@ -240,6 +240,80 @@ def room_chamfer_table(payload: dict) -> str:
   return "\n".join(lines) + "\n"
 
 
+ROBOT_REFERENCE_ARM = "on"
+
+
+def robot_table(payload: dict) -> str:
+  """The Markdown tables of one ``matisse evaluate --setting robot`` JSON payload.
+
+  One row per (planner, grouping arm): object means of CD, IoU and coverage,
+  views, frames per group, and the paired difference in CD and IoU to the
+  same planner with grouping on over the (layout, seed) runs (95% bootstrap).
+  Then per planner, CD, IoU and coverage of every object on every arm.
+  """
+  for key in ("runs", "summary", "generator", "scenes"):
+    if key not in payload:
+      raise ValueError(f"not a `matisse evaluate --setting robot` result: no {key!r} field")
+  runs = payload["runs"]
+  arms = list(payload["summary"])
+  planners = list(dict.fromkeys(run["planner"] for run in runs))
+  by_key = {(r["grouping"], r["planner"], r["layout"], r["seed"]): r["metrics"] for r in runs}
+  grouped = next(s for s in payload["scenes"] if s["grouping"] == ROBOT_REFERENCE_ARM)
+  sizes = [grouped["object_groups"].count(g) for g in range(max(grouped["object_groups"]) + 1)]
+  tau = payload.get("tau_occ")
+  protocol = ("fixed budget, termination off" if tau == 0 else
+              f"termination at tau_occ = {tau:g}" if tau is not None else "termination")
+  layouts = len({run["layout"] for run in runs})
+  seeds = len({run["seed"] for run in runs})
+  lines = [
+      f"*robot: {len(grouped['objects'])} objects, {layouts} layouts x {seeds} seeds, budget "
+      f"{payload.get('budget', '?')} frames, {protocol}; generator: {payload['generator']}. "
+      f"Grouping on: groups of {', '.join(map(str, sizes))} objects. Means over layouts x "
+      "seeds x objects; frames per group: mean views taken for each group. Differences are "
+      f"the arm minus grouping {ROBOT_REFERENCE_ARM} (same planner) over the paired "
+      "(layout, seed) runs, 95% bootstrap intervals; bold: the interval excludes 0.*",
+      "",
+      "| planner | grouping | CD (mm) | IoU | coverage | views | frames per group | "
+      f"CD - {ROBOT_REFERENCE_ARM} (mm) | IoU - {ROBOT_REFERENCE_ARM} |",
+      "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+  ]
+  for planner in planners:
+    for arm in arms:
+      row = payload["summary"][arm].get(planner)
+      if row is None:
+        continue
+      differences = []
+      for metric, digits in (("chamfer_mm", 2), ("iou", 3)):
+        pairs = [k[2:] for k in by_key if k[:2] == (arm, planner)
+                 and (ROBOT_REFERENCE_ARM, planner, *k[2:]) in by_key]
+        pairs = [k for k in pairs if np.isfinite(by_key[(arm, planner, *k)][metric])
+                 and np.isfinite(by_key[(ROBOT_REFERENCE_ARM, planner, *k)][metric])]
+        if arm == ROBOT_REFERENCE_ARM or not pairs:
+          differences.append("")
+          continue
+        d = paired_difference([by_key[(arm, planner, *k)][metric] for k in sorted(pairs)],
+                              [by_key[(ROBOT_REFERENCE_ARM, planner, *k)][metric]
+                               for k in sorted(pairs)])
+        differences.append(_interval(d, digits))
+      frames = " / ".join(f"{v:.1f}" for v in row["frames_per_group"])
+      lines.append(f"| {planner} | {arm} | {row['chamfer_mm']:.2f} | {row['iou']:.3f} | "
+                   f"{row['coverage']:.3f} | {row['views']:.1f} | {frames} | "
+                   f"{differences[0]} | {differences[1]} |")
+  header = " | ".join(f"{label} {arm}" for label in ("CD", "IoU", "cov.") for arm in arms)
+  for planner in planners:
+    lines += ["", f"*{planner}, per object (CD in mm); group: the object's group with "
+              "grouping on.*", "", f"| object | group | {header} |",
+              "| --- | --- | " + " | ".join(["---"] * 3 * len(arms)) + " |"]
+    for o, name in enumerate(grouped["objects"]):
+      cells = []
+      for metric, digits in (("chamfer_mm", 2), ("iou", 3), ("coverage", 3)):
+        for arm in arms:
+          row = payload["summary"][arm].get(planner)
+          cells.append(f"{row['per_object'][metric][o]:.{digits}f}" if row else "")
+      lines.append(f"| {name} | {grouped['object_groups'][o]} | {' | '.join(cells)} |")
+  return "\n".join(lines) + "\n"
+
+
 def _load(path: Path) -> dict:
   try:
     return json.loads(path.read_text())
@@ -266,6 +340,8 @@ def render(path) -> str:
       return sweep_table(payload)
     if payload.get("benchmark") == "fidelity":
       return room_chamfer_table(payload)
+    if payload.get("setting") == "robot":
+      return robot_table(payload)
     return evaluation_table(payload)
   except (KeyError, IndexError, TypeError) as error:
     raise ValueError(f"{path}: not a result this command reads ({error!r})") from None

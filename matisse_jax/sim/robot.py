@@ -70,6 +70,15 @@ class RobotScene:
     return int(self.object_groups.max()) + 1
 
 
+def one_group(robot: RobotScene) -> RobotScene:
+  """``robot`` with grouping off but its candidates kept: one group of every object whose
+  candidate set is the union of the groups' sets (the control that changes the grouping
+  alone, not the candidates)."""
+  return dataclasses.replace(robot, object_groups=np.zeros_like(robot.object_groups),
+                             candidate_groups=np.zeros_like(robot.candidate_groups),
+                             group_radius=float("inf"))
+
+
 def _table_centers(tables: int, rng: np.random.Generator, distance: float) -> np.ndarray:
   """[tables, 2] table centres on a circle of radius ``distance`` about the room centre."""
   turn = rng.uniform(0.0, 2 * np.pi)
