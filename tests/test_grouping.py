@@ -260,6 +260,14 @@ def test_the_robot_scene_groups_by_table_and_centres_every_candidate_set_on_its_
   excess = np.maximum(np.maximum(lo - positions[valid][:, None], positions[valid][:, None] - hi),
                       0)
   assert np.linalg.norm(excess, axis=-1).min() >= scene.min_distance - 1e-6
+  # Their bases stand clear of the tables' and furniture's footprints (the room shell is
+  # the boxes 3 m high and the floor).
+  boxes = scene.static_boxes
+  standing = boxes[(boxes[:, 0, 2] == 0) & (boxes[:, 1, 2] < 2.5)]
+  assert len(standing) == 2 + 2 and robot.base_clear(positions[valid], standing[:, :, :2], 0.25).all()
+  unit = np.array([[[-0.5, -0.5], [0.5, 0.5]]])
+  assert robot.base_clear(np.array([[0.0, 0, 1], [0.7, 0, 1], [0.8, 0, 1]]), unit,
+                          0.25).tolist() == [False, False, True]
   centers = np.stack([obj.center for obj in scene.objects])
   forward = np.asarray(scene.cameras.world_from_camera)[:, :3, 2]
   for g in range(rs.num_groups):

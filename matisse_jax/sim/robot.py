@@ -17,7 +17,9 @@ depth camera reconstructing 11 objects with 19 frames; docs/robot.md):
   of the base's camera mast (``heights``, a fixed band), ``per_ring``
   positions a ring, every camera looking at the group's centre. A camera
   outside the room, or within ``min_distance`` of a wall, table, furniture
-  box or object token, is invalid (a base cannot stand in the furniture).
+  box or object token, is invalid, and so is one whose base (a disc of
+  ``base_radius`` on the floor below the camera) overlaps the footprint of
+  a table or furniture box (a base cannot stand in the furniture).
 * Euclidean pose distance, ell = 0.5 m, 640x480 (the D455's depth stream).
 """
 
@@ -103,6 +105,22 @@ def _furniture(count, rng, tables, interior):
   return boxes
 
 
+def base_clear(positions, footprints, base_radius: float) -> np.ndarray:
+  """[N] bool: the base below each camera stands clear of every footprint.
+
+  Args:
+    positions: [N, 3] camera positions (the base is below, on the floor).
+    footprints: [K, 2, 2] floor rectangles ``(lo_xy, hi_xy)`` of the tables and furniture.
+    base_radius: the base's radius (metres); a base closer than this to a
+      rectangle in the plane overlaps it.
+  """
+  planar = np.asarray(positions, np.float64)[:, None, :2]  # [N, 1, 2]
+  footprints = np.asarray(footprints, np.float64).reshape(-1, 2, 2)
+  outside = np.maximum(np.maximum(footprints[None, :, 0] - planar, planar - footprints[None, :, 1]),
+                       0.0)  # [N, K, 2]
+  return np.all(np.linalg.norm(outside, axis=-1) >= base_radius, axis=1)
+
+
 def _ring_positions(center, reach, *, ring_offsets, heights, per_ring) -> np.ndarray:
   """[R * H * per_ring, 3] positions on rings about ``center``'s vertical (each ring staggered)."""
   positions = []
@@ -121,7 +139,7 @@ def robot_scene(names=ROBOT_OBJECTS, *, seed: int = 0, tables: int = 3,
                 table_distance: float = 1.5, ring_offsets=(0.5, 1.0), heights=(1.0, 1.4),
                 per_ring: int = 8, width: int = 640, height: int = 480,
                 fov_x_deg: float = scene_lib.DEFAULT_FOV_X_DEG, grid_size: int = 64,
-                token_grid: int = 16, min_distance: float = 0.2,
+                token_grid: int = 16, min_distance: float = 0.2, base_radius: float = 0.25,
                 ell: float = 0.5) -> RobotScene:
   """The robot setting: objects on ``tables`` tables in a furnished room, candidates per group.
 
@@ -144,6 +162,8 @@ def robot_scene(names=ROBOT_OBJECTS, *, seed: int = 0, tables: int = 3,
     grid_size: cells per axis of the canonical cubes.
     token_grid: tokens per axis.
     min_distance: camera clearance (metres).
+    base_radius: the mobile base's radius: its disc on the floor must stay clear of the
+      tables' and furniture's footprints (metres).
     ell: exploration length scale (metres).
 
   Returns:
@@ -156,6 +176,8 @@ def robot_scene(names=ROBOT_OBJECTS, *, seed: int = 0, tables: int = 3,
   _checks.check_static_int("furniture", furniture, minimum=0)
   if len(names) < tables:
     raise ValueError(f"{tables} tables need at least {tables} objects, got {len(names)}")
+  if not base_radius >= 0:
+    raise ValueError(f"base_radius must be >= 0, got {base_radius}")
   if not group_radius > 0:
     raise ValueError(f"group_radius must be > 0, got {group_radius}")
   heights = np.asarray(heights, np.float64)
@@ -185,8 +207,9 @@ def robot_scene(names=ROBOT_OBJECTS, *, seed: int = 0, tables: int = 3,
       meshes[i], table_of_object[i] = mesh, k
     reach = np.max(np.abs(layout) + np.asarray(halves)[:, None], axis=0) + TABLE_MARGIN
     table_boxes.append(np.array([[*(center - reach), 0.0], [*(center + reach), TABLE_HEIGHT]]))
-  boxes += [t.tolist() for t in table_boxes]
-  boxes += _furniture(furniture, rng, table_boxes, interior)
+  furniture_boxes = _furniture(furniture, rng, table_boxes, interior)
+  boxes += [t.tolist() for t in table_boxes] + furniture_boxes
+  footprints = np.array([np.asarray(b)[:, :2] for b in [*table_boxes, *furniture_boxes]])
   objects = tuple(scene_lib._resting_cube(m, TABLE_HEIGHT, grid_size=grid_size,
                                           token_grid=token_grid) for m in meshes)
 
@@ -209,7 +232,8 @@ def robot_scene(names=ROBOT_OBJECTS, *, seed: int = 0, tables: int = 3,
   positions = np.concatenate(positions).astype(np.float32)
   targets = np.concatenate(targets).astype(np.float32)
   static_boxes = np.array(boxes, np.float64)
-  valid = scene_lib._validity(positions, objects, static_boxes, interior, min_distance)
+  valid = (scene_lib._validity(positions, objects, static_boxes, interior, min_distance)
+           & base_clear(positions, footprints, base_radius))
   cameras = scene_lib._cameras(positions, targets, width=width, height=height,
                                fov_x_deg=fov_x_deg)
   scene = scene_lib.Scene(
