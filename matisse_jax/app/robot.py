@@ -47,8 +47,6 @@ GROUPINGS = ("on", "off", "pooled")
 single-group setting builds it). ``pooled``: one group of all objects whose candidates are
 the ``on`` arm's sets together (:func:`~matisse_jax.sim.robot.one_group`): it changes the
 grouping alone."""
-ROBOT_PLANNERS = ("matisse-g", "occupancy-f", "random")
-"""The planners the robot results report (docs/robot.md)."""
 
 
 @functools.lru_cache(maxsize=None)
