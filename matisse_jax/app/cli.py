@@ -37,7 +37,7 @@ from matisse_jax.app import sweep_command
 
 GENERATORS = ("geometric", "torch-reference", "trained", "sam3d")
 EVALUATION_GENERATORS = ("geometric", "trained")
-REPORT_DOCS = ("README.md", "docs/results.md", "docs/keyframes.md")
+REPORT_DOCS = ("README.md", "docs/results.md", "docs/keyframes.md", "docs/robot.md")
 """The files whose result tables ``matisse report`` regenerates by default."""
 
 
