@@ -300,6 +300,14 @@ def test_the_robot_evaluation_plays_every_arm_and_reports_it():
   payload.update(setting="robot", budget=4, tau_occ=0.1)
   table = report.robot_table(payload)
   assert table.count("| random |") == 3 and "| 025_mug | 0 |" in table
+  # An empty reconstruction is counted, left out of the CD mean and of the CD difference.
+  run = payload["runs"][0]
+  run["per_object"]["chamfer_mm"][0] = run["metrics"]["chamfer_mm"] = math.inf
+  row = next(line for line in report.robot_table(payload).splitlines()
+             if line.startswith(f"| random | {run['grouping']} |"))
+  mean = np.mean([v for r in payload["runs"] if r["grouping"] == run["grouping"]
+                  for v in r["per_object"]["chamfer_mm"] if np.isfinite(v)])
+  assert f"| {mean:.2f} (1 empty) |" in row
 
 
 def _planning_stub(scene):

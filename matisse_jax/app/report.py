@@ -243,13 +243,26 @@ def room_chamfer_table(payload: dict) -> str:
 ROBOT_REFERENCE_ARM = "on"
 
 
+def _finite_chamfer(runs: Sequence[dict], arm: str, planner: str, obj=None) -> str:
+  """The mean Chamfer distance over the (run, object) reconstructions that are not empty
+  (of object ``obj`` only, or of every object), and how many are empty."""
+  values = np.array([v for r in runs if r["grouping"] == arm and r["planner"] == planner
+                     for o, v in enumerate(r["per_object"]["chamfer_mm"])
+                     if obj is None or o == obj], np.float64)
+  finite = values[np.isfinite(values)]
+  text = f"{finite.mean():.2f}" if finite.size else "empty"
+  empty = values.size - finite.size
+  return f"{text} ({empty} empty)" if empty else text
+
+
 def robot_table(payload: dict) -> str:
   """The Markdown tables of one ``matisse evaluate --setting robot`` JSON payload.
 
   One row per (planner, grouping arm): object means of CD, IoU and coverage,
   views, frames per group, and the paired difference in CD and IoU to the
   same planner with grouping on over the (layout, seed) runs (95% bootstrap).
-  Then per planner, CD, IoU and coverage of every object on every arm.
+  Then per planner, CD, IoU and coverage of every object on every arm (an
+  empty reconstruction's CD is "empty"; the CD means leave those out and count them).
   """
   for key in ("runs", "summary", "generator", "scenes"):
     if key not in payload:
@@ -266,7 +279,8 @@ def robot_table(payload: dict) -> str:
   layouts = len({run["layout"] for run in runs})
   seeds = len({run["seed"] for run in runs})
   lines = [
-      f"*robot: {len(grouped['objects'])} objects, {layouts} layouts x {seeds} seeds, budget "
+      f"*robot: {len(grouped['objects'])} objects, {layouts} layout{'s' * (layouts != 1)} x "
+      f"{seeds} seed{'s' * (seeds != 1)}, budget "
       f"{payload.get('budget', '?')} frames, {protocol}; generator: {payload['generator']}. "
       f"Grouping on: groups of {', '.join(map(str, sizes))} objects. Means over layouts x "
       "seeds x objects; frames per group: mean views taken for each group. Differences are "
@@ -294,11 +308,18 @@ def robot_table(payload: dict) -> str:
         d = paired_difference([by_key[(arm, planner, *k)][metric] for k in sorted(pairs)],
                               [by_key[(ROBOT_REFERENCE_ARM, planner, *k)][metric]
                                for k in sorted(pairs)])
-        differences.append(_interval(d, digits))
+        # One pair has no spread to resample: its difference, without an interval.
+        differences.append(_interval(d, digits) if len(pairs) > 1 else
+                           f"{d['mean']:+.{digits}f} (1 pair)")
       frames = " / ".join(f"{v:.1f}" for v in row["frames_per_group"])
-      lines.append(f"| {planner} | {arm} | {row['chamfer_mm']:.2f} | {row['iou']:.3f} | "
+      lines.append(f"| {planner} | {arm} | {_finite_chamfer(runs, arm, planner)} | "
+                   f"{row['iou']:.3f} | "
                    f"{row['coverage']:.3f} | {row['views']:.1f} | {frames} | "
                    f"{differences[0]} | {differences[1]} |")
+  if any(not np.isfinite(v) for r in runs for v in r["per_object"]["chamfer_mm"]):
+    lines += ["", "*(k empty): k object reconstructions of those runs are empty (infinite "
+              "Chamfer distance); CD is the mean over the others. The CD differences leave "
+              "out the pairs with an empty object.*"]
   header = " | ".join(f"{label} {arm}" for label in ("CD", "IoU", "cov.") for arm in arms)
   for planner in planners:
     lines += ["", f"*{planner}, per object (CD in mm); group: the object's group with "
@@ -309,7 +330,12 @@ def robot_table(payload: dict) -> str:
       for metric, digits in (("chamfer_mm", 2), ("iou", 3), ("coverage", 3)):
         for arm in arms:
           row = payload["summary"][arm].get(planner)
-          cells.append(f"{row['per_object'][metric][o]:.{digits}f}" if row else "")
+          if row is None:
+            cells.append("")
+          elif metric == "chamfer_mm":
+            cells.append(_finite_chamfer(runs, arm, planner, o))
+          else:
+            cells.append(f"{row['per_object'][metric][o]:.{digits}f}")
       lines.append(f"| {name} | {grouped['object_groups'][o]} | {' | '.join(cells)} |")
   return "\n".join(lines) + "\n"
 
