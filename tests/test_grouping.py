@@ -150,13 +150,19 @@ def _replay_step(state, group, arrays, config):
                              freezable=OBJECT_GROUPS == group), group
 
 
+@jax.jit
+def _replay_start(arrays, config):
+  """The initial view 2, taken for group 0 (jitted: eager, its many small ops cost more)."""
+  state = mj.init_state(arrays, memory_depth=config.memory_depth, budget=BUDGET)
+  return observe_precomputed(state, arrays, 2, tau_occ=config.tau_occ,
+                             freezable=OBJECT_GROUPS == 0)
+
+
 @pytest.mark.parametrize("tau_occ", [0.0, 0.1])
 def test_the_grouped_episode_equals_a_replay_of_the_public_step(tau_occ):
   _, arrays = tabletop_case()
   config, result = _episode(tau_occ)
-  state = mj.init_state(arrays, memory_depth=config.memory_depth, budget=BUDGET)
-  state = observe_precomputed(state, arrays, 2, tau_occ=config.tau_occ,
-                              freezable=OBJECT_GROUPS == 0)
+  state = _replay_start(arrays, config)
   groups = [0]
   group = jnp.int32(0)
   for _ in range(BUDGET - 1):
