@@ -270,7 +270,8 @@ def test_the_robot_scene_groups_by_table_and_centres_every_candidate_set_on_its_
   # the boxes 3 m high and the floor).
   boxes = scene.static_boxes
   standing = boxes[(boxes[:, 0, 2] == 0) & (boxes[:, 1, 2] < 2.5)]
-  assert len(standing) == 2 + 2 and robot.base_clear(positions[valid], standing[:, :, :2], 0.25).all()
+  assert len(standing) == 2 + 2
+  assert robot.base_clear(positions[valid], standing[:, :, :2], 0.25).all()
   unit = np.array([[[-0.5, -0.5], [0.5, 0.5]]])
   assert robot.base_clear(np.array([[0.0, 0, 1], [0.7, 0, 1], [0.8, 0, 1]]), unit,
                           0.25).tolist() == [False, False, True]

@@ -71,7 +71,8 @@ def _add_evaluate(commands) -> None:
   evaluate.add_argument("--objects-per-scene", type=int, default=None, metavar="K",
                         help="tabletop: meshes drawn per scene (default 3)")
   evaluate.add_argument("--scenes", type=int, default=1, metavar="S",
-                        help="tabletop, room and robot: scenes (layout seeds 0..S-1) drawn from --mesh")
+                        help="tabletop, room and robot: scenes (layout seeds 0..S-1) drawn "
+                             "from --mesh")
   evaluate.add_argument("--planners", default="all", help="comma-separated planners, or all")
   evaluate.add_argument("--seeds", default="0", help="comma-separated seeds (initial view, "
                                                      "random draws)")
