@@ -32,11 +32,12 @@ from pathlib import Path
 
 from matisse_jax.app import demo as demo_lib
 from matisse_jax.app import evaluation
+from matisse_jax.app import robot
 from matisse_jax.app import sweep_command
 
 GENERATORS = ("geometric", "torch-reference", "trained", "sam3d")
 EVALUATION_GENERATORS = ("geometric", "trained")
-REPORT_DOCS = ("README.md", "docs/results.md", "docs/keyframes.md")
+REPORT_DOCS = ("README.md", "docs/results.md", "docs/keyframes.md", "docs/robot.md")
 """The files whose result tables ``matisse report`` regenerates by default."""
 
 
@@ -57,7 +58,10 @@ def _add_demo(commands) -> None:
 
 def _add_evaluate(commands) -> None:
   evaluate = commands.add_parser("evaluate", help="planners x scenes x seeds to a JSON")
-  evaluate.add_argument("--setting", choices=evaluation.SETTINGS, default="object")
+  evaluate.add_argument("--setting", choices=evaluation.SETTINGS + (robot.SETTING,),
+                        default="object",
+                        help="robot: many objects reconstructed group by group, grouping on "
+                             "and off (docs/robot.md)")
   evaluate.add_argument("--generator", choices=EVALUATION_GENERATORS, default="geometric",
                         help="geometric stand-in (default), or the trained generator in the "
                              "loop (every setting; needs the torch extra)")
@@ -67,11 +71,13 @@ def _add_evaluate(commands) -> None:
   evaluate.add_argument("--objects-per-scene", type=int, default=None, metavar="K",
                         help="tabletop: meshes drawn per scene (default 3)")
   evaluate.add_argument("--scenes", type=int, default=1, metavar="S",
-                        help="tabletop and room: scenes (layout seeds 0..S-1) drawn from --mesh")
+                        help="tabletop, room and robot: scenes (layout seeds 0..S-1) drawn "
+                             "from --mesh")
   evaluate.add_argument("--planners", default="all", help="comma-separated planners, or all")
   evaluate.add_argument("--seeds", default="0", help="comma-separated seeds (initial view, "
                                                      "random draws)")
-  evaluate.add_argument("--budget", type=int, default=5, help="views per episode")
+  evaluate.add_argument("--budget", type=int, default=None,
+                        help="views per episode (default 5; robot: 19 for all groups)")
   evaluate.add_argument("--tau-occ", type=float, default=None, metavar="TAU",
                         help="termination threshold (default 0.1; 0: termination off, every "
                              "episode spends the whole budget)")
@@ -166,6 +172,9 @@ def _run_sam3d_demo(args) -> int:
 
 
 def _run_evaluate(args) -> int:
+  if args.setting == robot.SETTING:
+    return robot.run(args)
+  args.budget = 5 if args.budget is None else args.budget
   planners = evaluation.parse_planners(args.planners)
   seeds = evaluation.parse_seeds(args.seeds)
   if args.budget < 1:
