@@ -1,8 +1,14 @@
-"""Test configuration: a hypothesis profile sized for the 2-core CI machine."""
+"""Test configuration: XLA flags and a hypothesis profile sized for the 2-core CI machine."""
 
 import os
 
 from hypothesis import HealthCheck, settings
+
+# The tests compile far more than they compute: LLVM's lowest optimization level takes
+# about a sixth off the suite's CPU time. Set before any test starts a JAX backend, and
+# inherited by the subprocesses the tests start (which add their flags to it).
+os.environ["XLA_FLAGS"] = " ".join(
+    filter(None, [os.environ.get("XLA_FLAGS"), "--xla_backend_optimization_level=0"]))
 
 settings.register_profile(
     "ci", max_examples=int(os.environ.get("HYPOTHESIS_MAX_EXAMPLES", "30")), deadline=None,

@@ -151,8 +151,8 @@ _SHARDED = textwrap.dedent("""
 
 
 def test_sharded_over_four_devices_equals_one_device_and_the_cache_is_reused(tmp_path):
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-             PYTHONPATH=ROOT)
+  env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=" ".join(filter(None, [
+      os.environ.get("XLA_FLAGS"), "--xla_force_host_platform_device_count=4"])))
   cache = tmp_path / "cache"
   scenes = write_scenes(tmp_path / "scenes.pkl")
   reports = []

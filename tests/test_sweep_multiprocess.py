@@ -67,8 +67,9 @@ def _free_port() -> int:
 
 def _env(devices: int) -> dict:
   env = {name: value for name, value in os.environ.items() if name not in _GROUP_VARIABLES}
+  devices_flag = f"--xla_force_host_platform_device_count={devices}"
   env.update(PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])),
-             XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+             XLA_FLAGS=" ".join(filter(None, [env.get("XLA_FLAGS"), devices_flag])),
              JAX_PLATFORMS="cpu")
   return env
 
