@@ -198,6 +198,21 @@ def run_episode(arrays: SceneArrays, config: PlannerConfig, *, initial_view, pla
   Returns:
     An :class:`EpisodeResult`.
   """
+  initial_view, key, max_occupied = check_episode_inputs(
+      arrays, config, initial_view, key, planner=planner, max_occupied=max_occupied,
+      method=method)
+  return _run_episode(arrays, config, initial_view, key, planner=planner,
+                      max_occupied=max_occupied, method=method)
+
+
+def check_episode_inputs(arrays, config, initial_view, key, *, planner, max_occupied, method):
+  """The public boundary's checks of an episode driver.
+
+  Returns:
+    ``(initial_view, key, max_occupied)``: the checked initial view, the key
+    (``PRNGKey(0)`` for ``None``, which only ``"random"`` refuses) and the
+    static depth-buffer bound (its default for ``None``).
+  """
   _checks.check_type("arrays", arrays, SceneArrays)
   check_scalar_config(config)
   _checks.check_choice("planner", planner, PLANNERS)
@@ -209,5 +224,4 @@ def run_episode(arrays: SceneArrays, config: PlannerConfig, *, initial_view, pla
     if planner == "random":
       raise ValueError("key is required for planner='random'")
     key = jax.random.PRNGKey(0)
-  return _run_episode(arrays, config, initial_view, key, planner=planner,
-                      max_occupied=max_occupied, method=method)
+  return initial_view, key, max_occupied

@@ -39,9 +39,7 @@ from matisse_jax import _checks
 from matisse_jax import episode as episode_lib
 from matisse_jax import planning
 from matisse_jax.config import PlannerConfig
-from matisse_jax.config import check_scalar_config
 from matisse_jax.scene_arrays import SceneArrays
-from matisse_jax.search import METHODS
 
 DEFAULT_GROUP_RADIUS = 0.5
 """The paper's grouping radius, metres."""
@@ -295,20 +293,12 @@ def run_grouped_episode(arrays: SceneArrays, config: PlannerConfig, *, object_gr
   Returns:
     A :class:`GroupedEpisodeResult`.
   """
-  _checks.check_type("arrays", arrays, SceneArrays)
-  check_scalar_config(config)
-  _checks.check_choice("planner", planner, planning.PLANNERS)
-  _checks.check_choice("method", method, METHODS)
+  initial_view, key, max_occupied = episode_lib.check_episode_inputs(
+      arrays, config, initial_view, key, planner=planner, max_occupied=max_occupied,
+      method=method)
   object_groups = _check_groups("object_groups", object_groups, arrays.num_objects,
                                 arrays.num_objects)
   candidate_groups = _check_groups("candidate_groups", candidate_groups, arrays.num_candidates,
                                    arrays.num_objects)
-  max_occupied = episode_lib.default_max_occupied(arrays) if max_occupied is None else max_occupied
-  max_occupied = _checks.check_static_int("max_occupied", max_occupied, minimum=1)
-  initial_view = episode_lib.check_view_index("initial_view", initial_view, arrays)
-  if key is None:
-    if planner == "random":
-      raise ValueError("key is required for planner='random'")
-    key = jax.random.PRNGKey(0)
   return _run_grouped_episode(arrays, config, object_groups, candidate_groups, initial_view, key,
                               planner=planner, max_occupied=max_occupied, method=method)
