@@ -20,6 +20,12 @@ from bridges.dlpack import reset_transfer_stats
 from bridges.dlpack import to_jax
 from bridges.dlpack import to_torch
 from bridges.dlpack import transfer_stats
+from bridges.episodes import DEFAULT_BATCH
+from bridges.episodes import EncodingCache
+from bridges.episodes import Episode
+from bridges.episodes import EpisodeRecord
+from bridges.episodes import GeneratorOutputError
+from bridges.episodes import play_episodes
 from bridges.evidence import evidence_from_statistics
 from bridges.evidence import mass_relative_evidence
 from bridges.evidence import patch_attention_statistics
@@ -30,6 +36,8 @@ from bridges.planner import pool_occupancy
 from bridges.planner import world_token_centers
 from bridges.learned import LearnedGenerator
 from bridges.learned import load_generator
+from bridges.protocol import BatchOutput
+from bridges.protocol import CachingGenerator
 from bridges.protocol import GeneratorOutput
 from bridges.protocol import RenderedView
 from bridges.protocol import SparseStructureGenerator
@@ -52,11 +60,18 @@ from matisse_jax.attention_evidence import patch_attention_statistics_jax
 
 __all__ = (
     "AttentionEvidence",
+    "BatchOutput",
     "BridgeCopyError",
     "BridgeCopyWarning",
+    "CachingGenerator",
     "ConditionLayout",
     "CrossAttentionRecorder",
+    "DEFAULT_BATCH",
+    "EncodingCache",
+    "Episode",
+    "EpisodeRecord",
     "GeneratorOutput",
+    "GeneratorOutputError",
     "LearnedGenerator",
     "PlanResult",
     "PlanStep",
@@ -82,6 +97,7 @@ __all__ = (
     "patch_attention_statistics",
     "patch_attention_statistics_jax",
     "plan_with_generator",
+    "play_episodes",
     "pool_occupancy",
     "reset_transfer_stats",
     "to_jax",

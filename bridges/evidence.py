@@ -131,25 +131,30 @@ def evidence_from_statistics(mass: torch.Tensor, confidence: torch.Tensor, *,
                              kappa: float = 8.0) -> torch.Tensor:
   """Mass-relative evidence from per-view statistics.
 
+  The relative mass compares each view with the mean over the views of the
+  same call: a generator that caches each view's statistics (the batched
+  loop, docs/bridge.md) forms the evidence of the current views from them.
+
   Args:
-    mass: [V, Q] float patch attention mass of each view.
-    confidence: [V, Q] float entropy confidence of each view.
+    mass: [..., V, Q] float patch attention mass of each view (leading axes:
+      independent batches of V views, e.g. (episode, object) pairs).
+    confidence: [..., V, Q] float entropy confidence of each view.
     kappa: strength of the relative-mass term (>= 0; Stream3D uses 8).
 
   Returns:
-    [V, Q] evidence ``max(1 + kappa (mass_v - mean_u mass_u), 1e-6) * conf_v``,
+    [..., V, Q] evidence ``max(1 + kappa (mass_v - mean_u mass_u), 1e-6) * conf_v``,
     >= 0.
   """
   for name, value in (("mass", mass), ("confidence", confidence)):
     if not isinstance(value, torch.Tensor) or not value.dtype.is_floating_point:
       raise ValueError(f"{name} must be a floating-point torch.Tensor")
-  if mass.dim() != 2:
-    raise ValueError(f"mass must have shape [V, Q], got {tuple(mass.shape)}")
+  if mass.dim() < 2:
+    raise ValueError(f"mass must have shape [..., V, Q], got {tuple(mass.shape)}")
   if confidence.shape != mass.shape:
     raise ValueError(f"confidence must have shape {tuple(mass.shape)} like mass, got "
                      f"{tuple(confidence.shape)}")
   kappa = _check_kappa(kappa)
-  relative = 1.0 + kappa * (mass - mass.mean(dim=0, keepdim=True))
+  relative = 1.0 + kappa * (mass - mass.mean(dim=-2, keepdim=True))
   return relative.clamp(min=MIN_RELATIVE_MASS) * confidence
 
 

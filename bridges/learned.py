@@ -54,8 +54,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from bridges.evidence import mass_relative_evidence
-from bridges.protocol import GeneratorOutput, ViewBatch
+from bridges.evidence import (evidence_from_statistics, mass_relative_evidence,
+                              patch_attention_statistics)
+from bridges.protocol import BatchOutput, GeneratorOutput, ViewBatch
 from bridges.reference import CrossAttention, patch_grid_features, token_centers
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -64,6 +65,8 @@ INPUT_CHANNELS = 8
 _DEPTH_FREQUENCIES = 4
 _POSITION_FREQUENCIES = 4
 _RAY_CHANNELS = 4  # per cell: carved, on a surface, unknown, behind a surface
+# What one view's ray says of a cell (LearnedGenerator.cell_ray_states).
+RAY_FREE, RAY_SURFACE, RAY_UNKNOWN, RAY_BEHIND = 0, 1, 2, 3
 
 
 class _Block(nn.Module):
@@ -128,6 +131,12 @@ class LearnedGenerator(nn.Module):
     ray_features: refine the 64^3 logits with the views' per-cell ray
       features (True).
     return_logits: return the attention logits instead of the evidence.
+
+  The attribute ``batch_invariant`` (True) makes :meth:`decode_views` run its
+  3D convolutions one view set at a time, so that a pair's outputs are the
+  same bits whatever else is in the batch (the batched loop's ``--batch 1``
+  and default batch choose the same views); set it to False to batch them
+  (faster on a GPU).
   """
 
   def __init__(self, *, token_grid: int = 16, grid_size: int = 64, channels: int = 48,
@@ -156,6 +165,7 @@ class LearnedGenerator(nn.Module):
     self.patch_start = 1 + num_registers
     self.kappa = float(kappa)
     self.return_logits = return_logits
+    self.batch_invariant = True
     self.anchor_grid = crop_size // patch_size
     anchors = self.anchor_grid ** 2
     self.subcell = grid_size // token_grid
@@ -294,6 +304,12 @@ class LearnedGenerator(nn.Module):
     or lies behind the surface. The same facts space carving uses; the
     network learns what to make of them.
     """
+    return self.ray_channels(self.cell_ray_states(views)[None])[0]
+
+  def cell_ray_states(self, views: ViewBatch) -> torch.Tensor:
+    """[V, G^3] uint8 what each view's ray says of each cell, one view at a time:
+    ``RAY_FREE``, ``RAY_SURFACE``, ``RAY_UNKNOWN`` or ``RAY_BEHIND`` (see
+    :meth:`cell_ray_features`, which pools them over the views)."""
     num_views = views.depths.shape[0]
     size = self.crop_size
     pose = views.world_from_camera.to(torch.float32)
@@ -319,29 +335,53 @@ class LearnedGenerator(nn.Module):
     offsets = torch.arange(num_views, device=index.device) * (size * size + 1)
     seen = table.flatten()[index + offsets]  # [cells, V]
     margin = 1.0 / self.grid_size
-    free = z < seen - margin
-    surface = (z - seen).abs() <= margin
-    unknown = seen == -torch.inf
-    behind = ~(free | surface | unknown)
-    channels = torch.stack([free.any(dim=1).float(), surface.float().mean(dim=1),
-                            unknown.float().mean(dim=1), behind.float().mean(dim=1)])
-    return channels.reshape((_RAY_CHANNELS,) + (self.grid_size,) * 3)
+    states = torch.full(seen.shape, RAY_BEHIND, dtype=torch.uint8, device=seen.device)
+    states[(z - seen).abs() <= margin] = RAY_SURFACE
+    states[seen == -torch.inf] = RAY_UNKNOWN
+    states[z < seen - margin] = RAY_FREE
+    return states.T.contiguous()
+
+  def ray_channels(self, states: torch.Tensor) -> torch.Tensor:
+    """[P, 4, G, G, G] the ray channels of P view sets from their states [P, V, G^3]
+    (:meth:`cell_ray_states`): carved by some view, and the shares of the views in
+    which each cell is on the surface, unknown, or behind the surface."""
+    pairs = states.shape[0]
+    channels = torch.stack([(states == RAY_FREE).any(dim=1).float(),
+                            (states == RAY_SURFACE).float().mean(dim=1),
+                            (states == RAY_UNKNOWN).float().mean(dim=1),
+                            (states == RAY_BEHIND).float().mean(dim=1)], dim=1)
+    return channels.reshape((pairs, _RAY_CHANNELS) + (self.grid_size,) * 3)
 
   def decode(self, hidden: torch.Tensor, views: ViewBatch | None = None) -> torch.Tensor:
     """[G, G, G] occupancy logits from per-view token states [V, Q, C] (mean and max fused),
     refined with the views' ray features (:meth:`cell_ray_features`) when the model has them."""
-    fused = self.fuse(torch.cat([hidden.mean(dim=0), hidden.amax(dim=0)], dim=-1))
+    if self.ray_features and views is None:
+      raise ValueError("this generator refines with the views' ray features: pass views")
+    states = self.cell_ray_states(views)[None] if self.ray_features else None
+    return self.decode_batch(hidden[None], states)[0]
+
+  def decode_batch(self, hidden: torch.Tensor, ray_states: torch.Tensor | None) -> torch.Tensor:
+    """[P, G, G, G] occupancy logits of P view sets from their token states [P, V, Q, C]
+    and, for a model with ray features, their ray states [P, V, G^3]."""
+    pairs = hidden.shape[0]
+    fused = self.fuse(torch.cat([hidden.mean(dim=1), hidden.amax(dim=1)], dim=-1))
     t, s = self.token_grid, self.subcell
-    grid = fused.T.reshape(1, self.top_channels, t, t, t)
-    cells = self.decoder(grid)[0]  # [s^3, T, T, T], sub-cell index (a, b, c) in C order
-    cells = cells.reshape(s, s, s, t, t, t).permute(3, 0, 4, 1, 5, 2)
-    logits = cells.reshape(self.grid_size, self.grid_size, self.grid_size)
+    grid = fused.transpose(1, 2).reshape(pairs, self.top_channels, t, t, t)
+    cells = self._convolve(self.decoder, grid)  # [P, s^3, T, T, T], sub-cells (a, b, c)
+    cells = cells.reshape(pairs, s, s, s, t, t, t).permute(0, 4, 1, 5, 2, 6, 3)
+    logits = cells.reshape(pairs, self.grid_size, self.grid_size, self.grid_size)
     if not self.ray_features:
       return logits
-    if views is None:
-      raise ValueError("this generator refines with the views' ray features: pass views")
-    stacked = torch.cat([logits[None], self.cell_ray_features(views)])[None]
-    return logits + self.refine(stacked)[0, 0]
+    stacked = torch.cat([logits[:, None], self.ray_channels(ray_states)], dim=1)
+    return logits + self._convolve(self.refine, stacked)[:, 0]
+
+  def _convolve(self, module: nn.Module, inputs: torch.Tensor) -> torch.Tensor:
+    """``module`` (3D convolutions) on [P, ...] inputs, one view set at a time when
+    ``batch_invariant``: CPU convolutions pick their algorithm by batch size, so a
+    batched call would round a pair's logits differently with other pairs beside it."""
+    if not self.batch_invariant or inputs.shape[0] == 1:
+      return module(inputs)
+    return torch.cat([module(item[None]) for item in inputs])
 
   def occupancy_logits(self, views: ViewBatch) -> torch.Tensor:
     """[G, G, G] occupancy logits (training uses this; it keeps the graph)."""
@@ -363,6 +403,37 @@ class LearnedGenerator(nn.Module):
                                         patch_end=patch_end, kappa=self.kappa)
     return GeneratorOutput(token_features=features, occupancy_logits=occupancy,
                            evidence=evidence)
+
+  # --- per-view work, once (bridges.CachingGenerator) -----------------------------
+
+  @torch.no_grad()
+  def encode_views(self, views: ViewBatch) -> dict[str, torch.Tensor]:
+    """What the generator computes of each view alone, for V independent views.
+
+    Returns:
+      ``hidden`` [V, Q, C] token states after the attention block, ``mass``
+      and ``confidence`` [V, Q] the attention statistics of Stream3D's
+      evidence (averaged over heads), and with ray features ``rays`` [V, G^3]
+      uint8 (:meth:`cell_ray_states`).
+    """
+    hidden, logits = self.features(views)
+    mass, confidence = patch_attention_statistics(logits, patch_start=self.patch_start,
+                                                  patch_end=logits.shape[-1])
+    encoded = dict(hidden=hidden, mass=mass.to(torch.float32),
+                   confidence=confidence.to(torch.float32))
+    if self.ray_features:
+      encoded["rays"] = self.cell_ray_states(views)
+    return encoded
+
+  @torch.no_grad()
+  def decode_views(self, encoded: dict[str, torch.Tensor]) -> BatchOutput:
+    """The outputs of P view sets from their stacked :meth:`encode_views` entries
+    ([P, V, ...]): the same numbers as :meth:`forward` on each set's views, up to the
+    float rounding of batched matmuls and convolutions."""
+    occupancy = self.decode_batch(encoded["hidden"], encoded.get("rays"))
+    evidence = evidence_from_statistics(encoded["mass"], encoded["confidence"],
+                                        kappa=self.kappa)
+    return BatchOutput(evidence=evidence, occupancy_logits=occupancy)
 
 
 # --- weights ----------------------------------------------------------------------
@@ -420,7 +491,8 @@ def load_generator(name_or_path=DEFAULT_WEIGHTS, *, return_logits: bool = False,
     manifest as ``.manifest``.
 
   Raises:
-    ValueError: for a missing file or a checksum mismatch.
+    ValueError: for a missing, truncated or unreadable file, or a checksum
+      mismatch, naming the file and how to restore it.
   """
   path = Path(name_or_path)
   if path.suffix != ".pt":
@@ -428,10 +500,23 @@ def load_generator(name_or_path=DEFAULT_WEIGHTS, *, return_logits: bool = False,
   manifest_path = path.with_suffix(".json")
   if not path.is_file() or not manifest_path.is_file():
     raise ValueError(f"no generator weights {str(path)!r} with a manifest beside them")
-  manifest = json.loads(manifest_path.read_text())
-  state = torch.load(path, map_location="cpu", weights_only=True)
-  if verify and state_checksum(state) != manifest["checksum"]:
-    raise ValueError(f"{path}: the weights do not match the manifest's checksum")
+  restore = (f"restore it from the repository (git checkout -- {path.name} "
+             f"{manifest_path.name}) or retrain it (python -m matisse_jax.app.training)")
+  try:
+    manifest = json.loads(manifest_path.read_text())
+  except (OSError, ValueError) as error:
+    raise ValueError(f"{manifest_path}: the manifest cannot be read ({error}); "
+                     f"{restore}") from None
+  try:
+    state = torch.load(path, map_location="cpu", weights_only=True)
+  except Exception as error:  # torch raises RuntimeError, EOFError, UnpicklingError, ...
+    reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+    raise ValueError(f"{path}: the weights file is truncated or unreadable ({reason}); "
+                     f"{restore}") from None
+  if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+    raise ValueError(f"{path}: not a state dict of tensors; {restore}")
+  if verify and state_checksum(state) != manifest.get("checksum"):
+    raise ValueError(f"{path}: the weights do not match the manifest's checksum; {restore}")
   model = LearnedGenerator(**manifest["config"], return_logits=return_logits)
   model.load_state_dict({name: value.to(torch.float32) for name, value in state.items()})
   model.manifest = manifest

@@ -124,6 +124,52 @@ class SparseStructureGenerator(Protocol):
     ...
 
 
+@dataclasses.dataclass(frozen=True)
+class BatchOutput:
+  """What a generator returns for P independent view sets of V views each.
+
+  The batched loop (:func:`bridges.play_episodes`) gives the generator, at
+  every step, every active (episode, object) pair with the V views it has
+  taken; episodes advance in lockstep, so V is the same for every pair of
+  one call.
+
+  Attributes:
+    evidence: [P, V, Q] float evidence ``M_v[q] >= 0`` of each pair's views,
+      formed over that pair's V views (mass-relative evidence is relative
+      across them).
+    occupancy_logits: [P, G, G, G] float decoded occupancy logits of each
+      pair's reconstruction from its V views.
+    token_features: optional [P, V, Q, C] per-view token features.
+  """
+
+  evidence: torch.Tensor  # [P, V, Q]
+  occupancy_logits: torch.Tensor  # [P, G, G, G]
+  token_features: torch.Tensor | None = None  # [P, V, Q, C]
+
+
+@runtime_checkable
+class CachingGenerator(SparseStructureGenerator, Protocol):
+  """A generator whose per-view work can be done once and cached (optional methods).
+
+  A multi-view generator re-reads every view at every step; what it computes
+  of a view alone (the view's condition tokens, attention statistics, token
+  states, what its rays say of the cells) does not change when later views
+  arrive. :func:`bridges.play_episodes` encodes each (scene, object, view)
+  once with :meth:`encode_views`, keeps the encodings, and at every step
+  decodes all pairs at once with :meth:`decode_views`. A generator without
+  these methods is called on each pair's views instead (one call per pair).
+  """
+
+  def encode_views(self, views: ViewBatch) -> dict[str, torch.Tensor]:
+    """Per-view encodings of V independent views (any poses, any objects): a dict of
+    tensors, each with the view axis first ([V, ...])."""
+    ...
+
+  def decode_views(self, encoded: dict[str, torch.Tensor]) -> BatchOutput:
+    """The outputs of P view sets from their stacked encodings ([P, V, ...] each)."""
+    ...
+
+
 def check_generator_output(output: GeneratorOutput, *, num_views: int, token_grid: int,
                            grid_size: int) -> None:
   """Checks the shapes and dtypes of a :class:`GeneratorOutput`.

@@ -60,6 +60,7 @@ from matisse_jax.planning import candidate_scores
 from matisse_jax.planning import exploration
 from matisse_jax.planning import init_state
 from matisse_jax.planning import observe
+from matisse_jax.planning import observe_views
 from matisse_jax.planning import observed_tokens
 from matisse_jax.planning import register_planner
 from matisse_jax.planning import select_view
@@ -156,6 +157,7 @@ __all__ = (
     "memory_vote",
     "next_group",
     "observe",
+    "observe_views",
     "observed_tokens",
     "occupancy_change",
     "pack_cells",

@@ -218,6 +218,9 @@ def init_state(scene: PlanningScene, *, memory_depth: int, budget: int,
 def update_active(active, deltas, updated, *, tau_occ, has_previous) -> jax.Array:
   """Occupancy-stability termination: freeze the objects that stopped changing.
 
+  The stability test is :func:`~matisse_jax.is_stable`'s (``has_previous and
+  Delta < tau_occ``), applied to the changes ``deltas`` already measured.
+
   Args:
     active: [O] bool objects active before the view.
     deltas: [O] float32 occupancy change the view caused.
@@ -229,7 +232,8 @@ def update_active(active, deltas, updated, *, tau_occ, has_previous) -> jax.Arra
   Returns:
     [O] bool objects still active.
   """
-  return active & ~(has_previous & updated & (deltas < tau_occ))
+  stable = termination._stable_change(deltas, tau_occ=tau_occ, has_previous=has_previous)
+  return active & ~(updated & stable)
 
 
 def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
@@ -260,14 +264,58 @@ def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
   Returns:
     The next :class:`PlannerState`.
   """
+  evidence = jnp.asarray(evidence, state.memory.evidence.dtype)
+  index = jnp.reshape(jnp.maximum(jnp.asarray(view, jnp.int32), 0), (1,))
+  memory = jax.vmap(_memory_update, in_axes=(0, 0, None))(state.memory, evidence[:, None, :],
+                                                          index)
+  return _take_view(state, view, memory, occupancy, pose=pose, tau_occ=tau_occ,
+                    occluders=occluders, freezable=freezable)
+
+
+def observe_views(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
+                  occluders=0, freezable=None) -> PlannerState:
+  """:func:`observe` for a generator that re-reads every view taken so far.
+
+  A multi-view generator (a torch generator in the loop, SAM 3D's
+  sparse-structure stage) gives at every step the evidence of all views
+  acquired so far, and Stream3D's mass-relative evidence of an earlier view
+  changes when a view is added. So the memory of every object the view
+  updates is rebuilt from those rows (frame ids: the views in acquisition
+  order, this one last), instead of inserting one row; everything else
+  (reconstruction, termination, the record of the views) is :func:`observe`'s.
+  With one view this is :func:`observe`.
+
+  Args:
+    state: the :class:`PlannerState` before the view.
+    view: [] int candidate index (-1: none).
+    evidence: [O, B, Q] float32 each object's evidence of every view taken,
+      this one included: row ``i < state.step`` is ``state.views[i]``'s, row
+      ``state.step`` this view's; later rows are ignored (B = the budget).
+    occupancy: [O, G^3] bool the reconstruction after the view.
+    pose, tau_occ, occluders, freezable: as in :func:`observe`.
+
+  Returns:
+    The next :class:`PlannerState`.
+  """
+  num_tokens, depth = state.memory.evidence.shape[-2:]
+  row = jnp.minimum(state.step, state.budget - 1)
+  frames = state.views.at[row].set(jnp.asarray(view, jnp.int32))
+  frames = jnp.where(jnp.arange(state.budget) <= state.step, frames, -1)
+  empty = memory_init(num_tokens, depth, state.memory.evidence.dtype)
+  evidence = jnp.asarray(evidence, state.memory.evidence.dtype)
+  memory = jax.vmap(lambda rows: _memory_update(empty, rows, frames))(evidence)
+  return _take_view(state, view, memory, occupancy, pose=pose, tau_occ=tau_occ,
+                    occluders=occluders, freezable=freezable)
+
+
+def _take_view(state: PlannerState, view, new_memory: EvidenceMemory, occupancy, *, pose,
+               tau_occ, occluders, freezable) -> PlannerState:
+  """The state after ``view``, the updated objects' memories replaced by ``new_memory``."""
   view = jnp.asarray(view, jnp.int32)
   occupancy = jnp.asarray(occupancy, bool)
   take = ~state.done & (view >= 0)
   index = jnp.maximum(view, 0)
   update = state.active & take
-  evidence = jnp.asarray(evidence, state.memory.evidence.dtype)
-  new_memory = jax.vmap(_memory_update, in_axes=(0, 0, None))(
-      state.memory, evidence[:, None, :], jnp.reshape(index, (1,)))
   memory = jax.tree_util.tree_map(
       lambda new, old: jnp.where(update.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
       new_memory, state.memory)
@@ -542,11 +590,22 @@ class ViewChoice(NamedTuple):
     view: [] int32 the chosen candidate, -1 when none is left.
     score: [] the chosen candidate's one-step score (NaN for ``"random"``).
     occluders: [] int32 the depth buffer's occluder count (0 without one).
+    gains: [N] the planner's gain of every candidate (NaN for ``"random"``).
+    exploration: [N] the exploration factor ``w(c; S)`` of every candidate
+      (computed for every planner; the score uses it when the planner
+      explores).
+    scores: [N] the one-step scores, ``gains * exploration`` for a planner
+      that explores (and the receding-horizon search), ``gains`` otherwise
+      (NaN for ``"random"``). Under ``jit`` whatever a caller does not read
+      is never computed.
   """
 
   view: jax.Array
   score: jax.Array
   occluders: jax.Array
+  gains: jax.Array
+  exploration: jax.Array
+  scores: jax.Array
 
 
 def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig, key=None, *,
@@ -570,22 +629,23 @@ def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig
   """
   entry = PLANNERS[planner]
   allowed = allowed_candidates(state, scene)
+  factor = exploration(state, scene, config)
   if entry.search == "random":
     logits = jnp.where(allowed, 0.0, -jnp.inf)
     choice = jax.random.categorical(jax.random.fold_in(key, state.step), logits)
     view = jnp.where(jnp.any(allowed), choice.astype(jnp.int32), jnp.int32(-1))
-    return ViewChoice(view, jnp.float32(jnp.nan), jnp.int32(0))
+    unscored = jnp.full(scene.num_candidates, jnp.nan, jnp.float32)
+    return ViewChoice(view, jnp.float32(jnp.nan), jnp.int32(0), unscored, factor, unscored)
+  gains, occluders = candidate_gains(state, scene, config, planner=planner,
+                                     max_occupied=max_occupied)
   if entry.search == "receding-horizon":
-    gains, occluders = candidate_gains(state, scene, config, planner=planner,
-                                       max_occupied=max_occupied)
     result = search.receding_horizon(
         gains, scene.positions, state.poses, state.taken, allowed, horizon=config.horizon,
         gamma=config.gamma, lam=config.lam, ell=config.ell, metric=scene.metric,
         center=scene.target, method=method)
     view = result.first.astype(jnp.int32)
-    score = (gains * exploration(state, scene, config))[jnp.maximum(view, 0)]
-    return ViewChoice(view, score, occluders)
-  scores, occluders = candidate_scores(state, scene, config, planner=planner,
-                                       max_occupied=max_occupied)
+    scores = gains * factor
+    return ViewChoice(view, scores[jnp.maximum(view, 0)], occluders, gains, factor, scores)
+  scores = gains * factor if entry.explore else gains
   view = scoring._greedy_select(scores, allowed)
-  return ViewChoice(view, scores[jnp.maximum(view, 0)], occluders)
+  return ViewChoice(view, scores[jnp.maximum(view, 0)], occluders, gains, factor, scores)

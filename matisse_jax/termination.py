@@ -87,4 +87,10 @@ def is_stable(previous, current, *, tau_occ, has_previous, batch_dims: int = 0) 
     raise ValueError(f"has_previous must be a scalar or have shape {batch}, got "
                      f"{has_previous.shape}")
   change = occupancy_change(previous, current, batch_dims=batch_dims)
-  return has_previous & (change < tau_occ.astype(jnp.float32))
+  return _stable_change(change, tau_occ=tau_occ, has_previous=has_previous)
+
+
+def _stable_change(change, *, tau_occ, has_previous) -> jax.Array:
+  """The stability rule on a measured change, unchecked: ``has_previous and change <
+  tau_occ`` (also :func:`matisse_jax.update_active`'s, so the rule has one home)."""
+  return has_previous & (change < jnp.asarray(tau_occ).astype(jnp.float32))

@@ -85,6 +85,10 @@ def _add_evaluate(commands) -> None:
                         help="evidence prior strength (default 1)")
   evaluate.add_argument("--lam", type=float, default=None,
                         help="exploration strength in [0, 1] (default 0.75)")
+  evaluate.add_argument("--batch", type=int, default=None, metavar="E",
+                        help="trained generator: episodes that advance together in lockstep, "
+                             "one batched generator call and one compiled planning step per "
+                             "step (default 32; 1 plays them one by one, with the same views)")
   evaluate.add_argument("--json", required=True, metavar="OUT", help="output JSON path")
   evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -179,6 +183,11 @@ def _run_evaluate(args) -> int:
   seeds = evaluation.parse_seeds(args.seeds)
   if args.budget < 1:
     raise ValueError(f"--budget must be >= 1, got {args.budget}")
+  if args.batch is not None and args.batch < 1:
+    raise ValueError(f"--batch must be >= 1, got {args.batch}")
+  if args.batch is not None and args.generator != "trained":
+    raise ValueError("--batch applies to --generator trained (the stand-in's episodes are "
+                     "one compiled program already)")
   overrides = evaluation.config_overrides(tau_occ=args.tau_occ, alpha=args.alpha, lam=args.lam)
   specs = evaluation.scene_specs(args.setting, args.mesh, objects_per_scene=args.objects_per_scene,
                                  scenes=args.scenes)
@@ -188,7 +197,7 @@ def _run_evaluate(args) -> int:
       planners = [p for p in planners if p != evaluation.REFINED_PLANNER]
     payload = learned.evaluate(specs, planners, seeds, generator=learned.load_trained_generator(),
                                budget=args.budget, overrides=overrides,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, batch=args.batch)
   else:
     payload = evaluation.evaluate(specs, planners, seeds, budget=args.budget,
                                   overrides=overrides, progress=not args.no_progress)

@@ -32,13 +32,11 @@ import numpy as np
 from matisse_jax import _checks
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import PLANNERS
-from matisse_jax.grouping import group_deadlines, group_view, next_group
 from matisse_jax.memory import memory_init, memory_update
-from matisse_jax.planning import evidential_token_uncertainty, init_state, select_view
-from matisse_jax.planning import token_occupancy
-from matisse_jax.termination import occupancy_change
 from matisse_jax.sim.generator_views import generator_view
-from matisse_jax.sim.metrics import DEFAULT_MAX_POINTS, METRIC_NAMES, reconstruction_metrics
+from matisse_jax.sim.batch import stack_scenes
+from matisse_jax.sim.metrics import DEFAULT_CHUNK, DEFAULT_MAX_POINTS, METRIC_NAMES
+from matisse_jax.sim.metrics import _reconstruction_metrics, reconstruction_metrics
 from matisse_jax.sim.precompute import precompute
 from matisse_jax.sim.scene import Scene
 from matisse_jax.sim.sweep import initial_view
@@ -47,12 +45,23 @@ TRAINED = "trained"
 DEFAULT_WEIGHTS = "learned-small"
 
 
-def generator_label(generator) -> str:
-  """What produced the numbers, for every table, plot and JSON of a trained-generator run."""
+def generator_label(generator, evaluated: Sequence[str] = ()) -> str:
+  """What produced the numbers, for every table, plot and JSON of a trained-generator run.
+
+  ``evaluated``: the scene labels of the run (``025_mug``, ``tabletop0:a+b+c``,
+  ``room0:a``); the label names those of their meshes the generator was
+  trained on (its manifest's ``data.ycb``).
+  """
   manifest = getattr(generator, "manifest", {}) or {}
   name = manifest.get("name", "untrained")
+  trained_on = set((manifest.get("data") or {}).get("ycb", ()))
+  meshes = {mesh for label in evaluated for mesh in str(label).split(":")[-1].split("+")}
+  seen = sorted(meshes & trained_on)
+  which = (f"of the evaluated meshes, trained on {', '.join(seen)}" if seen
+           else "none of the evaluated meshes" if meshes or not trained_on
+           else "the evaluated meshes unnamed")
   return (f"trained generator '{name}' (bridges.LearnedGenerator; trained on procedural "
-          "solids and 13 YCB objects, none of the evaluated meshes), not SAM 3D Objects")
+          f"solids and {len(trained_on) or 13} YCB objects, {which}), not SAM 3D Objects")
 
 
 def load_trained_generator(name: str = DEFAULT_WEIGHTS):
@@ -137,70 +146,97 @@ class SceneGenerator:
             (output.occupancy_logits.numpy() > 0).reshape(-1), seconds)
 
 
-@functools.lru_cache(maxsize=None)
-def _select(planner: str):
-  def select(state, scene, config, key):
-    return select_view(state, scene, config, key, planner=planner,
-                       max_occupied=scene.num_objects * scene.num_tokens).view
-
-  return jax.jit(select)
+def _stack_configs(configs: Sequence[PlannerConfig]) -> PlannerConfig:
+  return jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *configs)
 
 
-@functools.lru_cache(maxsize=None)
-def _select_in_group(planner: str):
-  """The grouped episode's step (:func:`~matisse_jax.run_grouped_episode`): the group the
-  episode is on, and its view (-1 when every group is finished)."""
-  def select(state, scene, config, key, object_groups, candidate_groups, group, deadlines):
-    group = next_group(state, scene, object_groups, candidate_groups, group, deadlines=deadlines)
-    view_state, view_scene = group_view(state, scene, object_groups, candidate_groups, group)
-    view = select_view(view_state, view_scene, config, key, planner=planner,
-                       max_occupied=scene.num_objects * scene.num_tokens).view
-    return group, jnp.where(group < scene.num_objects, view, -1)
-
-  return jax.jit(select)
+def _scene_cubes(scenes: Sequence[Scene], num_objects: int) -> tuple[np.ndarray, np.ndarray]:
+  """[S, O, 3] cube centres and [S, O] edges, padded objects repeating the last real one."""
+  centers = np.zeros((len(scenes), num_objects, 3), np.float32)
+  edges = np.ones((len(scenes), num_objects), np.float32)
+  for s, scene in enumerate(scenes):
+    for o in range(num_objects):
+      obj = scene.objects[min(o, scene.num_objects - 1)]
+      centers[s, o], edges[s, o] = obj.center, obj.edge
+  return centers, edges
 
 
-def _memory(evidence: np.ndarray, frames: Sequence[int], memory_depth: int):
-  """One object's [Q, D] memory rebuilt from its evidence rows [V, Q] of ``frames``."""
-  memory = memory_init(evidence.shape[1], memory_depth)
-  for row, frame in zip(evidence, frames):
-    memory = memory_update(memory, jnp.asarray(row[None]), jnp.asarray([frame], jnp.int32))
-  return memory
+def scene_renderer(scenes: Sequence[Scene], *, crop_size: int = 64):
+  """``render(scene_index, object_index, view) -> bridges.RenderedView``: the generator's
+  crop of one object of one of ``scenes`` (:func:`view_renderer`)."""
+  renderers = {}
+
+  def render(scene_index: int, object_index: int, view: int):
+    key = (scene_index, object_index)
+    if key not in renderers:
+      renderers[key] = view_renderer(scenes[scene_index], object_index=object_index,
+                                     crop_size=crop_size)
+    return renderers[key](int(view))
+
+  return render
 
 
-def _state(arrays, config, views, evidence, frames, occupancy, active):
-  """The :class:`~matisse_jax.PlannerState` of the views taken, every object's memory
-  rebuilt from its evidence rows."""
-  budget = int(config.budget)
-  state = init_state(arrays, memory_depth=config.memory_depth, budget=budget)
-  taken = np.full(budget, -1, np.int32)
-  taken[:len(views)] = views
-  poses = np.zeros((budget, 3), np.float32)
-  poses[:len(views)] = np.asarray(arrays.positions)[views]
-  memories = [_memory(evidence[o], frames[o], config.memory_depth)
-              for o in range(arrays.num_objects)]
-  return dataclasses.replace(
-      state, memory=jax.tree_util.tree_map(lambda *x: jnp.stack(x), *memories),
-      occupancy=jnp.asarray(occupancy), active=jnp.asarray(active), views=jnp.asarray(taken),
-      poses=jnp.asarray(poses), acquired=state.acquired.at[np.asarray(views)].set(True),
-      step=jnp.int32(len(views)))
+def play(scenes: Sequence[Scene], arrays: Sequence, generator, configs: Sequence[PlannerConfig],
+         episodes, *, planner: str, batch: int | None = None, cache=None, object_groups=None,
+         candidate_groups=None, on_done=None):
+  """:func:`bridges.play_episodes` on simulated scenes: stacked, padded, rendered here.
+
+  Args:
+    scenes: the :class:`~matisse_jax.sim.Scene` s.
+    arrays: their :class:`~matisse_jax.sim.SceneArrays`.
+    generator: a torch generator (:class:`bridges.SparseStructureGenerator`).
+    configs: the configurations the episodes index.
+    episodes: :class:`bridges.Episode` s (their ``scene`` indexes ``scenes``).
+    planner: a name of :data:`~matisse_jax.PLANNERS`.
+    batch: episodes in lockstep (default :data:`bridges.DEFAULT_BATCH`).
+    cache: a :class:`bridges.EncodingCache` shared across calls.
+    object_groups, candidate_groups: [S, O] and [S, N] groups (the robot setting).
+    on_done: ``on_done(index, record)`` as each episode ends.
+
+  Returns:
+    ``(records, timings)`` of :func:`bridges.play_episodes`.
+  """
+  import bridges  # pylint: disable=import-outside-toplevel
+
+  stacked = stack_scenes(list(arrays))
+  centers, edges = _scene_cubes(scenes, stacked.token_centers.shape[1])
+  crop_size = int(getattr(generator, "crop_size", 64))
+  return bridges.play_episodes(
+      generator, stacked, _stack_configs(configs), episodes, planner=planner,
+      render=scene_renderer(scenes, crop_size=crop_size), cube_centers=centers,
+      cube_edges=edges, batch=bridges.DEFAULT_BATCH if batch is None else batch,
+      object_groups=object_groups, candidate_groups=candidate_groups, cache=cache,
+      on_done=on_done, name=generator_name(generator))
+
+
+def generator_name(generator) -> str:
+  manifest = getattr(generator, "manifest", {}) or {}
+  return f"generator '{manifest.get('name', type(generator).__name__)}'"
+
+
+def _plan_result(record, timings) -> dict:
+  return dict(views=list(record.views), occupancy=list(record.occupancy),
+              updated=record.updated, stop_reason=record.stop_reason,
+              view_groups=list(record.view_groups), plan_s=record.plan_s,
+              generator_s=record.generator_s, uncertainty=record.uncertainty,
+              token_occupancy=record.token_occupancy, compile_s=timings["compile_s"],
+              episode_s=record.episode_s)
 
 
 def plan_scene(scene: Scene, arrays, generator, config: PlannerConfig, *, planner: str,
                first: int, key, object_groups=None, candidate_groups=None) -> dict:
   """One episode of ``planner`` on every object of ``scene`` with the generator in the loop.
 
-  The host loop of the public planning step: after every view the generator
-  runs on each active object's crops of all views so far (its evidence is
-  re-read for every view, as in :func:`bridges.plan_with_generator`), each
-  object's memory is rebuilt from those views' evidence and its
+  One episode of :func:`bridges.play_episodes` (see :func:`play`): after
+  every view the generator runs on each active object's crops of all views
+  so far (each view encoded once), each object's memory is rebuilt from those
+  views' evidence (:func:`~matisse_jax.observe_views`) and its
   reconstruction is the decoded occupancy. An object freezes when its
   occupancy changed by less than ``config.tau_occ`` (not after the first
   view) and keeps its memory and reconstruction from then on; the episode
   stops when every object froze, the budget is spent or no candidate is
-  left. The next view is :func:`~matisse_jax.select_view` of ``planner`` on
-  the :class:`~matisse_jax.PlannerState` of all objects, static boxes
-  occluding.
+  left. The next view is :func:`~matisse_jax.select_view` of ``planner``,
+  static boxes occluding.
 
   With ``object_groups`` [O] and ``candidate_groups`` [N] (the robot
   setting, docs/robot.md) the groups are played in sequence as in
@@ -213,63 +249,55 @@ def plan_scene(scene: Scene, arrays, generator, config: PlannerConfig, *, planne
     ``views`` (candidate indices, ``first`` first), ``occupancy`` (one [O,
     G^3] bool array per view), ``updated`` ([V, O] bool), ``stop_reason``
     (``"stable"``, ``"budget"`` or ``"no_candidates"``), ``view_groups`` (the
-    group of each view; all 0 without groups), ``plan_s`` (JAX
-    seconds per planning step, steady state: steps that compiled are left
-    out; 0 when every step compiled), ``generator_s`` (torch seconds per call),
-    and at the end ``uncertainty`` and ``token_occupancy`` ([O, Q] NumPy).
+    group of each view; all 0 without groups), ``plan_s`` (JAX seconds per
+    planning step, compilation apart), ``compile_s``, ``generator_s`` (torch
+    seconds per object and step), ``episode_s``, and at the end
+    ``uncertainty`` and ``token_occupancy`` ([O, Q] NumPy).
   """
-  objects = SceneGenerator(scene, generator)
-  budget = int(config.budget)
-  num_objects = arrays.num_objects
-  active = np.asarray(arrays.real_objects).copy()
-  evidence = [np.zeros((0, arrays.num_tokens), np.float32)] * num_objects
-  frames: list[list[int]] = [[] for _ in range(num_objects)]
-  occupancy = np.zeros((num_objects, arrays.num_cells), bool)
-  views, history, updated, plan_s, generator_s = [int(first)], [], [], [], []
+  import bridges  # pylint: disable=import-outside-toplevel
+
   grouped = object_groups is not None
-  if grouped:
-    object_groups = jnp.asarray(object_groups, jnp.int32)
-    candidate_groups = jnp.asarray(candidate_groups, jnp.int32)
-    deadlines = group_deadlines(object_groups, budget)
-  freezable = np.ones(num_objects, bool)
-  group, view_groups = 0, [0]
-  while True:
-    update = active.copy()
-    previous = occupancy.copy()
-    for o in np.flatnonzero(update):
-      evidence[o], occupancy[o], seconds = objects(int(o), views)
-      frames[o] = list(views)
-      generator_s.append(seconds)
-    if len(views) > 1:
-      change = np.asarray(occupancy_change(previous, occupancy, batch_dims=1))
-      active &= ~(update & freezable & (change < float(config.tau_occ)))
-    history.append(occupancy.copy())
-    updated.append(update)
-    stop = ("stable" if not active.any() else "budget" if len(views) >= budget else None)
-    start = time.perf_counter()
-    state = _state(arrays, config, views, evidence, frames, occupancy, active)
-    if stop is None:
-      select = _select_in_group(planner) if grouped else _select(planner)
-      compiled = select._cache_size()  # pylint: disable=protected-access
-      if grouped:
-        group, choice = select(state, arrays, config, key, object_groups, candidate_groups,
-                               group, deadlines)
-        group, choice = int(group), int(choice)
-        freezable = np.asarray(object_groups) == group
-      else:
-        choice = int(select(state, arrays, config, key))
-      if select._cache_size() == compiled:  # pylint: disable=protected-access
-        plan_s.append(time.perf_counter() - start)  # steady state: compiling calls left out
-      stop = "no_candidates" if choice < 0 else None
-    if stop is not None:
-      return dict(views=views, occupancy=history, updated=np.asarray(updated),
-                  stop_reason=stop, view_groups=view_groups,
-                  plan_s=float(np.mean(plan_s)) if plan_s else 0.0,
-                  generator_s=float(np.mean(generator_s)),
-                  uncertainty=np.asarray(evidential_token_uncertainty(state, config)),
-                  token_occupancy=np.asarray(token_occupancy(state, arrays)))
-    views.append(choice)
-    view_groups.append(group)
+  groups = dict(object_groups=np.asarray(object_groups, np.int32)[None],
+                candidate_groups=np.asarray(candidate_groups, np.int32)[None]) if grouped else {}
+  (record,), timings = play([scene], [arrays], generator, [config],
+                            [bridges.Episode(scene=0, first=int(first), key=key)],
+                            planner=planner, batch=1, **groups)
+  return _plan_result(record, timings)
+
+
+@functools.lru_cache(maxsize=None)
+def _metrics_program(max_points: int):
+  """Metrics of one episode's views [B, O, G^3] on a stacked scene (one compile per shape)."""
+  def one(stacked, scene_index, occupancy, acquired):
+    arrays = jax.tree_util.tree_map(lambda x: x[scene_index], stacked)
+    metrics = _reconstruction_metrics(arrays, occupancy, acquired, max_points, DEFAULT_CHUNK)
+    return {name: jnp.nanmean(getattr(metrics, name)) for name in METRIC_NAMES}
+
+  return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
+
+
+def episode_metrics(stacked, scene_index: int, record, budget: int, *,
+                    max_points: int = DEFAULT_MAX_POINTS) -> dict[str, list[float]]:
+  """Object-mean metrics after each view of an :class:`bridges.EpisodeRecord` (its views
+  padded to the budget, so that one program serves every episode)."""
+  num = len(record.views)
+  occupancy = np.zeros((budget,) + record.occupancy.shape[1:], bool)
+  occupancy[:num] = record.occupancy
+  occupancy[num:] = record.occupancy[-1]
+  acquired = np.zeros((budget, stacked.positions.shape[1]), bool)
+  for t in range(budget):
+    acquired[t, list(record.views[:min(t, num - 1) + 1])] = True
+  values = _metrics_program(max_points)(stacked, scene_index, jnp.asarray(occupancy),
+                                        jnp.asarray(acquired))
+  return {name: [float(v) for v in np.asarray(values[name])[:num]] for name in METRIC_NAMES}
+
+
+def _record(planner: str, seed: int, record, per_view: dict, compile_s: float) -> dict:
+  return dict(planner=planner, seed=seed, views=list(record.views),
+              metrics={name: values[-1] for name, values in per_view.items()},
+              metrics_per_view=per_view, stop_reason=record.stop_reason,
+              plan_time_s=record.plan_s, generator_time_s=record.generator_s,
+              episode_s=record.episode_s, compile_s=compile_s)
 
 
 def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, planner: str,
@@ -291,14 +319,12 @@ def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, plann
     ``planner``, ``seed``, ``views``, ``metrics`` (final object means),
     ``metrics_per_view``, ``stop_reason``, ``plan_time_s`` (mean JAX
     planning seconds per step), ``generator_time_s`` (mean torch seconds per
-    call) and ``episode_s``; with ``return_result``, ``(record, plan_scene's
-    result)``.
+    object and step), ``episode_s`` and ``compile_s``; with ``return_result``,
+    ``(record, plan_scene's result)``.
   """
   _checks.check_choice("planner", planner, tuple(PLANNERS))
-  start = time.perf_counter()
   result = plan_scene(scene, arrays, generator, config, planner=planner,
                       first=initial_view(arrays, seed), key=jax.random.PRNGKey(seed))
-  episode_s = time.perf_counter() - start
   rows = [view_metrics(arrays, occupancy, result["views"][:t + 1], max_points=max_points)
           for t, occupancy in enumerate(result["occupancy"])]
   per_view = {name: [row[name] for row in rows] for name in METRIC_NAMES}
@@ -306,7 +332,7 @@ def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, plann
                 metrics={name: values[-1] for name, values in per_view.items()},
                 metrics_per_view=per_view, stop_reason=result["stop_reason"],
                 plan_time_s=result["plan_s"], generator_time_s=result["generator_s"],
-                episode_s=episode_s, compile_s=0.0)
+                episode_s=result["episode_s"], compile_s=result["compile_s"])
   return (record, result) if return_result else record
 
 
@@ -334,8 +360,14 @@ def generator_fields(scene: Scene, generator, views: Sequence[int], *, alpha: fl
 
 def evaluate(specs: Sequence, planners: Sequence[str], seeds: Sequence[int], *, generator,
              budget: int = 5, overrides: dict | None = None, progress: bool = True,
-             max_points: int = DEFAULT_MAX_POINTS) -> dict:
-  """:func:`matisse_jax.app.evaluation.evaluate` with the trained generator in the loop."""
+             max_points: int = DEFAULT_MAX_POINTS, batch: int | None = None) -> dict:
+  """:func:`matisse_jax.app.evaluation.evaluate` with a torch generator in the loop.
+
+  Every planner's episodes (scenes x seeds) are played ``batch`` at a time in
+  lockstep (:func:`play`); the planners share one cache of view encodings.
+  Runs are listed scene by scene, then planner, then seed, as the stand-in's.
+  """
+  import bridges  # pylint: disable=import-outside-toplevel
   from tqdm import tqdm  # pylint: disable=import-outside-toplevel
   from matisse_jax.app import evaluation  # pylint: disable=import-outside-toplevel
 
@@ -343,21 +375,35 @@ def evaluate(specs: Sequence, planners: Sequence[str], seeds: Sequence[int], *, 
   if unknown:
     raise ValueError(f"--generator trained runs the compiled planners only ({', '.join(PLANNERS)}); "
                      f"not {', '.join(unknown)}")
-  runs = []
+  scenes, arrays = [], []
+  for spec in tqdm(specs, disable=not progress, unit="scene", file=sys.stderr,
+                   dynamic_ncols=True, desc="scenes"):
+    scenes.append(spec.build())
+    arrays.append(precompute(scenes[-1], progress=False))
+  configs = [evaluation.scene_config(a, budget=budget, **(overrides or {})) for a in arrays]
+  stacked = stack_scenes(arrays)
+  cache = bridges.EncodingCache()
+  by_key = {}
   with tqdm(total=len(specs) * len(planners) * len(seeds), disable=not progress, unit="episode",
             file=sys.stderr, dynamic_ncols=True) as bar:
-    for spec in specs:
-      scene = spec.build()
-      arrays = precompute(scene, progress=False)
-      config = evaluation.scene_config(arrays, budget=budget, **(overrides or {}))
-      for planner in planners:
-        bar.set_description(f"{spec.label}: {planner}")
-        for seed in seeds:
-          run = run_episode(scene, arrays, generator, config, planner=planner, seed=seed,
-                            max_points=max_points)
-          runs.append(dict(scene=spec.label, setting=scene.setting, **run))
-          bar.update(1)
-  return dict(generator=generator_label(generator), runs=runs,
+    for planner in planners:
+      bar.set_description(planner)
+      episodes = [bridges.Episode(scene=s, first=initial_view(arrays[s], seed),
+                                  key=jax.random.PRNGKey(seed), config=s,
+                                  label=f"scene {specs[s].label}, planner {planner}, seed {seed}")
+                  for s in range(len(specs)) for seed in seeds]
+      records, timings = play(scenes, arrays, generator, configs, episodes, planner=planner,
+                              batch=batch, cache=cache, on_done=lambda *_: bar.update(1))
+      for i, (episode, record) in enumerate(zip(episodes, records)):
+        seed = seeds[i % len(seeds)]
+        per_view = episode_metrics(stacked, episode.scene, record, budget,
+                                   max_points=max_points)
+        by_key[(episode.scene, planner, seed)] = dict(
+            scene=specs[episode.scene].label, setting=scenes[episode.scene].setting,
+            **_record(planner, seed, record, per_view, timings["compile_s"]))
+  runs = [by_key[(s, planner, seed)] for s in range(len(specs)) for planner in planners
+          for seed in seeds]
+  return dict(generator=generator_label(generator, [spec.label for spec in specs]), runs=runs,
               summary=evaluation.summarize(runs))
 
 
