@@ -13,9 +13,10 @@ configurations of one planner) advance together::
       -> one batched decode of every active (episode, object) pair
          with its V views: evidence [P, V, Q], occupancy [P, G^3]
                                               (CachingGenerator.decode_views)
-      -> one compiled call, vmapped over the episodes: observe_views
-         (memories rebuilt from the V views' evidence, termination) then
-         select_view (the planner's next view)                    (JAX)
+      -> two compiled calls, vmapped over the episodes: observe_views
+         (memories rebuilt from the V views' evidence, termination; one
+         program for every planner) and select_view (the planner's next
+         view)                                                    (JAX)
       -> episodes that stopped drop out of the generator's batch
 
 A generator without ``encode_views``/``decode_views`` is called on each
@@ -23,8 +24,9 @@ pair's V views instead (its :class:`bridges.GeneratorOutput`, evidence or
 attention logits). Shapes are fixed: a chunk always holds ``batch``
 episodes (a short last chunk is padded with episodes that are done from the
 start), the evidence rows are padded to the budget, so the step compiles
-once per planner and chunk shape, whatever the number of scenes, seeds or
-steps; the compilation is done ahead of the loop and reported apart.
+once per chunk shape (the selection once per planner), whatever the number
+of scenes, seeds or steps; the compilation is done ahead of the loop, kept
+for later calls of the process, and reported apart.
 
 Everything here runs on the host in Python only over episodes and pairs,
 never over tokens, candidates or cells.
@@ -162,37 +164,66 @@ def _init_program(memory_depth: int, budget: int):
   return jax.jit(jax.vmap(init, in_axes=(None, 0)))
 
 
+def _observe(state, scenes, configs, scene_index, config_index, view, evidence, occupancy,
+             occluders, group, object_groups, grouped):
+  scene = _index(scenes, scene_index)
+  config = _index(configs, config_index)
+  freezable = object_groups[scene_index] == group if grouped else None
+  return planning.observe_views(state, view, evidence, occupancy,
+                                pose=scene.positions[jnp.maximum(view, 0)],
+                                tau_occ=config.tau_occ, occluders=occluders,
+                                freezable=freezable)
+
+
+def _select(state, scenes, configs, scene_index, config_index, key, group, object_groups,
+            candidate_groups, planner, grouped, max_occupied):
+  scene = _index(scenes, scene_index)
+  config = _index(configs, config_index)
+  if grouped:
+    groups = object_groups[scene_index]
+    candidates = candidate_groups[scene_index]
+    group = next_group(state, scene, groups, candidates, group,
+                       deadlines=group_deadlines(groups, state.budget))
+    view_state, view_scene = group_view(state, scene, groups, candidates, group)
+    choice = planning.select_view(view_state, view_scene, config, key, planner=planner,
+                                  max_occupied=max_occupied)
+    chosen = jnp.where(group < scene.num_objects, choice.view, -1)
+  else:
+    choice = planning.select_view(state, scene, config, key, planner=planner,
+                                  max_occupied=max_occupied)
+    chosen = choice.view
+  return jnp.where(state.done, -1, chosen), choice.occluders, group
+
+
 @functools.lru_cache(maxsize=None)
-def _step_program(planner: str, grouped: bool, max_occupied: int):
-  """The compiled step of a chunk: observe_views of the views taken, then the next view."""
+def _observe_program(grouped: bool):
+  """observe_views of a chunk's views, vmapped over its episodes (the same for every
+  planner, so one compilation serves them all)."""
+  step = functools.partial(_observe, grouped=grouped)
+  return jax.jit(jax.vmap(step, in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, 0, None)))
 
-  def step(state, scenes, configs, scene_index, config_index, view, evidence, occupancy,
-           occluders, key, group, object_groups, candidate_groups):
-    scene = _index(scenes, scene_index)
-    config = _index(configs, config_index)
-    pose = scene.positions[jnp.maximum(view, 0)]
-    if grouped:
-      groups = object_groups[scene_index]
-      candidates = candidate_groups[scene_index]
-      deadlines = group_deadlines(groups, state.budget)
-      state = planning.observe_views(state, view, evidence, occupancy, pose=pose,
-                                     tau_occ=config.tau_occ, occluders=occluders,
-                                     freezable=groups == group)
-      group = next_group(state, scene, groups, candidates, group, deadlines=deadlines)
-      view_state, view_scene = group_view(state, scene, groups, candidates, group)
-      choice = planning.select_view(view_state, view_scene, config, key, planner=planner,
-                                    max_occupied=max_occupied)
-      chosen = jnp.where(group < scene.num_objects, choice.view, -1)
-    else:
-      state = planning.observe_views(state, view, evidence, occupancy, pose=pose,
-                                     tau_occ=config.tau_occ, occluders=occluders)
-      choice = planning.select_view(state, scene, config, key, planner=planner,
-                                    max_occupied=max_occupied)
-      chosen = choice.view
-    return state, jnp.where(state.done, -1, chosen), choice.occluders, group
 
-  axes = (0, None, None, 0, 0, 0, 0, 0, 0, 0, 0, None, None)
-  return jax.jit(jax.vmap(step, in_axes=axes))
+@functools.lru_cache(maxsize=None)
+def _select_program(planner: str, grouped: bool, max_occupied: int):
+  """The planner's next view of every episode of a chunk (-1 once an episode is done)."""
+  step = functools.partial(_select, planner=planner, grouped=grouped,
+                           max_occupied=max_occupied)
+  return jax.jit(jax.vmap(step, in_axes=(0, None, None, 0, 0, 0, 0, None, None)))
+
+
+_COMPILED: dict = {}
+
+
+def _compiled(program, key, *args) -> tuple[Callable, float]:
+  """The ahead-of-time compiled ``program`` for these argument shapes, and the seconds its
+  compilation took here (0 when an earlier call of this process compiled it)."""
+  leaves, treedef = jax.tree_util.tree_flatten(args)
+  signature = (key, treedef, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves))
+  if signature in _COMPILED:
+    return _COMPILED[signature], 0.0
+  start = time.perf_counter()
+  _COMPILED[signature] = program.lower(*args).compile()
+  return _COMPILED[signature], time.perf_counter() - start
 
 
 @functools.lru_cache(maxsize=None)
@@ -410,7 +441,6 @@ def play_episodes(generator, scenes, configs: PlannerConfig, episodes: Sequence[
   totals = dict(compile_s=0.0, generator_s=0.0, plan_s=0.0, render_s=0.0, steps=0,
                 generator_calls=0)
   records: list[EpisodeRecord | None] = [None] * len(episodes)
-  compiled = {}
   for start in range(0, len(episodes), size):
     chunk = list(range(start, min(start + size, len(episodes))))
     padded = chunk + [chunk[0]] * (size - len(chunk))  # done from the start
@@ -421,7 +451,9 @@ def play_episodes(generator, scenes, configs: PlannerConfig, episodes: Sequence[
     labels = [episodes[i].label or f"episode {i}" for i in padded]
     real = np.arange(size) < len(chunk)
     step_inputs = (scenes, configs, jnp.asarray(scene_index), jnp.asarray(config_index))
-    init = _init_program(depth, budget)
+    init, seconds = _compiled(_init_program(depth, budget), ("init", depth, budget), scenes,
+                              jnp.asarray(scene_index))
+    totals["compile_s"] += seconds
     state = init(scenes, jnp.asarray(scene_index))
     state = dataclasses.replace(state, done=jnp.asarray(~real))
     views = np.array([episodes[i].first for i in padded], np.int32)
@@ -436,16 +468,19 @@ def play_episodes(generator, scenes, configs: PlannerConfig, episodes: Sequence[
     updated = [[] for _ in range(size)]
     generator_share = np.zeros(size)
     plan_seconds, steps = 0.0, 0
-    program = _step_program(planner, grouped, bound)
-    args = lambda: (state, *step_inputs, jnp.asarray(views), jnp.asarray(evidence),  # noqa: E731
-                    jnp.asarray(occupancy), jnp.asarray(occluders), keys, jnp.asarray(group),
-                    groups, candidates)
-    shape_key = (size, id(scenes), id(configs))
-    if shape_key not in compiled:
-      begin = time.perf_counter()
-      compiled[shape_key] = program.lower(*args()).compile()
-      totals["compile_s"] += time.perf_counter() - begin
-    executable = compiled[shape_key]
+    def observe_args():
+      return (state, *step_inputs, jnp.asarray(views), jnp.asarray(evidence),
+              jnp.asarray(occupancy), jnp.asarray(occluders), jnp.asarray(group), groups)
+
+    def select_args():
+      return (state, *step_inputs, keys, jnp.asarray(group), groups, candidates)
+
+    observe, seconds = _compiled(_observe_program(grouped), ("observe", grouped),
+                                 *observe_args())
+    totals["compile_s"] += seconds
+    select, seconds = _compiled(_select_program(planner, grouped, bound),
+                                ("select", planner, grouped, bound), *select_args())
+    totals["compile_s"] += seconds
     done = np.asarray(state.done)
     while not done.all():
       active = np.asarray(state.active) & (~done & (views >= 0))[:, None]
@@ -468,7 +503,8 @@ def play_episodes(generator, scenes, configs: PlannerConfig, episodes: Sequence[
           generator_share[e] += spent / len(pairs)
       begin = time.perf_counter()
       previous_done = done
-      state, chosen, choice_occluders, next_groups = executable(*args())
+      state = observe(*observe_args())
+      chosen, choice_occluders, next_groups = select(*select_args())
       chosen = np.asarray(chosen)
       plan_seconds += time.perf_counter() - begin
       steps += 1
@@ -479,8 +515,10 @@ def play_episodes(generator, scenes, configs: PlannerConfig, episodes: Sequence[
       views, occluders = chosen.astype(np.int32), np.asarray(choice_occluders, np.int32)
       group = np.asarray(next_groups, np.int32)
       done = np.asarray(state.done)
-    uncertainty, token_occupancy = _final_program()(state, configs, jnp.asarray(config_index),
-                                                    scenes, jnp.asarray(scene_index))
+    final_args = (state, configs, jnp.asarray(config_index), scenes, jnp.asarray(scene_index))
+    final, seconds = _compiled(_final_program(), ("final",), *final_args)
+    totals["compile_s"] += seconds
+    uncertainty, token_occupancy = final(*final_args)
     uncertainty, token_occupancy = np.asarray(uncertainty), np.asarray(token_occupancy)
     final_active = np.asarray(state.active)
     chunk_s = time.perf_counter() - chunk_start

@@ -2,6 +2,8 @@
 
 import dataclasses
 
+import hypothesis
+import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -175,3 +177,64 @@ def test_the_planning_step_is_jittable_and_vmaps_over_configurations():
     single = mj.select_view(state, arrays, _config(lam=float(lam)), planner="matisse-g",
                             max_occupied=arrays.num_tokens)
     assert int(single.view) == int(view)
+
+
+def _memory_of_rows(rows, frames, depth):
+  """Reference: the memory of evidence rows [V, Q] inserted one view at a time."""
+  memory = mj.memory_init(rows.shape[1], depth)
+  for row, frame in zip(rows, frames):
+    memory = mj.memory_update(memory, row[None], np.array([frame]))
+  return memory
+
+
+@hypothesis.settings(max_examples=8, deadline=None)
+@hypothesis.given(seed=st.integers(0, 2 ** 16), freeze=st.booleans())
+def test_observe_views_rebuilds_each_updated_memory_from_every_views_rows(seed, freeze):
+  arrays, config = _arrays(), _config()
+  rng = np.random.default_rng(seed)
+  views = rng.choice(np.flatnonzero(np.asarray(arrays.valid)), BUDGET, replace=False)
+  rows = rng.exponential(1.0, (1, BUDGET, arrays.num_tokens)).astype(np.float32)
+  state = mj.init_state(arrays, memory_depth=config.memory_depth, budget=BUDGET)
+  step = jax.jit(lambda s, v, e, o: mj.observe_views(s, v, e, o, pose=arrays.positions[v],
+                                                     tau_occ=1e6 if freeze else 0.0))
+  for t, view in enumerate(views):
+    if t == 0:  # one view: observe_views is observe
+      single = mj.observe(state, view, rows[:, 0], state.occupancy,
+                          pose=arrays.positions[view], tau_occ=0.0)
+    # rows past the current view must be ignored: fill them with junk
+    given = rows.copy()
+    given[:, t + 1:] = 99.0
+    active = np.asarray(state.active)
+    state = step(state, view, given, state.occupancy)
+    if t == 0:
+      np.testing.assert_array_equal(state.memory.evidence, single.memory.evidence)
+    if active[0]:
+      expected = _memory_of_rows(rows[0, :t + 1], views[:t + 1], config.memory_depth)
+      np.testing.assert_array_equal(state.memory.evidence[0], expected.evidence)
+      np.testing.assert_array_equal(state.memory.frames[0], expected.frames)
+  # Frozen at the second view (an unchanged grid is stable): the memory of two views stays.
+  assert int(state.step) == (2 if freeze else BUDGET)
+
+
+@pytest.mark.parametrize("planner", ["matisse-g", "no-exploration", "matisse-rh", "random"])
+def test_the_choice_carries_every_candidates_gain_exploration_and_score(planner):
+  arrays, config = _arrays(), _config(lam=0.5)
+  state = mj.init_state(arrays, memory_depth=config.memory_depth, budget=BUDGET)
+  first = _first(arrays)
+  state = mj.observe(state, first, arrays.evidence[first],
+                     mj.carve(state.occupancy, arrays.free_bits[first]),
+                     pose=arrays.positions[first], tau_occ=0.0)
+  choice = mj.select_view(state, arrays, config, jax.random.PRNGKey(0), planner=planner)
+  np.testing.assert_allclose(choice.exploration, mj.exploration(state, arrays, config))
+  if planner == "random":
+    assert np.isnan(choice.gains).all() and np.isnan(choice.scores).all()
+    return
+  gains, _ = mj.candidate_gains(state, arrays, config, planner=planner)
+  np.testing.assert_allclose(choice.gains, gains)
+  explores = planner != "no-exploration"
+  np.testing.assert_allclose(choice.scores, gains * choice.exploration if explores else gains)
+  allowed = np.asarray(arrays.valid) & ~np.asarray(state.acquired)
+  if planner != "matisse-rh":
+    best = np.flatnonzero(allowed)[np.argmax(np.asarray(choice.scores)[allowed])]
+    assert int(choice.view) == best
+  assert float(choice.score) == pytest.approx(float(choice.scores[int(choice.view)]))
