@@ -402,7 +402,9 @@ def play_episodes(generator, scenes, configs: PlannerConfig, episodes: Sequence[
       generator's crop of candidate ``view`` for one object of one scene.
     cube_centers: [S, O, 3] each object's canonical cube centre (world).
     cube_edges: [S, O] their edge lengths.
-    batch: the most episodes that advance together.
+    batch: the episodes that advance together: every chunk holds ``batch``
+      episodes, a short one padded with episodes done from the start (so
+      pass at most the number of episodes).
     object_groups: optional [S, O] int object groups (docs/robot.md): each
       step plays :func:`~matisse_jax.next_group`'s group, and only its
       objects may freeze; with ``candidate_groups`` [S, N].
@@ -436,7 +438,7 @@ def play_episodes(generator, scenes, configs: PlannerConfig, episodes: Sequence[
             else jnp.asarray(object_groups, jnp.int32))
   candidates = (jnp.zeros((1, scenes.positions.shape[1]), jnp.int32) if not grouped
                 else jnp.asarray(candidate_groups, jnp.int32))
-  size = min(batch, len(episodes))
+  size = batch
   _check_memory(size, num_objects, budget, num_tokens, num_cells)
   totals = dict(compile_s=0.0, generator_s=0.0, plan_s=0.0, render_s=0.0, steps=0,
                 generator_calls=0)

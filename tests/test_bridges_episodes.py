@@ -169,3 +169,51 @@ def test_the_label_names_the_evaluated_meshes_the_generator_was_trained_on():
   assert "none of the evaluated meshes" in learned.generator_label(generator, ["025_mug"])
   label = learned.generator_label(generator, ["tabletop0:025_mug+065-b_cups"])
   assert "trained on 065-b_cups" in label and "none of" not in label
+
+
+def _specs():
+  scene, _ = object_case()
+  other, _ = object_case("025_mug")
+  from matisse_jax.app.evaluation import SceneSpec  # noqa: PLC0415
+  return [SceneSpec("030_fork", lambda: scene), SceneSpec("025_mug", lambda: other)]
+
+
+def test_an_evaluation_killed_after_a_chunk_resumes_to_the_same_runs(small_generator, tmp_path):
+  from matisse_jax.app.journal import Journal, JournalError  # noqa: PLC0415
+
+  specs, options = _specs(), dict(generator=small_generator, budget=2, progress=False,
+                                  batch=1, overrides=dict(tau_occ=0.0))
+  fingerprint = learned.evaluation_fingerprint(specs, ["matisse-g"], [0], small_generator, 2,
+                                               {}, 1)
+  whole = learned.evaluate(specs, ["matisse-g"], [0], **options)
+  path = tmp_path / "out.json.journal"
+  journal = Journal(path, fingerprint, resume=False)
+  journal.start()
+  played = []
+  original = learned.play
+
+  def killed_after_one_chunk(*args, **kwargs):
+    if played:
+      raise KeyboardInterrupt  # the process dies here: the first chunk is journaled
+    played.append(1)
+    return original(*args, **kwargs)
+
+  learned.play = killed_after_one_chunk
+  try:
+    with pytest.raises(KeyboardInterrupt):
+      learned.evaluate(specs, ["matisse-g"], [0], journal=journal, **options)
+  finally:
+    learned.play = original
+  with open(path, "ab") as handle:
+    handle.write(b'{"chunk": "matisse-g/1", "rec')  # a line torn by SIGKILL
+  with pytest.raises(JournalError, match="unfinished run"):
+    Journal(path, fingerprint, resume=False)
+  with pytest.raises(JournalError, match="batch differ"):
+    Journal(path, dict(fingerprint, batch=2), resume=True)
+  resumed_journal = Journal(path, fingerprint, resume=True)
+  assert len(resumed_journal) == 1
+  resumed = learned.evaluate(specs, ["matisse-g"], [0], journal=resumed_journal, **options)
+  for one, other in zip(whole["runs"], resumed["runs"]):
+    for name in ("compile_s", "plan_time_s", "generator_time_s", "episode_s"):
+      one.pop(name), other.pop(name)
+    assert one == other

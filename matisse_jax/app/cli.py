@@ -34,6 +34,7 @@ from matisse_jax.app import demo as demo_lib
 from matisse_jax.app import evaluation
 from matisse_jax.app import robot
 from matisse_jax.app import sweep_command
+from matisse_jax.app.journal import Journal
 
 GENERATORS = ("geometric", "torch-reference", "trained", "sam3d")
 EVALUATION_GENERATORS = ("geometric", "trained")
@@ -89,6 +90,10 @@ def _add_evaluate(commands) -> None:
                         help="trained generator: episodes that advance together in lockstep, "
                              "one batched generator call and one compiled planning step per "
                              "step (default 32; 1 plays them one by one, with the same views)")
+  evaluate.add_argument("--resume", action="store_true",
+                        help="trained generator: continue the run recorded in OUT.journal "
+                             "(every finished chunk of --batch episodes is journaled; the "
+                             "same arguments, --batch included, are required)")
   evaluate.add_argument("--json", required=True, metavar="OUT", help="output JSON path")
   evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -175,6 +180,11 @@ def _run_sam3d_demo(args) -> int:
   return 0
 
 
+def bridges_default_batch() -> int:
+  import bridges  # pylint: disable=import-outside-toplevel
+  return bridges.DEFAULT_BATCH
+
+
 def _run_evaluate(args) -> int:
   if args.setting == robot.SETTING:
     return robot.run(args)
@@ -185,6 +195,9 @@ def _run_evaluate(args) -> int:
     raise ValueError(f"--budget must be >= 1, got {args.budget}")
   if args.batch is not None and args.batch < 1:
     raise ValueError(f"--batch must be >= 1, got {args.batch}")
+  if args.resume and args.generator != "trained":
+    raise ValueError("--resume applies to --generator trained (the stand-in's evaluation "
+                     "keeps no journal)")
   if args.batch is not None and args.generator != "trained":
     raise ValueError("--batch applies to --generator trained (the stand-in's episodes are "
                      "one compiled program already)")
@@ -195,9 +208,14 @@ def _run_evaluate(args) -> int:
     from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
     if args.planners.strip() == "all":
       planners = [p for p in planners if p != evaluation.REFINED_PLANNER]
-    payload = learned.evaluate(specs, planners, seeds, generator=learned.load_trained_generator(),
+    generator = learned.load_trained_generator()
+    batch = bridges_default_batch() if args.batch is None else args.batch
+    journal = Journal(Path(str(args.json) + ".journal"), learned.evaluation_fingerprint(
+        specs, planners, seeds, generator, args.budget, overrides, batch), resume=args.resume)
+    journal.start()
+    payload = learned.evaluate(specs, planners, seeds, generator=generator,
                                budget=args.budget, overrides=overrides,
-                               progress=not args.no_progress, batch=args.batch)
+                               progress=not args.no_progress, batch=batch, journal=journal)
   else:
     payload = evaluation.evaluate(specs, planners, seeds, budget=args.budget,
                                   overrides=overrides, progress=not args.no_progress)
@@ -205,6 +223,8 @@ def _run_evaluate(args) -> int:
   payload = dict(setting=args.setting, planners=planners, seeds=seeds, budget=args.budget,
                  tau_occ=tau_occ, config=overrides, **payload)
   path = evaluation.write_json(args.json, payload)
+  if args.generator == "trained":
+    journal.finish()
   print(evaluation.format_table(payload["summary"], title=(
       f"{args.setting}: {len(specs)} scenes x {len(seeds)} seeds, budget {args.budget}, "
       f"tau_occ {tau_occ:g}; "

@@ -358,14 +358,27 @@ def generator_fields(scene: Scene, generator, views: Sequence[int], *, alpha: fl
   return evidence, uncertainty, token_occupancy, occupancy
 
 
+def evaluation_fingerprint(specs, planners, seeds, generator, budget, overrides, batch) -> dict:
+  """The arguments a resumed evaluation must share with the journal's run."""
+  manifest = getattr(generator, "manifest", {}) or {}
+  return dict(scenes=[spec.label for spec in specs], planners=list(planners),
+              seeds=[int(s) for s in seeds], budget=int(budget), config=dict(overrides or {}),
+              batch=int(batch), generator=manifest.get("name", type(generator).__name__),
+              weights=manifest.get("checksum"))
+
+
 def evaluate(specs: Sequence, planners: Sequence[str], seeds: Sequence[int], *, generator,
              budget: int = 5, overrides: dict | None = None, progress: bool = True,
-             max_points: int = DEFAULT_MAX_POINTS, batch: int | None = None) -> dict:
+             max_points: int = DEFAULT_MAX_POINTS, batch: int | None = None,
+             journal=None) -> dict:
   """:func:`matisse_jax.app.evaluation.evaluate` with a torch generator in the loop.
 
-  Every planner's episodes (scenes x seeds) are played ``batch`` at a time in
-  lockstep (:func:`play`); the planners share one cache of view encodings.
-  Runs are listed scene by scene, then planner, then seed, as the stand-in's.
+  Every planner's episodes (scenes x seeds, in that order) are played in
+  chunks of ``batch`` in lockstep (:func:`play`); the planners share one
+  cache of view encodings. With a :class:`~matisse_jax.app.journal.Journal`
+  each finished chunk is recorded, and chunks it already holds are not
+  played again (a resumed run). Runs are listed scene by scene, then
+  planner, then seed, as the stand-in's.
   """
   import bridges  # pylint: disable=import-outside-toplevel
   from tqdm import tqdm  # pylint: disable=import-outside-toplevel
@@ -375,6 +388,8 @@ def evaluate(specs: Sequence, planners: Sequence[str], seeds: Sequence[int], *, 
   if unknown:
     raise ValueError(f"--generator trained runs the compiled planners only ({', '.join(PLANNERS)}); "
                      f"not {', '.join(unknown)}")
+  batch = bridges.DEFAULT_BATCH if batch is None else batch
+  size = min(batch, len(specs) * len(seeds))
   scenes, arrays = [], []
   for spec in tqdm(specs, disable=not progress, unit="scene", file=sys.stderr,
                    dynamic_ncols=True, desc="scenes"):
@@ -388,19 +403,31 @@ def evaluate(specs: Sequence, planners: Sequence[str], seeds: Sequence[int], *, 
             file=sys.stderr, dynamic_ncols=True) as bar:
     for planner in planners:
       bar.set_description(planner)
-      episodes = [bridges.Episode(scene=s, first=initial_view(arrays[s], seed),
-                                  key=jax.random.PRNGKey(seed), config=s,
-                                  label=f"scene {specs[s].label}, planner {planner}, seed {seed}")
-                  for s in range(len(specs)) for seed in seeds]
-      records, timings = play(scenes, arrays, generator, configs, episodes, planner=planner,
-                              batch=batch, cache=cache, on_done=lambda *_: bar.update(1))
-      for i, (episode, record) in enumerate(zip(episodes, records)):
-        seed = seeds[i % len(seeds)]
-        per_view = episode_metrics(stacked, episode.scene, record, budget,
-                                   max_points=max_points)
-        by_key[(episode.scene, planner, seed)] = dict(
-            scene=specs[episode.scene].label, setting=scenes[episode.scene].setting,
-            **_record(planner, seed, record, per_view, timings["compile_s"]))
+      order = [(s, seed) for s in range(len(specs)) for seed in seeds]
+      for c, start in enumerate(range(0, len(order), size)):
+        part = order[start:start + size]
+        chunk = f"{planner}/{c}"
+        rows = None if journal is None else journal.get(chunk)
+        if rows is None:
+          episodes = [bridges.Episode(
+              scene=s, first=initial_view(arrays[s], seed), key=jax.random.PRNGKey(seed),
+              config=s, label=f"scene {specs[s].label}, planner {planner}, seed {seed}")
+                      for s, seed in part]
+          records, timings = play(scenes, arrays, generator, configs, episodes,
+                                  planner=planner, batch=size, cache=cache,
+                                  on_done=lambda *_: bar.update(1))
+          rows = [dict(scene=specs[s].label, setting=scenes[s].setting,
+                       **_record(planner, seed, record,
+                                 episode_metrics(stacked, s, record, budget,
+                                                 max_points=max_points),
+                                 timings["compile_s"]))
+                  for (s, seed), record in zip(part, records)]
+          if journal is not None:
+            journal.append(chunk, rows)
+        else:
+          bar.update(len(rows))
+        for (s, seed), row in zip(part, rows):
+          by_key[(s, planner, seed)] = row
   runs = [by_key[(s, planner, seed)] for s in range(len(specs)) for planner in planners
           for seed in seeds]
   return dict(generator=generator_label(generator, [spec.label for spec in specs]), runs=runs,
