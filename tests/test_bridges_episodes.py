@@ -217,3 +217,34 @@ def test_an_evaluation_killed_after_a_chunk_resumes_to_the_same_runs(small_gener
     for name in ("compile_s", "plan_time_s", "generator_time_s", "episode_s"):
       one.pop(name), other.pop(name)
     assert one == other
+
+
+def test_a_sweep_with_the_trained_generator_resumes_to_the_same_json(tmp_path, monkeypatch):
+  from matisse_jax.app import sweep_command  # noqa: PLC0415
+
+  arguments = ["--generator", "trained", "--mesh", "014_lemon", "--grid", "alpha=0.1,1",
+               "--planners", "matisse-g", "--seeds", "0", "--budget", "2", "--resolution", "64",
+               "--samples", "512", "--chunk-size", "1", "--no-progress", "--no-compile-cache"]
+  whole = tmp_path / "whole.json"
+  assert sweep_command.main(arguments + ["--json", str(whole)]) == 0
+  original, calls = learned.play, []
+
+  def killed_in_the_second_chunk(*args, **kwargs):
+    calls.append(1)
+    if len(calls) == 2:
+      raise KeyboardInterrupt
+    return original(*args, **kwargs)
+
+  monkeypatch.setattr(learned, "play", killed_in_the_second_chunk)
+  out, checkpoint = tmp_path / "out.json", str(tmp_path / "ck")
+  with pytest.raises(KeyboardInterrupt):
+    sweep_command.main(arguments + ["--json", str(out), "--checkpoint", checkpoint])
+  assert not out.exists()
+  assert sweep_command.main(arguments + ["--json", str(out), "--checkpoint", checkpoint,
+                                         "--resume", "--budget", "3"]) == 2
+  assert sweep_command.main(arguments + ["--json", str(out), "--checkpoint", checkpoint,
+                                         "--resume"]) == 0
+  assert len(calls) == 3  # the resumed run played the second chunk only
+  payload, expected = json.loads(out.read_text()), json.loads(whole.read_text())
+  assert payload == expected and "trained generator 'learned-small'" in payload["generator"]
+  assert [run["config"]["alpha"] for run in payload["runs"]] == [0.1, 1.0]

@@ -185,7 +185,8 @@ def play(scenes: Sequence[Scene], arrays: Sequence, generator, configs: Sequence
     scenes: the :class:`~matisse_jax.sim.Scene` s.
     arrays: their :class:`~matisse_jax.sim.SceneArrays`.
     generator: a torch generator (:class:`bridges.SparseStructureGenerator`).
-    configs: the configurations the episodes index.
+    configs: the configurations the episodes index (a sequence, or one stacked
+      :class:`~matisse_jax.PlannerConfig` with leaves [C]).
     episodes: :class:`bridges.Episode` s (their ``scene`` indexes ``scenes``).
     planner: a name of :data:`~matisse_jax.PLANNERS`.
     batch: episodes in lockstep (default :data:`bridges.DEFAULT_BATCH`).
@@ -202,7 +203,9 @@ def play(scenes: Sequence[Scene], arrays: Sequence, generator, configs: Sequence
   centers, edges = _scene_cubes(scenes, stacked.token_centers.shape[1])
   crop_size = int(getattr(generator, "crop_size", 64))
   return bridges.play_episodes(
-      generator, stacked, _stack_configs(configs), episodes, planner=planner,
+      generator, stacked,
+      configs if isinstance(configs, PlannerConfig) else _stack_configs(configs), episodes,
+      planner=planner,
       render=scene_renderer(scenes, crop_size=crop_size), cube_centers=centers,
       cube_edges=edges, batch=bridges.DEFAULT_BATCH if batch is None else batch,
       object_groups=object_groups, candidate_groups=candidate_groups, cache=cache,

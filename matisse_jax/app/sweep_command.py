@@ -84,6 +84,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--planners", default="matisse-g",
                       help=f"comma-separated planners from {', '.join(PLANNERS)}")
   parser.add_argument("--seeds", default="0", help="comma-separated non-negative seeds")
+  parser.add_argument("--generator", choices=("geometric", "trained"), default="geometric",
+                      help="geometric stand-in (default; one compiled program per planner), "
+                           "or the trained generator in the loop (torch; episodes in "
+                           "lockstep, --chunk-size at a time, each process with its own "
+                           "generator)")
   parser.add_argument("--json", required=True, metavar="OUT", help="output JSON (PNG beside it)")
   parser.add_argument("--checkpoint", default=None, metavar="DIR",
                       help="save the sweep state after every chunk (orbax)")
@@ -270,14 +275,17 @@ def _scene_specs(args) -> list[tuple[str, Callable]]:
   return specs
 
 
-def _build_scenes(specs, num_samples: int, progress):
-  """(names, SceneArrays list) of the :func:`_scene_specs`; a degenerate scene raises UsageError."""
+def _build_scenes(specs, num_samples: int, progress, scenes=None):
+  """(names, SceneArrays list) of the :func:`_scene_specs`; a degenerate scene raises
+  UsageError. The Scenes are appended to ``scenes`` when it is given (a list)."""
   from matisse_jax import sim  # noqa: PLC0415 (heavy: trimesh, embree)
 
   names, arrays = [], []
   for name, build in progress(specs, desc="precompute scenes"):
     try:
       scene = build()
+      if scenes is not None:
+        scenes.append(scene)
       arrays.append(sim.precompute(scene, num_samples=num_samples, progress=False))
     except (ValueError, OSError) as error:
       raise UsageError(f"scene {name!r}: {error}") from None
@@ -292,7 +300,7 @@ def _finite(value):
   return value if math.isfinite(value) else None
 
 
-def _payload(args, names, points, grid, result):
+def _payload(args, names, points, grid, result, generator=STAND_IN):
   runs, summary = [], []
   metrics = {name: np.asarray(getattr(result.metrics, name)) for name, _ in _METRICS}
   for p, planner in enumerate(result.planners):
@@ -308,7 +316,7 @@ def _payload(args, names, points, grid, result):
                           **means))
   return dict(command="sweep", setting=args.setting, grid=grid, planners=list(result.planners),
               seeds=list(result.seeds), scenes=names, budget=args.budget,
-              generator=STAND_IN, runs=runs, summary=summary)
+              generator=generator, runs=runs, summary=summary)
 
 
 def format_table(payload) -> str:
@@ -322,7 +330,7 @@ def format_table(payload) -> str:
   lines = ["  ".join(str(x).rjust(w) for x, w in zip(row, widths)) for row in [header] + rows]
   lines.insert(1, "  ".join("-" * w for w in widths))
   title = (f"{payload['setting']}: {len(payload['scenes'])} scenes x {len(payload['seeds'])} "
-           f"seeds, budget {payload['budget']}; {STAND_IN}")
+           f"seeds, budget {payload['budget']}; {payload['generator']}")
   return "\n".join([title] + lines)
 
 
@@ -361,7 +369,7 @@ def _render_plot(payload, stream) -> None:
     if index == 0:
       axes.legend(fontsize=8)
   figure.suptitle(f"sweep on {payload['setting']} ({len(payload['scenes'])} scenes); "
-                  f"{STAND_IN}", fontsize=9)
+                  f"{payload['generator']}", fontsize=9)
   figure.tight_layout(rect=(0, 0, 1, 0.93))
   figure.savefig(stream, format="png")
 
@@ -426,6 +434,12 @@ def _run(args) -> int:
     return tqdm(items, desc=desc, disable=quiet, file=sys.stderr)
 
   num_configs = math.prod(len(values) for values in grid.values())
+  if args.generator != "geometric":
+    try:
+      sweep_lib.process_episodes(num_configs, len(specs), len(seeds), count, process)
+    except ValueError as error:
+      raise UsageError(str(error)) from None
+    return _run_with_generator(args, grid, planners, seeds, specs, process, count, progress)
   try:
     own = sweep_lib.process_scenes(num_configs, len(specs), len(seeds), count, process)
     if args.resume:  # before the scenes are built
@@ -467,6 +481,137 @@ def _run(args) -> int:
   print(format_table(payload))
   print(f"wrote {json_path} and {png_path}")
   return 0
+
+
+def _run_with_generator(args, grid, planners, seeds, specs, process, count, progress) -> int:
+  """The sweep with the trained generator in the loop (:func:`matisse_jax.app.learned.play`).
+
+  Every process plays the episodes :func:`~matisse_jax.sim.sweep.process_episodes`
+  gives it (contiguous scene blocks, as the stand-in's sweep), with its own
+  generator, in chunks of ``--chunk-size`` episodes in lockstep; with
+  ``--checkpoint DIR`` each finished chunk is journaled there
+  (:mod:`matisse_jax.app.journal`, one journal per process) and ``--resume``
+  skips the journaled chunks. Process 0 gathers every process's runs and
+  writes the outputs.
+  """
+  import bridges  # noqa: PLC0415
+  import jax  # noqa: PLC0415
+  from tqdm import tqdm  # noqa: PLC0415
+
+  from matisse_jax.app import learned  # noqa: PLC0415
+  from matisse_jax.app.journal import Journal, JournalError  # noqa: PLC0415
+  from matisse_jax.config import planner_config  # noqa: PLC0415
+
+  try:
+    generator = learned.load_trained_generator()
+  except ValueError as error:
+    raise UsageError(str(error)) from None
+  if (args.grid_size, args.token_grid) != (generator.grid_size, generator.token_grid):
+    raise UsageError(f"--grid-size {args.grid_size} and --token-grid {args.token_grid} must be "
+                     f"the generator's ({generator.grid_size} and {generator.token_grid})")
+  num_configs = math.prod(len(values) for values in grid.values())
+  mine = sweep_lib.process_episodes(num_configs, len(specs), len(seeds), count, process)
+  config_of, scene_of, seed_of = np.unravel_index(mine, (num_configs, len(specs), len(seeds)))
+  own = sorted(set(int(s) for s in scene_of))
+  names = [name for name, _ in specs]
+  manifest = getattr(generator, "manifest", {}) or {}
+  journal = None
+  if args.checkpoint:
+    fingerprint = dict(setting=args.setting, scenes=names, grid=grid, planners=planners,
+                       seeds=seeds, budget=args.budget, horizon=args.horizon,
+                       chunk_size=args.chunk_size, samples=args.samples,
+                       resolution=args.resolution, generator=manifest.get("name"),
+                       weights=manifest.get("checksum"), processes=count)
+    try:
+      journal = Journal(Path(args.checkpoint) / f"generator-journal-{process}.jsonl",
+                        fingerprint, resume=args.resume)
+      journal.start()
+    except JournalError as error:
+      raise UsageError(str(error)) from None
+  scenes: list = []
+  _, built = _build_scenes([specs[s] for s in own], args.samples, progress, scenes)
+  local = {s: i for i, s in enumerate(own)}
+  try:
+    base = planner_config(ell=float(built[0].ell), budget=args.budget, horizon=args.horizon)
+    configs, points = sweep_lib.config_grid(base, **grid)
+  except ValueError as error:
+    raise UsageError(f"--grid: {error}") from None
+  starts = {s: {seed: sweep_lib.initial_view(built[local[s]], seed) for seed in seeds}
+            for s in own}
+  stacked = learned.stack_scenes(built)
+  cache = bridges.EncodingCache()
+  size = min(args.chunk_size, len(mine))
+  desc = "episodes" if count == 1 else f"episodes of process {process} (of {count})"
+  runs = []
+  with tqdm(total=len(planners) * len(mine), desc=desc, disable=args.no_progress or process,
+            file=sys.stderr) as bar:
+    for planner in planners:
+      for c, start in enumerate(range(0, len(mine), size)):
+        part = range(start, min(start + size, len(mine)))
+        chunk = f"{planner}/{c}"
+        rows = None if journal is None else journal.get(chunk)
+        if rows is None:
+          episodes = [bridges.Episode(
+              scene=local[int(scene_of[e])], config=int(config_of[e]),
+              first=starts[int(scene_of[e])][seeds[seed_of[e]]],
+              key=jax.random.PRNGKey(seeds[seed_of[e]]),
+              label=(f"scene {names[scene_of[e]]}, planner {planner}, config "
+                     f"{points[config_of[e]]}, seed {seeds[seed_of[e]]}")) for e in part]
+          try:
+            records, _ = learned.play(scenes, built, generator, configs, episodes,
+                                      planner=planner, batch=size, cache=cache,
+                                      on_done=lambda *_: bar.update(1))
+          except bridges.GeneratorOutputError as error:
+            raise UsageError(str(error)) from None
+          rows = []
+          for e, episode, record in zip(part, episodes, records):
+            per_view = learned.episode_metrics(stacked, episode.scene, record, args.budget)
+            rows.append(dict(planner=planner, config=int(config_of[e]),
+                             scene=int(scene_of[e]), seed=int(seeds[seed_of[e]]),
+                             views=list(record.views),
+                             metrics={m: values[-1] for m, values in per_view.items()}))
+          if journal is not None:
+            journal.append(chunk, rows)
+        else:
+          bar.update(len(rows))
+        runs.extend(rows)
+  gathered = [row for rows in processes.allgather_json(runs) for row in rows]
+  if process != 0:
+    return 0
+  result = _generator_result(gathered, planners, seeds, num_configs, len(specs), args.budget)
+  payload = _payload(args, names, points, grid, result,
+                     generator=learned.generator_label(generator, names))
+  json_path = Path(args.json)
+  png_path = _write_outputs(payload, json_path)
+  if journal is not None:
+    journal.finish()
+  print(format_table(payload))
+  print(f"wrote {json_path} and {png_path}")
+  return 0
+
+
+class _GeneratorResult:
+  """The fields of :func:`~matisse_jax.sim.sweep.sweep`'s result that the outputs read."""
+
+  def __init__(self, planners, seeds, views, num_views, metrics):
+    self.planners, self.seeds = tuple(planners), tuple(seeds)
+    self.views, self.num_views = views, num_views
+    self.metrics = type("Metrics", (), metrics)
+
+
+def _generator_result(runs, planners, seeds, num_configs, num_scenes, budget):
+  shape = (len(planners), num_configs, num_scenes, len(seeds))
+  views = np.full(shape + (budget,), -1, np.int32)
+  num_views = np.zeros(shape, np.int32)
+  metrics = {name: np.full(shape, np.nan) for name, _ in _METRICS}
+  for run in runs:
+    index = (planners.index(run["planner"]), run["config"], run["scene"],
+             seeds.index(run["seed"]))
+    views[index][:len(run["views"])] = run["views"]
+    num_views[index] = len(run["views"])
+    for name, _ in _METRICS:
+      metrics[name][index] = run["metrics"][name]
+  return _GeneratorResult(planners, seeds, views, num_views, metrics)
 
 
 def main(argv=None) -> int:
