@@ -51,7 +51,7 @@ from matisse_jax import planning
 from matisse_jax.config import PlannerConfig
 from matisse_jax.grouping import group_deadlines, group_view, next_group
 from bridges.evidence import mass_relative_evidence
-from bridges.protocol import BatchOutput, RenderedView, ViewBatch
+from bridges.protocol import BatchOutput, RenderedView, ViewBatch, as_rendered_view
 
 DEFAULT_BATCH = 32
 """Episodes that advance together by default (fits the 24 GiB CPU machine with the
@@ -273,10 +273,11 @@ class _Generate:
 
   def _render(self, scene, obj, view):
     start = time.perf_counter()
-    rendered = self.render(scene, obj, view)
-    if not isinstance(rendered, RenderedView):
-      raise ValueError(f"render({scene}, {obj}, {view}) must return a bridges.RenderedView, "
-                       f"got {type(rendered).__name__}")
+    value = self.render(scene, obj, view)
+    rendered = as_rendered_view(value)
+    if rendered is None:
+      raise ValueError(f"render({scene}, {obj}, {view}) must return a bridges.RenderedView "
+                       f"(or an object with its fields), got {type(value).__name__}")
     self.render_seconds += time.perf_counter() - start
     pose = _canonical_pose(self.world_from_camera[scene, view], self.cube_centers[scene, obj],
                            self.cube_edges[scene, obj])

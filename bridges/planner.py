@@ -57,7 +57,7 @@ from matisse_jax.attention_evidence import mass_relative_evidence_jax
 from bridges.dlpack import to_jax, to_torch
 from bridges.evidence import mass_relative_evidence
 from bridges.protocol import (GeneratorOutput, RenderedView, SparseStructureGenerator,
-                              ViewBatch, check_generator_output)
+                              ViewBatch, as_rendered_view, check_generator_output)
 
 EVIDENCE_BACKENDS = ("jax", "torch")
 
@@ -212,7 +212,9 @@ def _as_view(value, index: int) -> RenderedView:
       raise ValueError(f"render_view({index}) must return an image, (image, mask) or a "
                        "RenderedView")
     value = RenderedView(image=value[0], mask=value[1])
-  elif not isinstance(value, RenderedView):
+  elif as_rendered_view(value) is not None:
+    value = as_rendered_view(value)
+  else:
     value = RenderedView(image=value)
   image, mask, depth, known, intrinsics = (
       _as_tensor(getattr(value, name)) for name in ("image", "mask", "depth", "known",

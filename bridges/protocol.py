@@ -13,6 +13,13 @@ planner maps world poses into it. Tokens and occupancy cells are indexed
 ``[x, y, z]`` over that cube and flattened in C order, like
 ``matisse_jax.sim.voxelize``. Cameras use OpenCV axes (x right, y down, z
 forward), like :class:`matisse_jax.Camera`.
+
+Images: pixel ``(u, v)`` (column, row) is the unit square centred at ``(u +
+0.5, v + 0.5)`` in the image plane of the view's intrinsics (a point at
+camera coordinates ``(x, y, z)`` falls in column ``floor(fx x / z + cx)``),
+arrays are indexed ``[row, column]``, and depths are z-depths in the
+canonical frame (cube edges). ``matisse_jax.sim.view_renderer`` renders such
+views of a simulated scene.
 """
 
 from __future__ import annotations
@@ -78,6 +85,19 @@ class RenderedView:
   depth: object = None
   known: object = None
   intrinsics: object = None
+
+
+_VIEW_FIELDS = ("image", "mask", "depth", "known", "intrinsics")
+
+
+def as_rendered_view(value) -> RenderedView | None:
+  """``value`` as a :class:`RenderedView` when it is one or has its fields (e.g. the
+  simulator's ``GeneratorView``); None otherwise."""
+  if isinstance(value, RenderedView):
+    return value
+  if all(hasattr(value, name) for name in _VIEW_FIELDS):
+    return RenderedView(**{name: getattr(value, name) for name in _VIEW_FIELDS})
+  return None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -248,3 +248,15 @@ def test_a_sweep_with_the_trained_generator_resumes_to_the_same_json(tmp_path, m
   payload, expected = json.loads(out.read_text()), json.loads(whole.read_text())
   assert payload == expected and "trained generator 'learned-small'" in payload["generator"]
   assert [run["config"]["alpha"] for run in payload["runs"]] == [0.1, 1.0]
+
+
+def test_a_users_own_generator_plans_a_ycb_object_through_the_driver(capsys):
+  from examples import own_generator  # noqa: PLC0415
+
+  results = own_generator.main(["--small", "--seeds", "0"])
+  _, arrays = object_case("025_mug")  # the example's scene, at the same small sizes
+  for planner in ("matisse-g", "random"):
+    run = results[(planner, 0)]
+    assert run["views"][0] == learned.initial_view(arrays, 0)
+    assert len(set(run["views"])) == 4 and 0.2 < run["iou"] <= 1.0
+  assert "matisse-g  seed 0" in capsys.readouterr().out

@@ -33,7 +33,7 @@ from matisse_jax import _checks
 from matisse_jax.config import PlannerConfig
 from matisse_jax.episode import PLANNERS
 from matisse_jax.memory import memory_init, memory_update
-from matisse_jax.sim.generator_views import generator_view
+from matisse_jax.sim.generator_views import view_renderer as sim_view_renderer
 from matisse_jax.sim.batch import stack_scenes
 from matisse_jax.sim.metrics import DEFAULT_CHUNK, DEFAULT_MAX_POINTS, METRIC_NAMES
 from matisse_jax.sim.metrics import _reconstruction_metrics, reconstruction_metrics
@@ -82,16 +82,14 @@ def _check_scene(scene: Scene) -> None:
 
 
 def view_renderer(scene: Scene, *, object_index: int = 0, crop_size: int = 64):
-  """``render_view(index) -> bridges.RenderedView`` of candidate ``index`` for the generator."""
+  """``render_view(index) -> bridges.RenderedView`` of candidate ``index`` for the generator
+  (:func:`matisse_jax.sim.view_renderer`'s views as RenderedViews)."""
   import bridges  # pylint: disable=import-outside-toplevel
 
-  obj = scene.objects[object_index]
+  render = sim_view_renderer(scene, object_index=object_index, crop_size=crop_size)
 
   def render_view(index: int):
-    view = generator_view(scene.raycaster, scene.camera(int(index)), object_id=object_index,
-                          cube_center=obj.center, cube_edge=obj.edge, size=crop_size)
-    return bridges.RenderedView(image=view.image, mask=view.mask, depth=view.depth,
-                                known=view.known, intrinsics=view.intrinsics)
+    return bridges.protocol.as_rendered_view(render(int(index)))
 
   return render_view
 

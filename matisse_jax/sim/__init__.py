@@ -30,6 +30,9 @@ from matisse_jax.sim.carving import pack_cells
 from matisse_jax.sim.carving import token_occupancy
 from matisse_jax.sim.carving import unpack_cells
 from matisse_jax.sim.export import scene_glb
+from matisse_jax.sim.generator_views import GeneratorView
+from matisse_jax.sim.generator_views import generator_view
+from matisse_jax.sim.generator_views import view_renderer
 from matisse_jax.sim.keyframes import KeyframeCurve
 from matisse_jax.sim.keyframes import PlateauFit
 from matisse_jax.sim.keyframes import fit_plateau

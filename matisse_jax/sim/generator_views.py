@@ -17,6 +17,17 @@ renderer, in the object's canonical frame (the cube is ``[-0.5, 0.5]^3``):
 The crop covers the projection of the cube's corners (a square around it);
 it is a virtual camera with the real camera's pose, so nothing is seen that
 the real camera would not see (pixels outside its image are unknown).
+
+Conventions (those of :class:`matisse_jax.Camera` and the bridges' protocol):
+OpenCV axes (x right, y down, z forward); pixel ``(u, v)`` (column, row) is
+the unit square with its centre at ``(u + 0.5, v + 0.5)`` in the image plane
+of the crop intrinsics, so a point at camera coordinates ``(x, y, z)``
+falls in column ``floor(fx x / z + cx)`` and row ``floor(fy y / z + cy)``;
+arrays are indexed ``[row, column]``. Depths are z-depths (along the
+optical axis, not along the ray) in the canonical frame, i.e. in cube edges.
+
+:func:`view_renderer` is the public way to render these views of a
+simulated scene for a generator of one's own (``examples/own_generator.py``).
 """
 
 from __future__ import annotations
@@ -169,3 +180,28 @@ def generator_view(raycaster: render_lib.Raycaster, camera: Camera, *, object_id
       known=known.reshape(shape), shading=shading.reshape(shape).astype(np.float32),
       world_from_camera=canonical.astype(np.float32),
       intrinsics=np.asarray(crop.intrinsics, np.float32))
+
+
+def view_renderer(scene, *, object_index: int = 0, crop_size: int = DEFAULT_CROP_SIZE):
+  """``render(view) -> GeneratorView``: object ``object_index``'s crop in candidate ``view``.
+
+  The views a generator reads of a simulated :class:`~matisse_jax.sim.Scene`
+  (the module docstring gives the conventions). A :class:`GeneratorView` has
+  the fields of ``bridges.RenderedView`` (``image``, ``mask``, ``depth``,
+  ``known``, ``intrinsics``), so it can be given to
+  ``bridges.plan_with_generator`` and ``bridges.play_episodes`` as it is.
+
+  Args:
+    scene: a :class:`~matisse_jax.sim.Scene`.
+    object_index: the object (its index in ``scene.objects``).
+    crop_size: S, pixels per side of the crop.
+  """
+  if not 0 <= int(object_index) < scene.num_objects:
+    raise ValueError(f"object_index must lie in [0, {scene.num_objects}), got {object_index}")
+  obj = scene.objects[int(object_index)]
+
+  def render(view: int) -> GeneratorView:
+    return generator_view(scene.raycaster, scene.camera(int(view)), object_id=int(object_index),
+                          cube_center=obj.center, cube_edge=obj.edge, size=crop_size)
+
+  return render
