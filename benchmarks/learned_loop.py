@@ -1,13 +1,14 @@
 """Where a trained-generator evaluation spends its time, before and after a change.
 
-Run: ``python -m benchmarks.learned_loop [--tree DIR --label NAME] [--cases a,b]
-[--profile]``. Each case is one ``matisse evaluate --generator trained`` in a
-child process (:mod:`benchmarks._learned_profile`) importing the source tree
-``DIR`` (default: this checkout), so the commit before a change can be run
-from a ``git worktree`` beside it on the same machine. Results go to
-``benchmarks/results/learned_loop.json``, one entry per (label, case); a
-later run adds to the file, replacing only its own entries, and prints one
-line per figure with the ratio to the ``before`` label where it exists.
+Run: ``python -m benchmarks.learned_loop [--trees before=DIR,after=.] [--cases a,b]``.
+Each case is one ``matisse evaluate --generator trained`` in a child process
+(:mod:`benchmarks._learned_profile`) importing a source tree, so the commit
+before a change can be run from a ``git worktree`` beside it on the same
+machine; the trees run in alternation, case by case, so that both see the
+same load. Results go to ``benchmarks/results/learned_loop.json``, one
+entry per (label, case); a later run adds to the file, replacing only its
+own entries, and prints one line per figure with the ratio to the
+``before`` label where it exists.
 
 Cases (the trained generator ``learned-small``, seed 0, budget 5):
 
@@ -18,7 +19,9 @@ Cases (the trained generator ``learned-small``, seed 0, budget 5):
   fixed budget;
 * ``*-profile``: one mesh / scene x 2 planners under cProfile, for the
   breakdown of one episode's time (render, generator, precompute, metrics,
-  planning, compilation), per setting (object, tabletop, room).
+  planning, compilation), per setting (object, tabletop, room);
+* ``object-2-scenes``, ``object-8-scenes``: Matisse-G on 2 and on 8 meshes,
+  for the count of compilations.
 
 Every figure comes from the trained generator, not from SAM 3D Objects.
 """
@@ -58,6 +61,12 @@ CASES = {
                                 "--planners", "matisse-g,occupancy-f", "--tau-occ", "0"]),
     "room-profile": (True, ["--setting", "room", *_meshes(TABLETOP_MESHES[2:3]),
                             "--planners", "matisse-g,occupancy-f", "--tau-occ", "0"]),
+    "object-2-scenes": (False, ["--setting", "object", *_meshes(OBJECT_MESHES[:2]),
+                                "--planners", "matisse-g", "--tau-occ", "0"]),
+    "object-8-scenes": (False, ["--setting", "object",
+                                *_meshes(OBJECT_MESHES + ("017_orange", "018_plum",
+                                                          "021_bleach_cleanser")),
+                                "--planners", "matisse-g", "--tau-occ", "0"]),
 }
 
 
@@ -84,24 +93,28 @@ def run_case(tree: Path, case: str, extra: list[str]) -> dict:
 
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--tree", type=Path, default=ROOT)
-  parser.add_argument("--label", default="after")
+  parser.add_argument("--trees", default=f"after={ROOT}",
+                      help="LABEL=DIR,... source trees, run in alternation case by case "
+                           "(e.g. before=/tmp/before,after=.)")
   parser.add_argument("--cases", default=",".join(CASES))
   parser.add_argument("--extra", default="", help="more evaluate arguments (e.g. --batch 1)")
   args = parser.parse_args(argv)
+  trees = [item.split("=", 1) for item in args.trees.split(",")]
   path = RESULTS_DIR / "learned_loop.json"
   results = json.loads(path.read_text()) if path.exists() else {}
   for case in args.cases.split(","):
-    record = run_case(args.tree.resolve(), case, args.extra.split())
-    results.setdefault(args.label, {})[case] = record
-    path.write_text(json.dumps(results, indent=1) + "\n")
-    before = results.get("before", {}).get(case)
-    for name in ("total_s", "generator_s", "compile_s", "compilations", "render_s",
-                 "precompute_s", "metrics_s", "planning_s"):
-      value = record[name]
-      ratio = (f"  before/{args.label} {before[name] / value:.2f}x"
-               if before and args.label != "before" and value else "")
-      print(f"learned_loop {args.label} {case} {name}: {value:.3f}{ratio}")
+    for label, tree in trees:
+      extra = args.extra.split() if label != "before" else []
+      record = run_case(Path(tree).resolve(), case, extra)
+      results.setdefault(label, {})[case] = record
+      path.write_text(json.dumps(results, indent=1) + "\n")
+      before = results.get("before", {}).get(case)
+      for name in ("total_s", "generator_s", "compile_s", "compilations", "render_s",
+                   "precompute_s", "metrics_s", "planning_s"):
+        value = record[name]
+        ratio = (f"  before/{label} {before[name] / value:.2f}x"
+                 if before and label != "before" and value else "")
+        print(f"learned_loop {label} {case} {name}: {value:.3f}{ratio}", flush=True)
   return 0
 
 

@@ -117,12 +117,21 @@ class GeneratorOutputError(ValueError):
   """A generator returned non-finite or misshapen outputs for one (episode, object)."""
 
 
-class EncodingCache:
-  """Per-view encodings keyed by (scene, object, view), oldest dropped past a size.
+def _nbytes(value) -> int:
+  if isinstance(value, torch.Tensor):
+    return value.numel() * value.element_size()
+  return int(np.asarray(value).nbytes)
 
-  Shared across calls of :func:`play_episodes` (e.g. the planners of one
-  evaluation, which start from the same views), a view is rendered and
-  encoded once per scene and object.
+
+class EncodingCache:
+  """A generator's per-view encodings and decoded view sets, oldest dropped past a size.
+
+  Keys: ``(scene, object, view)`` for a view's encoding and ``("decoded",
+  scene, object, views)`` for the outputs of a view set. Shared across calls
+  of :func:`play_episodes` (e.g. the planners of one evaluation, or the
+  configurations of a sweep, which start from the same views), a view is
+  rendered and encoded once per scene and object, and a view set decoded
+  once.
   """
 
   def __init__(self, max_bytes: int = DEFAULT_CACHE_BYTES):
@@ -139,13 +148,13 @@ class EncodingCache:
     return entry
 
   def put(self, key, entry: dict) -> None:
-    size = sum(t.numel() * t.element_size() for t in entry.values())
+    size = sum(_nbytes(t) for t in entry.values())
     self._entries[key] = entry
     self.misses += 1
     self._bytes += size
     while self._bytes > self.max_bytes and len(self._entries) > 1:
       _, dropped = self._entries.popitem(last=False)
-      self._bytes -= sum(t.numel() * t.element_size() for t in dropped.values())
+      self._bytes -= sum(_nbytes(t) for t in dropped.values())
 
   def __len__(self) -> int:
     return len(self._entries)
@@ -300,28 +309,48 @@ class _Generate:
     """``pairs``: (scene, object, views). Returns NumPy evidence [P, V, Q] float32 and
     occupancy logits [P, G^3] float32."""
     if self.caching:
-      keys = [(s, o, v) for s, o, views in pairs for v in views]
-      self._encode_missing(keys)
-      evidence, logits = [], []
-      for start in range(0, len(pairs), DECODE_PAIRS):
-        part = pairs[start:start + DECODE_PAIRS]
+      # A view set decoded before (another configuration or planner that took the same
+      # views) is not decoded again: decode_views is deterministic (the protocol).
+      wanted = list(dict.fromkeys(pairs))
+      missing = [pair for pair in wanted if self.cache.get(("decoded",) + pair) is None]
+      if missing:
+        for pair, rows, logits in zip(missing, *self._decode(missing)):
+          self.cache.put(("decoded",) + pair, dict(evidence=rows, logits=logits))
+      outputs = [self.cache.get(("decoded",) + pair) for pair in pairs]
+      if any(output is None for output in outputs):  # dropped by the cache meanwhile
+        rows, logits = self._decode(pairs)
+        return rows, logits
+      return (np.stack([o["evidence"] for o in outputs]),
+              np.stack([o["logits"] for o in outputs]))
+    return self._call_per_pair(pairs)
+
+  def _decode(self, pairs):
+    """decode_views of ``pairs`` (cached encodings), DECODE_PAIRS at a time."""
+    keys = [(s, o, v) for s, o, views in pairs for v in views]
+    self._encode_missing(keys)
+    evidence, logits = [], []
+    for start in range(0, len(pairs), DECODE_PAIRS):
+      part = pairs[start:start + DECODE_PAIRS]
+      entries = [[self.cache.get((s, o, v)) for v in views] for s, o, views in part]
+      if any(e is None for row in entries for e in row):
+        # The cache dropped an entry this batch needs: encode it again.
+        self._encode_missing([(s, o, v) for s, o, views in part for v in views])
         entries = [[self.cache.get((s, o, v)) for v in views] for s, o, views in part]
-        if any(e is None for row in entries for e in row):
-          # The cache dropped an entry this batch needs: encode it again.
-          self._encode_missing([(s, o, v) for s, o, views in part for v in views])
-          entries = [[self.cache.get((s, o, v)) for v in views] for s, o, views in part]
-        stacked = {name: torch.stack([torch.stack([e[name] for e in row]) for row in entries])
-                   for name in entries[0][0]}
-        begin = time.perf_counter()
-        output = self.generator.decode_views(stacked)
-        self.seconds += time.perf_counter() - begin
-        if not isinstance(output, BatchOutput):
-          raise ValueError("decode_views must return a bridges.BatchOutput, got "
-                           f"{type(output).__name__}")
-        evidence.append(output.evidence.detach().to(torch.float32).cpu().numpy())
-        logits.append(output.occupancy_logits.detach().to(torch.float32).cpu()
-                      .reshape(len(part), -1).numpy())
-      return np.concatenate(evidence), np.concatenate(logits)
+      stacked = {name: torch.stack([torch.stack([e[name] for e in row]) for row in entries])
+                 for name in entries[0][0]}
+      begin = time.perf_counter()
+      output = self.generator.decode_views(stacked)
+      self.seconds += time.perf_counter() - begin
+      if not isinstance(output, BatchOutput):
+        raise ValueError("decode_views must return a bridges.BatchOutput, got "
+                         f"{type(output).__name__}")
+      evidence.extend(output.evidence.detach().to(torch.float32).cpu().numpy())
+      logits.extend(output.occupancy_logits.detach().to(torch.float32).cpu()
+                    .reshape(len(part), -1).numpy())
+    return evidence, logits
+
+  def _call_per_pair(self, pairs):
+    """The generator's forward on each pair's views (a generator without the cached methods)."""
     evidence, logits = [], []
     for s, o, views in pairs:
       rendered = [self._render(s, o, v) for v in views]

@@ -178,6 +178,10 @@ class CachingGenerator(SparseStructureGenerator, Protocol):
   once with :meth:`encode_views`, keeps the encodings, and at every step
   decodes all pairs at once with :meth:`decode_views`. A generator without
   these methods is called on each pair's views instead (one call per pair).
+
+  Both must be deterministic (a sampling generator fixes its noise): the
+  driver reuses the encoding of a view and the outputs of a view set it has
+  computed before.
   """
 
   def encode_views(self, views: ViewBatch) -> dict[str, torch.Tensor]:
