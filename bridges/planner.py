@@ -9,15 +9,14 @@ acquired views --render_view--> images [V, 3, H, W]   (torch)
   -> generator(ViewBatch)   evidence [V, Q] (or attention logits), features
                             [V, Q, C], occupancy logits [G, G, G]
   -> to_jax (zero-copy)      (evidence from logits in JAX or torch)
-  -> memory: memory_init + memory_update of the V views        (JAX)
-  -> U = evidential_uncertainty(accumulated_evidence(memory), alpha)
-  -> occupancy = logits > 0; tokens = any over each (G/T)^3 block
-  -> stop when is_stable(previous, current) or V == budget
-  -> the planning step (matisse_jax.planning) on a PlannerState of that
-     memory and occupancy: the planner's gains (Matisse's: scene_gains of U
-     over the visible tokens), x exploration_factor when it explores, then
-     its search (greedy, receding horizon, random) over the valid candidates
-     not yet acquired -> render it, repeat
+  -> the public planning step (matisse_jax.planning), one compiled call:
+     observe_views (the memory rebuilt from the V views' evidence rows, the
+     reconstruction = logits > 0, termination by update_active's stability
+     rule), then select_view: the planner's gains (Matisse's: scene_gains
+     of U over the visible tokens), x exploration when it explores, its
+     search (greedy, receding horizon, random) over the valid candidates
+     not yet acquired, and every candidate's gains, exploration and scores
+  -> stop when stable or V == budget; else render the choice, repeat
 ```
 
 What is and is not modelled, plainly:
@@ -80,8 +79,9 @@ class PlanStep:
     timings: seconds spent in ``render`` (this step's new view),
       ``generator`` (the torch call), ``transfer`` (DLPack conversions of
       inputs and outputs, and the logits-to-evidence reduction when the
-      generator returns logits), ``memory`` (memory rebuild and
-      uncertainty), and ``plan`` (scoring and choice).
+      generator returns logits), and ``plan`` (the compiled planning step:
+      ``observe_views``, which rebuilds the memory and tests termination,
+      and ``select_view``; the uncertainty and token occupancy reported).
     copies: how many of this step's transfers copied instead of sharing.
   """
 
@@ -150,34 +150,22 @@ def pool_occupancy(occupancy: jax.Array, token_grid: int) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnames=("planner", "visibility"))
-def _score_step(state: mj.PlannerState, scene: mj.PlanningScene, config: mj.PlannerConfig,
-                key, *, planner: str, visibility):
-  """Gains, exploration factors, scores [N] and the planner's choice [] of one step.
+def _step(state: mj.PlannerState, scene: mj.PlanningScene, config: mj.PlannerConfig, view,
+          evidence, occupancy, key, *, planner: str, visibility):
+  """One step of the public planning step: the view's outputs observed, then the choice.
 
-  The gains are the planner's registry gains (:func:`matisse_jax.planning.candidate_gains`);
-  with depth-buffer ``visibility`` options (Matisse's gain only) they are the
-  evidential gains with those options.
+  ``observe_views`` rebuilds the object's memory from the evidence rows [1, B, Q] of
+  every view so far and replaces its reconstruction (termination included), then
+  ``select_view`` gives the next view with every candidate's gains, exploration and
+  scores; ``visibility``: the depth buffer's static options (Matisse's gain only).
   """
-  entry = planning.PLANNERS[planner]
-  bound = scene.num_objects * scene.num_tokens
-  if visibility:
-    gains, _ = planning.visible_uncertainty_gains(
-        scene, planning.token_occupancy(state, scene),
-        planning.evidential_token_uncertainty(state, config), state.active,
-        max_occupied=bound, **dict(visibility))
-  elif entry.gains is None:
-    gains = jnp.ones(scene.num_candidates, jnp.float32)
-  else:
-    gains, _ = planning.candidate_gains(state, scene, config, planner=planner,
-                                        max_occupied=bound)
-  factor = mj.exploration(state, scene, config)
-  scores = gains * factor if entry.explore else gains
-  if entry.search == "greedy":
-    choice = mj.greedy_select(scores, planning.allowed_candidates(state, scene))
-  else:
-    choice = planning.select_view(state, scene, config, key, planner=planner,
-                                  max_occupied=bound).view
-  return gains, factor, scores, choice
+  state = planning.observe_views(state, view, evidence, occupancy,
+                                 pose=scene.positions[jnp.maximum(view, 0)],
+                                 tau_occ=config.tau_occ)
+  choice = planning.select_view(state, scene, config, key, planner=planner,
+                                max_occupied=scene.num_objects * scene.num_tokens,
+                                visibility=visibility)
+  return state, choice
 
 
 def _loose_config(config, budget, memory_depth, loose) -> mj.PlannerConfig:
@@ -310,40 +298,45 @@ def plan_with_generator(generator: SparseStructureGenerator,
       center, evidence_backend, device, visibility, occluder_boxes, budget, memory_depth,
       dict(alpha=alpha, lam=lam, ell=ell, tau_occ=tau_occ))
   scene, key = _check_planner(planner, key, given_scene, scene, visibility)
-  selected, rendered, steps, previous = [first], [], [], None
+  selected, rendered, steps = [first], [], []
+  state = mj.init_state(scene, memory_depth=config.memory_depth, budget=config.budget)
+  rows = np.zeros((1, config.budget, scene.num_tokens), np.float32)
   render_s = _render(render_view, first, rendered)
   while True:
     timings = dict(render=render_s)
-    outputs, copies = _generate(generator, selected, rendered, canonical, scene, config,
-                                device, evidence_backend, on_copy, timings)
-    evidence, features, memory, uncertainty, occupancy, token_occupancy = outputs
-    change = stable = None
-    if previous is not None:
-      change = float(mj.occupancy_change(previous, occupancy))
-      stable = bool(mj.is_stable(previous, occupancy, tau_occ=config.tau_occ,
-                                 has_previous=True))
-    previous = occupancy
+    evidence, features, occupancy, copies = _generate(
+        generator, selected, rendered, canonical, scene, device, evidence_backend, on_copy,
+        timings)
+    start = time.perf_counter()
+    rows[0, :len(selected)] = np.asarray(evidence)
+    state, choice = _step(state, scene, config, jnp.int32(selected[-1]), jnp.asarray(rows),
+                          jnp.reshape(occupancy, (1, -1)), key, planner=planner,
+                          visibility=visibility)
+    memory = jax.tree_util.tree_map(lambda x: x[0], state.memory)
+    uncertainty = mj.evidential_uncertainty(mj.accumulated_evidence(memory), config.alpha)
+    token_occupancy = pool_occupancy(occupancy, scene.token_grid)
+    jax.block_until_ready((uncertainty, token_occupancy, choice))
+    elapsed = time.perf_counter() - start
+    has_previous = len(selected) > 1
+    change = float(state.deltas[len(selected) - 1, 0]) if has_previous else None
+    stable = has_previous and not bool(state.active[0])
     stop = "stable" if stable else "budget" if len(selected) >= config.budget else None
     gains = factor = scores = np.full((scene.num_candidates,), np.nan, np.float32)
-    choice, timings["plan"] = -1, 0.0
+    view, timings["plan"] = -1, elapsed
     if stop is None:
-      start = time.perf_counter()
-      state = _planning_state(scene, selected, config.budget, memory, occupancy)
-      gains, factor, scores, choice = _score_step(state, scene, config, key, planner=planner,
-                                                  visibility=visibility)
-      choice = int(choice)
-      timings["plan"] = time.perf_counter() - start
-      gains, factor, scores = (np.asarray(x) for x in (gains, factor, scores))
-      if choice < 0:
+      view = int(choice.view)
+      gains, factor, scores = (np.asarray(x) for x in (choice.gains, choice.exploration,
+                                                       choice.scores))
+      if view < 0:
         stop = "no_candidates"
-    steps.append(PlanStep(views=tuple(selected), choice=choice if stop is None else -1,
+    steps.append(PlanStep(views=tuple(selected), choice=view if stop is None else -1,
                           scores=scores, gains=gains, exploration=factor,
                           occupancy_change=change, stable=bool(stable),
                           occupancy=np.asarray(occupancy), timings=timings, copies=copies))
     if stop is not None:
       break
-    selected.append(choice)
-    render_s = _render(render_view, choice, rendered)
+    selected.append(view)
+    render_s = _render(render_view, view, rendered)
   return PlanResult(selected=tuple(selected), stop_reason=stop, steps=tuple(steps),
                     memory=memory, evidence=evidence, uncertainty=uncertainty,
                     occupancy=occupancy, token_occupancy=token_occupancy,
@@ -404,17 +397,14 @@ def _check_plan_inputs(generator, render_view, cameras, cube_center, cube_edge, 
   return (config, scene, canonical, first, tuple(sorted((visibility or {}).items())), device)
 
 
-def _generate(generator, selected, rendered, canonical: _CanonicalCameras, scene,
-              config, device, evidence_backend, on_copy, timings):
-  """The generator on every view so far, its outputs in JAX, the memory and occupancy.
+def _generate(generator, selected, rendered, canonical: _CanonicalCameras, scene, device,
+              evidence_backend, on_copy, timings):
+  """The generator on every view so far and its outputs in JAX.
 
-  The generator re-reads every view, so each step rebuilds the memory from
-  all views' current evidence. Fills ``timings`` (generator, transfer,
-  memory).
+  Fills ``timings`` (generator, transfer).
 
   Returns:
-    ``((evidence [V, Q], features [V, Q, C], memory, uncertainty [Q],
-    occupancy [G, G, G], token occupancy [Q]), copies)``.
+    ``(evidence [V, Q], features [V, Q, C], occupancy [G, G, G] bool, copies)``.
   """
   frames = torch.tensor(selected, dtype=torch.int64)
   index = frames.to(device)
@@ -441,33 +431,7 @@ def _generate(generator, selected, rendered, canonical: _CanonicalCameras, scene
       output, evidence_backend=evidence_backend, on_copy=on_copy)
   jax.block_until_ready((evidence, features, occupancy_logits))
   timings["transfer"] = time.perf_counter() - start
-
-  start = time.perf_counter()
-  memory = mj.memory_init(scene.num_tokens, config.memory_depth)
-  for row, frame in enumerate(selected):
-    memory = mj.memory_update(memory, evidence[row:row + 1], jnp.array([frame], jnp.int32))
-  uncertainty = mj.evidential_uncertainty(mj.accumulated_evidence(memory), config.alpha)
-  occupancy = occupancy_logits > 0
-  token_occupancy = pool_occupancy(occupancy, scene.token_grid)
-  jax.block_until_ready((uncertainty, token_occupancy))
-  timings["memory"] = time.perf_counter() - start
-  return (evidence, features, memory, uncertainty, occupancy, token_occupancy), copies
-
-
-def _planning_state(scene, selected, budget: int, memory: mj.EvidenceMemory,
-                    occupancy) -> mj.PlannerState:
-  """The :class:`matisse_jax.PlannerState` of the views taken: the rebuilt memory, the
-  generator's occupancy, the acquired candidates and poses (one object)."""
-  state = mj.init_state(scene, memory_depth=memory.evidence.shape[-1], budget=budget)
-  views = np.full(budget, -1, np.int32)
-  views[:len(selected)] = selected
-  poses = np.zeros((budget, 3), np.float32)
-  poses[:len(selected)] = np.asarray(scene.positions)[selected]
-  return dataclasses.replace(
-      state, memory=jax.tree_util.tree_map(lambda x: x[None], memory),
-      occupancy=jnp.reshape(occupancy, (1, -1)), views=jnp.asarray(views),
-      poses=jnp.asarray(poses), acquired=state.acquired.at[np.asarray(selected)].set(True),
-      step=jnp.int32(len(selected)))
+  return evidence, features, occupancy_logits > 0, copies
 
 
 def _check_planner(planner, key, given_scene, built_scene, visibility):

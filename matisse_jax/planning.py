@@ -430,11 +430,14 @@ def visible_uncertainty_gains(scene: PlanningScene, occupied, uncertainty, activ
   return gains, jnp.sum(occluders).astype(jnp.int32)
 
 
-def evidential_gains(state, scene, config, *, max_occupied):
-  """Matisse's gain: the object-balanced sum of ``U`` over the visible tokens (Eq. 7)."""
+def evidential_gains(state, scene, config, *, max_occupied, **visibility):
+  """Matisse's gain: the object-balanced sum of ``U`` over the visible tokens (Eq. 7).
+
+  ``visibility``: static options of the depth buffer (``buffer_size``, ``splats``).
+  """
   return visible_uncertainty_gains(scene, token_occupancy(state, scene),
                                    evidential_token_uncertainty(state, config), state.active,
-                                   max_occupied=max_occupied)
+                                   max_occupied=max_occupied, **visibility)
 
 
 def unobserved_gains(state, scene, config, *, max_occupied):
@@ -551,14 +554,17 @@ def _buffer_bound(scene, max_occupied: int | None) -> int:
 
 
 def candidate_gains(state: PlannerState, scene: PlanningScene, config: PlannerConfig, *,
-                    planner: str,
-                    max_occupied: int | None = None) -> tuple[jax.Array, jax.Array]:
+                    planner: str, max_occupied: int | None = None,
+                    visibility=None) -> tuple[jax.Array, jax.Array]:
   """[N] the planner's gain of every candidate, and [] the depth buffer's occluders.
 
   ``max_occupied``: static bound on the buffer's occluders; default ``O * Q``.
+  ``visibility``: optional static depth-buffer options (``buffer_size``,
+  ``splats``; a dict or its items) for a gain that takes them (Matisse's).
   """
   return PLANNERS[planner].gains(state, scene, config,
-                                 max_occupied=_buffer_bound(scene, max_occupied))
+                                 max_occupied=_buffer_bound(scene, max_occupied),
+                                 **dict(visibility or {}))
 
 
 def exploration(state: PlannerState, scene: PlanningScene, config: PlannerConfig) -> jax.Array:
@@ -610,7 +616,7 @@ class ViewChoice(NamedTuple):
 
 def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig, key=None, *,
                 planner: str, max_occupied: int | None = None,
-                method: str = "auto") -> ViewChoice:
+                method: str = "auto", visibility=None) -> ViewChoice:
   """The next view of ``planner``: greedy, receding horizon or random, as registered.
 
   Args:
@@ -623,6 +629,8 @@ def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig
       ``O * Q``, which drops none; smaller is faster, see
       :func:`~matisse_jax.scene_gains`).
     method: static method of the receding-horizon search.
+    visibility: optional static depth-buffer options of the gain
+      (:func:`candidate_gains`).
 
   Returns:
     A :class:`ViewChoice`.
@@ -637,7 +645,7 @@ def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig
     unscored = jnp.full(scene.num_candidates, jnp.nan, jnp.float32)
     return ViewChoice(view, jnp.float32(jnp.nan), jnp.int32(0), unscored, factor, unscored)
   gains, occluders = candidate_gains(state, scene, config, planner=planner,
-                                     max_occupied=max_occupied)
+                                     max_occupied=max_occupied, visibility=visibility)
   if entry.search == "receding-horizon":
     result = search.receding_horizon(
         gains, scene.positions, state.poses, state.taken, allowed, horizon=config.horizon,

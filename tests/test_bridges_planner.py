@@ -86,7 +86,7 @@ def test_every_transfer_is_zero_copy(result):
   out, stats = result
   assert stats.copies == 0 and stats.transfers > 0
   assert all(step.copies == 0 for step in out.steps)
-  assert all(set(step.timings) == {"render", "generator", "transfer", "memory", "plan"}
+  assert all(set(step.timings) == {"render", "generator", "transfer", "plan"}
              for step in out.steps)
 
 
@@ -103,9 +103,9 @@ def test_logits_give_the_same_plan_in_jax_and_torch(result, cameras):
 
 
 def test_the_scoring_step_compiles_once(result, generator, cameras):
-  before = planner._score_step._cache_size()
+  before = planner._step._cache_size()
   plan(generator, cameras, first=3)
-  assert planner._score_step._cache_size() == before
+  assert planner._step._cache_size() == before
 
 
 def test_invalid_candidates_are_never_chosen(generator, cameras):
