@@ -80,8 +80,10 @@ def run_case(tree: Path, case: str, extra: list[str]) -> dict:
                *([] if profile else ["--no-profile"]), "--", "evaluate", "--generator",
                "trained", *arguments, *planners, "--seeds", "0", "--no-progress",
                "--json", str(evaluate), *extra]
+    # The child runs in the tree: ``python -m`` puts its working directory first on
+    # sys.path, ahead of PYTHONPATH.
     env = dict(os.environ, PYTHONPATH=str(tree))
-    subprocess.run(command, check=True, cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
+    subprocess.run(command, check=True, cwd=tree, env=env, stdout=subprocess.DEVNULL)
     record = json.loads(out.read_text())
     runs = json.loads(evaluate.read_text())["runs"]
   record["episodes"] = len(runs)
