@@ -13,7 +13,8 @@ configurations of one planner) advance together::
       -> one batched decode of every active (episode, object) pair
          with its V views: evidence [P, V, Q], occupancy [P, G^3]
                                               (CachingGenerator.decode_views)
-      -> two compiled calls, vmapped over the episodes: observe_views
+      -> two compiled calls over the episodes (vmap; lax.map on a CPU,
+         see over_episodes): observe_views
          (memories rebuilt from the V views' evidence, termination; one
          program for every planner) and select_view (the planner's next
          view)                                                    (JAX)
@@ -204,12 +205,36 @@ def _select(state, scenes, configs, scene_index, config_index, key, group, objec
   return jnp.where(state.done, -1, chosen), choice.occluders, group
 
 
+def over_episodes(step: Callable, in_axes: tuple) -> Callable:
+  """``step`` of one episode over a chunk's episodes (the ``in_axes`` of ``jax.vmap``).
+
+  ``jax.vmap`` on an accelerator; on a CPU ``lax.map``, the same batched call as one
+  compiled loop over the episodes, which ran the Matisse-G step 1.8x and the
+  occupancy-f step 2.2x faster than ``vmap`` over 5 single-object episodes on the
+  2-core machine (0.41 against 0.72 s, 0.46 against 1.00 s), at the same compile time.
+  """
+  if jax.default_backend() != "cpu":
+    return jax.vmap(step, in_axes=in_axes)
+  mapped = [i for i, axis in enumerate(in_axes) if axis == 0]
+
+  def looped(*args):
+    def one(items):
+      full = list(args)
+      for i, item in zip(mapped, items):
+        full[i] = item
+      return step(*full)
+
+    return jax.lax.map(one, tuple(args[i] for i in mapped))
+
+  return looped
+
+
 @functools.lru_cache(maxsize=None)
 def _observe_program(grouped: bool):
-  """observe_views of a chunk's views, vmapped over its episodes (the same for every
-  planner, so one compilation serves them all)."""
+  """observe_views of a chunk's views over its episodes (the same for every planner, so
+  one compilation serves them all)."""
   step = functools.partial(_observe, grouped=grouped)
-  return jax.jit(jax.vmap(step, in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, 0, None)))
+  return jax.jit(over_episodes(step, (0, None, None, 0, 0, 0, 0, 0, 0, 0, None)))
 
 
 @functools.lru_cache(maxsize=None)
@@ -217,7 +242,7 @@ def _select_program(planner: str, grouped: bool, max_occupied: int):
   """The planner's next view of every episode of a chunk (-1 once an episode is done)."""
   step = functools.partial(_select, planner=planner, grouped=grouped,
                            max_occupied=max_occupied)
-  return jax.jit(jax.vmap(step, in_axes=(0, None, None, 0, 0, 0, 0, None, None)))
+  return jax.jit(over_episodes(step, (0, None, None, 0, 0, 0, 0, None, None)))
 
 
 _COMPILED: dict = {}
