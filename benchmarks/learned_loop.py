@@ -93,6 +93,30 @@ def run_case(tree: Path, case: str, extra: list[str]) -> dict:
   return record
 
 
+def markdown_table(results: dict) -> str:
+  """The before/after table of docs/benchmarks.md from the results file."""
+  lines = ["| case | tree | episodes | end to end s | generator s (ms per view) | "
+           "compile s (count) | render s | precompute s | metrics s | planning s |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+
+  def cell(value, digits=1):
+    return "n/a" if value is None or value != value else f"{value:.{digits}f}"
+
+  for case in CASES:
+    for label in results:
+      record = results[label].get(case)
+      if record is None:
+        continue
+      per_view = 1e3 * record["generator_s"] / max(record["views"], 1)
+      lines.append(
+          f"| {case} | {label} | {record['episodes']} | {cell(record['total_s'])} | "
+          f"{cell(record['generator_s'])} ({per_view:.0f}) | {cell(record['compile_s'])} "
+          f"({record['compilations']}) | {cell(record['render_s'])} | "
+          f"{cell(record['precompute_s'])} | {cell(record['metrics_s'])} | "
+          f"{cell(record['planning_s'])} |")
+  return "\n".join(lines)
+
+
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--trees", default=f"after={ROOT}",
@@ -100,7 +124,12 @@ def main(argv=None) -> int:
                            "(e.g. before=/tmp/before,after=.)")
   parser.add_argument("--cases", default=",".join(CASES))
   parser.add_argument("--extra", default="", help="more evaluate arguments (e.g. --batch 1)")
+  parser.add_argument("--table", action="store_true",
+                      help="print the Markdown table of the results file and exit")
   args = parser.parse_args(argv)
+  if args.table:
+    print(markdown_table(json.loads((RESULTS_DIR / "learned_loop.json").read_text())))
+    return 0
   trees = [item.split("=", 1) for item in args.trees.split(",")]
   path = RESULTS_DIR / "learned_loop.json"
   results = json.loads(path.read_text()) if path.exists() else {}

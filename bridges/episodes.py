@@ -55,8 +55,9 @@ from bridges.evidence import mass_relative_evidence
 from bridges.protocol import BatchOutput, RenderedView, ViewBatch, as_rendered_view
 
 DEFAULT_BATCH = 32
-"""Episodes that advance together by default (fits the 24 GiB CPU machine with the
-trained generator on tabletops of 4 objects)."""
+"""Episodes that advance together by default: the host buffers of 32 tabletop episodes
+of 4 objects (evidence rows, reconstructions after every view) take about 0.4 GiB, the
+encoding cache at most :data:`DEFAULT_CACHE_BYTES`."""
 DECODE_PAIRS = 32  # (episode, object) pairs per decode call: bounds its activations
 ENCODE_VIEWS = 64  # views per encode call: bounds the attention logits it holds
 DEFAULT_CACHE_BYTES = 4 << 30
@@ -433,6 +434,116 @@ def _check_memory(size, num_objects, budget, num_tokens, num_cells) -> None:
                      "use a smaller batch")
 
 
+@dataclasses.dataclass(frozen=True)
+class _Programs:
+  """The static keys of a chunk's compiled programs."""
+
+  planner: str
+  grouped: bool
+  bound: int
+  depth: int
+  budget: int
+
+
+def _play_chunk(episodes: Sequence[Episode], num_real: int, scenes, configs, groups,
+                candidates, programs: _Programs, generate: _Generate, totals: dict,
+                name: str) -> list[EpisodeRecord]:
+  """Plays one chunk of episodes in lockstep (the first ``num_real`` are real, the rest
+  padding, done from the start); adds its timings to ``totals``."""
+  size, budget = len(episodes), programs.budget
+  num_objects, num_tokens = scenes.token_centers.shape[1], scenes.token_grid ** 3
+  num_cells = scenes.grid_size ** 3
+  chunk_start = time.perf_counter()
+  scene_index = np.array([e.scene for e in episodes], np.int32)
+  config_index = np.array([e.config for e in episodes], np.int32)
+  keys = jnp.stack([jnp.asarray(e.key) for e in episodes])
+  labels = [e.label or f"episode {i}" for i, e in enumerate(episodes)]
+  real = np.arange(size) < num_real
+  step_inputs = (scenes, configs, jnp.asarray(scene_index), jnp.asarray(config_index))
+
+  def compiled(program, key, *args):
+    executable, seconds = _compiled(program, key, *args)
+    totals["compile_s"] += seconds
+    return executable
+
+  init = compiled(_init_program(programs.depth, budget), ("init", programs.depth, budget),
+                  scenes, jnp.asarray(scene_index))
+  state = dataclasses.replace(init(scenes, jnp.asarray(scene_index)), done=jnp.asarray(~real))
+  views = np.where(real, [e.first for e in episodes], -1).astype(np.int32)
+  group = np.zeros(size, np.int32)
+  occluders = np.zeros(size, np.int32)
+  evidence = np.zeros((size, num_objects, budget, num_tokens), np.float32)
+  occupancy = np.zeros((size, num_objects, num_cells), bool)
+  taken = [[] for _ in range(size)]
+  view_groups = [[] for _ in range(size)]
+  history = [[] for _ in range(size)]
+  updated = [[] for _ in range(size)]
+  generator_share = np.zeros(size)
+  plan_seconds, steps = 0.0, 0
+
+  def observe_args():
+    return (state, *step_inputs, jnp.asarray(views), jnp.asarray(evidence),
+            jnp.asarray(occupancy), jnp.asarray(occluders), jnp.asarray(group), groups)
+
+  def select_args():
+    return (state, *step_inputs, keys, jnp.asarray(group), groups, candidates)
+
+  observe = compiled(_observe_program(programs.grouped), ("observe", programs.grouped),
+                     *observe_args())
+  select = compiled(_select_program(programs.planner, programs.grouped, programs.bound),
+                    ("select", programs.planner, programs.grouped, programs.bound),
+                    *select_args())
+  done = np.asarray(state.done)
+  while not done.all():
+    taking = ~done & (views >= 0)
+    active = np.asarray(state.active) & taking[:, None]
+    for e in np.flatnonzero(taking):
+      taken[e].append(int(views[e]))
+      view_groups[e].append(int(group[e]))
+    pairs = [(int(e), int(o)) for e, o in zip(*np.nonzero(active))]
+    if pairs:
+      before = generate.seconds
+      rows, logits = generate([(int(scene_index[e]), o, tuple(taken[e])) for e, o in pairs])
+      totals["generator_calls"] += 1
+      _check_outputs(rows, logits, pairs, (len(taken[pairs[0][0]]), num_tokens, num_cells),
+                     taken, labels, steps, name)
+      for p, (e, o) in enumerate(pairs):
+        evidence[e, o, :rows.shape[1]] = rows[p]
+        occupancy[e, o] = logits[p] > 0
+        generator_share[e] += (generate.seconds - before) / len(pairs)
+    begin = time.perf_counter()
+    state = observe(*observe_args())
+    chosen, choice_occluders, next_groups = select(*select_args())
+    views = np.asarray(chosen).astype(np.int32)
+    plan_seconds += time.perf_counter() - begin
+    steps += 1
+    for e in np.flatnonzero(taking):
+      history[e].append(occupancy[e].copy())
+      updated[e].append(active[e].copy())
+    occluders = np.asarray(choice_occluders, np.int32)
+    group = np.asarray(next_groups, np.int32)
+    done = np.asarray(state.done)
+  final_args = (state, configs, jnp.asarray(config_index), scenes, jnp.asarray(scene_index))
+  final = compiled(_final_program(), ("final",), *final_args)
+  uncertainty, token_occupancy = (np.asarray(x) for x in final(*final_args))
+  final_active = np.asarray(state.active)
+  chunk_s = time.perf_counter() - chunk_start
+  totals["plan_s"] += plan_seconds
+  totals["steps"] += steps
+  records = []
+  for e in range(num_real):
+    reason = ("stable" if not final_active[e].any() else
+              "budget" if len(taken[e]) >= budget else "no_candidates")
+    object_steps = max(int(np.sum(updated[e])), 1)
+    records.append(EpisodeRecord(
+        views=tuple(taken[e]), occupancy=np.stack(history[e]), updated=np.stack(updated[e]),
+        stop_reason=reason, view_groups=tuple(view_groups[e]),
+        uncertainty=uncertainty[e], token_occupancy=token_occupancy[e],
+        generator_s=float(generator_share[e] / object_steps),
+        plan_s=plan_seconds / max(steps, 1) / num_real, episode_s=chunk_s / num_real))
+  return records
+
+
 def play_episodes(generator, scenes, configs: PlannerConfig, episodes: Sequence[Episode], *,
                   planner: str, render: Callable[[int, int, int], RenderedView],
                   cube_centers, cube_edges, batch: int = DEFAULT_BATCH,
@@ -493,106 +604,20 @@ def play_episodes(generator, scenes, configs: PlannerConfig, episodes: Sequence[
             else jnp.asarray(object_groups, jnp.int32))
   candidates = (jnp.zeros((1, scenes.positions.shape[1]), jnp.int32) if not grouped
                 else jnp.asarray(candidate_groups, jnp.int32))
-  size = batch
-  _check_memory(size, num_objects, budget, num_tokens, num_cells)
+  _check_memory(batch, num_objects, budget, num_tokens, num_cells)
   totals = dict(compile_s=0.0, generator_s=0.0, plan_s=0.0, render_s=0.0, steps=0,
                 generator_calls=0)
   records: list[EpisodeRecord | None] = [None] * len(episodes)
-  for start in range(0, len(episodes), size):
-    chunk = list(range(start, min(start + size, len(episodes))))
-    padded = chunk + [chunk[0]] * (size - len(chunk))  # done from the start
-    chunk_start = time.perf_counter()
-    scene_index = np.array([episodes[i].scene for i in padded], np.int32)
-    config_index = np.array([episodes[i].config for i in padded], np.int32)
-    keys = jnp.stack([jnp.asarray(episodes[i].key) for i in padded])
-    labels = [episodes[i].label or f"episode {i}" for i in padded]
-    real = np.arange(size) < len(chunk)
-    step_inputs = (scenes, configs, jnp.asarray(scene_index), jnp.asarray(config_index))
-    init, seconds = _compiled(_init_program(depth, budget), ("init", depth, budget), scenes,
-                              jnp.asarray(scene_index))
-    totals["compile_s"] += seconds
-    state = init(scenes, jnp.asarray(scene_index))
-    state = dataclasses.replace(state, done=jnp.asarray(~real))
-    views = np.array([episodes[i].first for i in padded], np.int32)
-    views[~real] = -1
-    group = np.zeros(size, np.int32)
-    occluders = np.zeros(size, np.int32)
-    evidence = np.zeros((size, num_objects, budget, num_tokens), np.float32)
-    occupancy = np.zeros((size, num_objects, num_cells), bool)
-    taken = [[] for _ in range(size)]
-    view_groups = [[] for _ in range(size)]
-    history = [[] for _ in range(size)]
-    updated = [[] for _ in range(size)]
-    generator_share = np.zeros(size)
-    plan_seconds, steps = 0.0, 0
-    def observe_args():
-      return (state, *step_inputs, jnp.asarray(views), jnp.asarray(evidence),
-              jnp.asarray(occupancy), jnp.asarray(occluders), jnp.asarray(group), groups)
-
-    def select_args():
-      return (state, *step_inputs, keys, jnp.asarray(group), groups, candidates)
-
-    observe, seconds = _compiled(_observe_program(grouped), ("observe", grouped),
-                                 *observe_args())
-    totals["compile_s"] += seconds
-    select, seconds = _compiled(_select_program(planner, grouped, bound),
-                                ("select", planner, grouped, bound), *select_args())
-    totals["compile_s"] += seconds
-    done = np.asarray(state.done)
-    while not done.all():
-      active = np.asarray(state.active) & (~done & (views >= 0))[:, None]
-      pairs = [(int(e), int(o)) for e, o in zip(*np.nonzero(active))]
-      for e in range(size):
-        if not done[e] and views[e] >= 0:
-          taken[e].append(int(views[e]))
-          view_groups[e].append(int(group[e]))
-      if pairs:
-        before = generate.seconds
-        rows, logits = generate([(int(scene_index[e]), o, tuple(taken[e])) for e, o in pairs])
-        spent = generate.seconds - before
-        totals["generator_calls"] += 1
-        num_views = rows.shape[1] if rows.ndim == 3 else 0
-        _check_outputs(rows, logits, pairs, (len(taken[pairs[0][0]]), num_tokens, num_cells),
-                       taken, labels, steps, name)
-        for p, (e, o) in enumerate(pairs):
-          evidence[e, o, :num_views] = rows[p]
-          occupancy[e, o] = logits[p] > 0
-          generator_share[e] += spent / len(pairs)
-      begin = time.perf_counter()
-      previous_done = done
-      state = observe(*observe_args())
-      chosen, choice_occluders, next_groups = select(*select_args())
-      chosen = np.asarray(chosen)
-      plan_seconds += time.perf_counter() - begin
-      steps += 1
-      for e in range(size):
-        if not previous_done[e] and views[e] >= 0:
-          history[e].append(occupancy[e].copy())
-          updated[e].append(active[e].copy())
-      views, occluders = chosen.astype(np.int32), np.asarray(choice_occluders, np.int32)
-      group = np.asarray(next_groups, np.int32)
-      done = np.asarray(state.done)
-    final_args = (state, configs, jnp.asarray(config_index), scenes, jnp.asarray(scene_index))
-    final, seconds = _compiled(_final_program(), ("final",), *final_args)
-    totals["compile_s"] += seconds
-    uncertainty, token_occupancy = final(*final_args)
-    uncertainty, token_occupancy = np.asarray(uncertainty), np.asarray(token_occupancy)
-    final_active = np.asarray(state.active)
-    chunk_s = time.perf_counter() - chunk_start
-    totals["plan_s"] += plan_seconds
-    totals["steps"] += steps
-    for e, i in enumerate(chunk):
-      num = len(taken[e])
-      reason = ("stable" if not final_active[e].any() else
-                "budget" if num >= budget else "no_candidates")
-      records[i] = EpisodeRecord(
-          views=tuple(taken[e]), occupancy=np.stack(history[e]), updated=np.stack(updated[e]),
-          stop_reason=reason, view_groups=tuple(view_groups[e]),
-          uncertainty=uncertainty[e], token_occupancy=token_occupancy[e],
-          generator_s=float(generator_share[e] / max(np.sum(np.stack(updated[e])), 1)),
-          plan_s=plan_seconds / max(steps, 1) / len(chunk), episode_s=chunk_s / len(chunk))
+  for start in range(0, len(episodes), batch):
+    chunk = list(range(start, min(start + batch, len(episodes))))
+    padded = [episodes[i] for i in chunk] + [episodes[chunk[0]]] * (batch - len(chunk))
+    programs = _Programs(planner, grouped, bound, depth, budget)
+    played = _play_chunk(padded, len(chunk), scenes, configs, groups, candidates, programs,
+                         generate, totals, name)
+    for i, record in zip(chunk, played):
+      records[i] = record
       if on_done is not None:
-        on_done(i, records[i])
+        on_done(i, record)
   totals["generator_s"] = generate.seconds
   totals["render_s"] = generate.render_seconds
   return records, totals
