@@ -208,7 +208,7 @@ def test_an_evaluation_killed_after_a_chunk_resumes_to_the_same_runs(small_gener
     handle.write(b'{"chunk": "matisse-g/1", "rec')  # a line torn by SIGKILL
   with pytest.raises(JournalError, match="unfinished run"):
     Journal(path, fingerprint, resume=False)
-  with pytest.raises(JournalError, match="batch differ"):
+  with pytest.raises(JournalError, match="batch differs"):
     Journal(path, dict(fingerprint, batch=2), resume=True)
   resumed_journal = Journal(path, fingerprint, resume=True)
   assert len(resumed_journal) == 1

@@ -73,8 +73,8 @@ class Journal:
     differ = _differences(entries[0]["fingerprint"], self.fingerprint)
     if differ:
       raise JournalError(f"--resume with other arguments than the run in {self.path}: "
-                         f"{', '.join(differ)} differ (resume with the same arguments, "
-                         "--batch included)")
+                         f"{', '.join(differ)} {'differs' if len(differ) == 1 else 'differ'} "
+                         "(resume with the same arguments, --batch included)")
     for entry in entries[1:]:
       self._done[entry["chunk"]] = entry["records"]
     if good != len(data):
