@@ -38,7 +38,7 @@ import time
 PHASES = dict(
     render=("generator_view",),
     precompute=("precompute",),
-    metrics=("reconstruction_metrics",),
+    metrics=("reconstruction_metrics", "episode_metrics"),
     scene=("object_scene", "tabletop_scene", "room_scene"),
 )
 GENERATOR_METHODS = ("forward", "encode_views", "decode_views")

@@ -69,6 +69,12 @@ _RAY_CHANNELS = 4  # per cell: carved, on a surface, unknown, behind a surface
 RAY_FREE, RAY_SURFACE, RAY_UNKNOWN, RAY_BEHIND = 0, 1, 2, 3
 
 
+def _view(views: ViewBatch, index: int) -> ViewBatch:
+  """View ``index`` of a batch, as a batch of one."""
+  return ViewBatch(**{name: None if value is None else value[index:index + 1]
+                      for name, value in vars(views).items()})
+
+
 class _Block(nn.Module):
   def __init__(self, channels: int, num_heads: int):
     super().__init__()
@@ -132,11 +138,12 @@ class LearnedGenerator(nn.Module):
       features (True).
     return_logits: return the attention logits instead of the evidence.
 
-  The attribute ``batch_invariant`` (True) makes :meth:`decode_views` run its
-  3D convolutions one view set at a time, so that a pair's outputs are the
-  same bits whatever else is in the batch (the batched loop's ``--batch 1``
-  and default batch choose the same views); set it to False to batch them
-  (faster on a GPU).
+  The attribute ``batch_invariant`` (True) makes :meth:`encode_views` encode
+  one view at a time and :meth:`decode_views` run its 3D convolutions one
+  view set at a time, so that a pair's outputs are the same bits whatever
+  else is in the batch (the batched loop's ``--batch 1`` and default batch
+  give the same views and metrics); set it to False to batch them (faster on
+  a GPU).
   """
 
   def __init__(self, *, token_grid: int = 16, grid_size: int = 64, channels: int = 48,
@@ -389,7 +396,19 @@ class LearnedGenerator(nn.Module):
     return self.decode(hidden, views)
 
   def forward(self, views: ViewBatch) -> GeneratorOutput:
-    """Runs the generator on V views (see :class:`bridges.GeneratorOutput`)."""
+    """Runs the generator on V views (see :class:`bridges.GeneratorOutput`).
+
+    With evidence (not ``return_logits``) this is :meth:`decode_views` of
+    :meth:`encode_views`, so that the batched loop and a call on the views
+    give the same bits.
+    """
+    if not self.return_logits:
+      encoded = self.encode_views(views)
+      output = self.decode_views({name: value[None] for name, value in encoded.items()})
+      with torch.no_grad():
+        features = self.to_latent(encoded["hidden"])
+      return GeneratorOutput(token_features=features, occupancy_logits=output.occupancy_logits[0],
+                             evidence=output.evidence[0])
     with torch.no_grad():
       hidden, logits = self.features(views)
       occupancy = self.decode(hidden, views)
@@ -416,6 +435,10 @@ class LearnedGenerator(nn.Module):
       evidence (averaged over heads), and with ray features ``rays`` [V, G^3]
       uint8 (:meth:`cell_ray_states`).
     """
+    if self.batch_invariant and views.num_views > 1:
+      # One view at a time: the matmuls of a batch of views round by its size.
+      parts = [self.encode_views(_view(views, v)) for v in range(views.num_views)]
+      return {name: torch.cat([part[name] for part in parts]) for name in parts[0]}
     hidden, logits = self.features(views)
     mass, confidence = patch_attention_statistics(logits, patch_start=self.patch_start,
                                                   patch_end=logits.shape[-1])

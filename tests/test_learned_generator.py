@@ -75,11 +75,15 @@ def test_its_evidence_is_the_hooked_attention_of_its_own_cross_attention(generat
   views = ball_depth_views(2)
   module = bridges.find_cross_attention(generator, block=0)
   assert module is generator.cross_attention
-  with bridges.CrossAttentionRecorder(module, patch_start=generator.patch_start,
-                                      patch_end=generator.patch_start + 64,
-                                      keep_logits=True) as recorder:
-    recorder.start_view(0)
-    output = generator(views)
+  generator.batch_invariant = False  # the V views in one attention call, one recording
+  try:
+    with bridges.CrossAttentionRecorder(module, patch_start=generator.patch_start,
+                                        patch_end=generator.patch_start + 64,
+                                        keep_logits=True) as recorder:
+      recorder.start_view(0)
+      output = generator(views)
+  finally:
+    generator.batch_invariant = True
   raw = LearnedGenerator(**generator.manifest["config"], return_logits=True)
   raw.load_state_dict(generator.state_dict())
   logits = raw.eval()(views).attention_logits  # [V, heads, Q, L]
@@ -87,6 +91,8 @@ def test_its_evidence_is_the_hooked_attention_of_its_own_cross_attention(generat
   torch.testing.assert_close(recorder.result().logits[0], logits, rtol=1e-5, atol=1e-5)
   expected = bridges.mass_relative_evidence(logits, patch_start=5, patch_end=69)
   torch.testing.assert_close(output.evidence, expected)
+  # One view at a time (the default): the same evidence up to the matmuls' rounding.
+  torch.testing.assert_close(generator(views).evidence, expected)
 
 
 def test_it_needs_depth_inputs_and_crops_of_its_size():
