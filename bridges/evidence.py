@@ -153,7 +153,13 @@ def evidence_from_statistics(mass: torch.Tensor, confidence: torch.Tensor, *,
   if confidence.shape != mass.shape:
     raise ValueError(f"confidence must have shape {tuple(mass.shape)} like mass, got "
                      f"{tuple(confidence.shape)}")
-  kappa = _check_kappa(kappa)
+  return differentiable_evidence(mass, confidence, kappa=_check_kappa(kappa))
+
+
+def differentiable_evidence(mass: torch.Tensor, confidence: torch.Tensor, *,
+                            kappa: float) -> torch.Tensor:
+  """:func:`evidence_from_statistics` with gradients ([..., V, Q] in, [..., V, Q] out;
+  no checks)."""
   relative = 1.0 + kappa * (mass - mass.mean(dim=-2, keepdim=True))
   return relative.clamp(min=MIN_RELATIVE_MASS) * confidence
 

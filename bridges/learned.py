@@ -61,12 +61,82 @@ from bridges.reference import CrossAttention, patch_grid_features, token_centers
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = "learned-small"
+ARCHITECTURE = "learned-small"
+"""The manifest's ``architecture`` of this module's network (the default of manifests
+written before the field existed)."""
 INPUT_CHANNELS = 8
 _DEPTH_FREQUENCIES = 4
 _POSITION_FREQUENCIES = 4
 _RAY_CHANNELS = 4  # per cell: carved, on a surface, unknown, behind a surface
 # What one view's ray says of a cell (LearnedGenerator.cell_ray_states).
 RAY_FREE, RAY_SURFACE, RAY_UNKNOWN, RAY_BEHIND = 0, 1, 2, 3
+
+
+def pixel_channels(views: ViewBatch, crop_size: int) -> torch.Tensor:
+  """[V, 8, S, S] per-pixel inputs of S x S crops (S = ``crop_size``): pointmap (canonical
+  xyz of the surface, 0 off the object, 3), ray direction (3), mask, known."""
+  if views.depths is None or views.masks is None or views.known is None:
+    raise ValueError("the trained generators need views.depths, views.masks and views.known "
+                     "(matisse_jax.sim.generator_views)")
+  num_views, height, width = views.depths.shape
+  if (height, width) != (crop_size, crop_size):
+    raise ValueError(f"views must be {crop_size} x {crop_size} crops, got "
+                     f"{height} x {width}")
+  k = views.intrinsics.to(torch.float32)
+  pose = views.world_from_camera.to(torch.float32)
+  grid = dict(dtype=torch.float32, device=views.depths.device)
+  u = torch.arange(width, **grid) + 0.5
+  v = torch.arange(height, **grid) + 0.5
+  x = (u[None, None, :] - k[:, 0, 2, None, None]) / k[:, 0, 0, None, None]  # [V, 1, W]
+  y = (v[None, :, None] - k[:, 1, 2, None, None]) / k[:, 1, 1, None, None]  # [V, H, 1]
+  rays = torch.stack([x.expand(-1, height, -1), y.expand(-1, -1, width),
+                      torch.ones(num_views, height, width, **grid)], dim=-1)  # z = 1
+  directions = torch.einsum("vij,vhwj->vhwi", pose[:, :3, :3], rays)
+  mask = views.masks.to(torch.float32)
+  points = (pose[:, None, None, :3, 3] + views.depths.to(torch.float32)[..., None]
+            * directions) * mask[..., None]
+  unit = directions / directions.norm(dim=-1, keepdim=True)
+  channels = torch.cat([points, unit, mask[..., None],
+                        views.known.to(torch.float32)[..., None]], dim=-1)
+  return channels.permute(0, 3, 1, 2)
+
+
+def cell_ray_states(views: ViewBatch, cell_centers: torch.Tensor, crop_size: int,
+                    grid_size: int) -> torch.Tensor:
+  """[V, G^3] uint8 what each view's ray says of each cell centre ([G^3, 3] canonical),
+  one view at a time: ``RAY_FREE`` (in front of the surface, or on a known-empty ray),
+  ``RAY_SURFACE`` (within one cell of the depth), ``RAY_UNKNOWN`` (unknown pixel, or off
+  the crop) or ``RAY_BEHIND``."""
+  num_views = views.depths.shape[0]
+  size = crop_size
+  pose = views.world_from_camera.to(torch.float32)
+  rotation_t = pose[:, :3, :3].transpose(1, 2)
+  # Rows of the 3 x 4 projection K [R^T | -R^T t]: (u z, v z, z) = P [c, 1].
+  projection = torch.cat([rotation_t, -(rotation_t @ pose[:, :3, 3:])], dim=2)
+  projection = views.intrinsics.to(torch.float32) @ projection  # [V, 3, 4]
+  weights = projection[:, :, :3].reshape(3 * num_views, 3).T  # [3, 3V]
+  image = torch.addmm(projection[:, :, 3].reshape(1, -1), cell_centers, weights)
+  image = image.reshape(-1, num_views, 3)  # [cells, V, 3]
+  z = image[..., 2]
+  inside = z > 1e-6
+  col = torch.floor(image[..., 0] / torch.where(inside, z, torch.ones_like(z)))
+  row = torch.floor(image[..., 1] / torch.where(inside, z, torch.ones_like(z)))
+  inside &= (col >= 0) & (col < size) & (row >= 0) & (row < size)
+  # One lookup per cell and view: depth on the object, +inf on a known-empty
+  # ray, -inf where unknown (and at index size^2, the off-crop sentinel).
+  depth = views.depths.to(torch.float32).flatten(1)
+  table = torch.where(views.masks.flatten(1), depth,
+                      torch.where(views.known.flatten(1), torch.inf, -torch.inf))
+  table = torch.cat([table, torch.full((num_views, 1), -torch.inf)], dim=1)
+  index = torch.where(inside, (row * size + col).long(), size * size)
+  offsets = torch.arange(num_views, device=index.device) * (size * size + 1)
+  seen = table.flatten()[index + offsets]  # [cells, V]
+  margin = 1.0 / grid_size
+  states = torch.full(seen.shape, RAY_BEHIND, dtype=torch.uint8, device=seen.device)
+  states[(z - seen).abs() <= margin] = RAY_SURFACE
+  states[seen == -torch.inf] = RAY_UNKNOWN
+  states[z < seen - margin] = RAY_FREE
+  return states.T.contiguous()
 
 
 class _Block(nn.Module):
@@ -138,6 +208,8 @@ class LearnedGenerator(nn.Module):
   and default batch choose the same views); set it to False to batch them
   (faster on a GPU).
   """
+
+  architecture = ARCHITECTURE
 
   def __init__(self, *, token_grid: int = 16, grid_size: int = 64, channels: int = 48,
                num_heads: int = 4, top_channels: int = 32, decoder_channels: int = 48,
@@ -214,30 +286,7 @@ class LearnedGenerator(nn.Module):
 
   def pixel_channels(self, views: ViewBatch) -> torch.Tensor:
     """[V, 8, S, S] per-pixel inputs: pointmap (3), ray direction (3), mask, known."""
-    if views.depths is None or views.masks is None or views.known is None:
-      raise ValueError("LearnedGenerator needs views.depths, views.masks and views.known "
-                       "(matisse_jax.sim.generator_views)")
-    num_views, height, width = views.depths.shape
-    if (height, width) != (self.crop_size, self.crop_size):
-      raise ValueError(f"views must be {self.crop_size} x {self.crop_size} crops, got "
-                       f"{height} x {width}")
-    k = views.intrinsics.to(torch.float32)
-    pose = views.world_from_camera.to(torch.float32)
-    grid = dict(dtype=torch.float32, device=views.depths.device)
-    u = torch.arange(width, **grid) + 0.5
-    v = torch.arange(height, **grid) + 0.5
-    x = (u[None, None, :] - k[:, 0, 2, None, None]) / k[:, 0, 0, None, None]  # [V, 1, W]
-    y = (v[None, :, None] - k[:, 1, 2, None, None]) / k[:, 1, 1, None, None]  # [V, H, 1]
-    rays = torch.stack([x.expand(-1, height, -1), y.expand(-1, -1, width),
-                        torch.ones(num_views, height, width, **grid)], dim=-1)  # z = 1
-    directions = torch.einsum("vij,vhwj->vhwi", pose[:, :3, :3], rays)
-    mask = views.masks.to(torch.float32)
-    points = (pose[:, None, None, :3, 3] + views.depths.to(torch.float32)[..., None]
-              * directions) * mask[..., None]
-    unit = directions / directions.norm(dim=-1, keepdim=True)
-    channels = torch.cat([points, unit, mask[..., None],
-                          views.known.to(torch.float32)[..., None]], dim=-1)
-    return channels.permute(0, 3, 1, 2)
+    return pixel_channels(views, self.crop_size)
 
   def condition_tokens(self, views: ViewBatch) -> torch.Tensor:
     """[V, L, C]: class, registers, then the patches with their positional term."""
@@ -310,36 +359,7 @@ class LearnedGenerator(nn.Module):
     """[V, G^3] uint8 what each view's ray says of each cell, one view at a time:
     ``RAY_FREE``, ``RAY_SURFACE``, ``RAY_UNKNOWN`` or ``RAY_BEHIND`` (see
     :meth:`cell_ray_features`, which pools them over the views)."""
-    num_views = views.depths.shape[0]
-    size = self.crop_size
-    pose = views.world_from_camera.to(torch.float32)
-    rotation_t = pose[:, :3, :3].transpose(1, 2)
-    # Rows of the 3 x 4 projection K [R^T | -R^T t]: (u z, v z, z) = P [c, 1].
-    projection = torch.cat([rotation_t, -(rotation_t @ pose[:, :3, 3:])], dim=2)
-    projection = views.intrinsics.to(torch.float32) @ projection  # [V, 3, 4]
-    weights = projection[:, :, :3].reshape(3 * num_views, 3).T  # [3, 3V]
-    image = torch.addmm(projection[:, :, 3].reshape(1, -1), self.cell_centers, weights)
-    image = image.reshape(-1, num_views, 3)  # [cells, V, 3]
-    z = image[..., 2]
-    inside = z > 1e-6
-    col = torch.floor(image[..., 0] / torch.where(inside, z, torch.ones_like(z)))
-    row = torch.floor(image[..., 1] / torch.where(inside, z, torch.ones_like(z)))
-    inside &= (col >= 0) & (col < size) & (row >= 0) & (row < size)
-    # One lookup per cell and view: depth on the object, +inf on a known-empty
-    # ray, -inf where unknown (and at index size^2, the off-crop sentinel).
-    depth = views.depths.to(torch.float32).flatten(1)
-    table = torch.where(views.masks.flatten(1), depth,
-                        torch.where(views.known.flatten(1), torch.inf, -torch.inf))
-    table = torch.cat([table, torch.full((num_views, 1), -torch.inf)], dim=1)
-    index = torch.where(inside, (row * size + col).long(), size * size)
-    offsets = torch.arange(num_views, device=index.device) * (size * size + 1)
-    seen = table.flatten()[index + offsets]  # [cells, V]
-    margin = 1.0 / self.grid_size
-    states = torch.full(seen.shape, RAY_BEHIND, dtype=torch.uint8, device=seen.device)
-    states[(z - seen).abs() <= margin] = RAY_SURFACE
-    states[seen == -torch.inf] = RAY_UNKNOWN
-    states[z < seen - margin] = RAY_FREE
-    return states.T.contiguous()
+    return cell_ray_states(views, self.cell_centers, self.crop_size, self.grid_size)
 
   def ray_channels(self, states: torch.Tensor) -> torch.Tensor:
     """[P, 4, G, G, G] the ray channels of P view sets from their states [P, V, G^3]
@@ -461,7 +481,8 @@ def save_weights(model: LearnedGenerator, path, manifest: dict) -> dict:
   """
   path = Path(path)
   state = {name: value.detach().to(torch.float16) for name, value in model.state_dict().items()}
-  manifest = dict(manifest, config=model.config, checksum=state_checksum(state),
+  manifest = dict(manifest, architecture=model.architecture, config=model.config,
+                  checksum=state_checksum(state),
                   dtype="float16", parameters=sum(v.numel() for v in state.values()))
   buffer = io.BytesIO()
   torch.save(state, buffer)
@@ -475,8 +496,16 @@ def save_weights(model: LearnedGenerator, path, manifest: dict) -> dict:
   return manifest
 
 
+def architectures() -> dict:
+  """The trained networks by the manifest's ``architecture`` name."""
+  from bridges.grounded import GroundedGenerator  # pylint: disable=import-outside-toplevel
+
+  return {LearnedGenerator.architecture: LearnedGenerator,
+          GroundedGenerator.architecture: GroundedGenerator}
+
+
 def load_generator(name_or_path=DEFAULT_WEIGHTS, *, return_logits: bool = False,
-                   verify: bool = True) -> LearnedGenerator:
+                   verify: bool = True, architecture: str | None = None) -> nn.Module:
   """The trained generator from shipped weights (by name) or a ``.pt`` path.
 
   Args:
@@ -485,14 +514,20 @@ def load_generator(name_or_path=DEFAULT_WEIGHTS, *, return_logits: bool = False,
       :func:`save_weights` (its ``.json`` manifest beside it).
     return_logits: the generator returns attention logits, not evidence.
     verify: check the weights against the manifest's checksum.
+    architecture: the network the caller expects (``"learned-small"``,
+      ``"learned-grounded"``); None takes the manifest's. A manifest without
+      the field is ``"learned-small"``.
 
   Returns:
-    A :class:`LearnedGenerator` in eval mode, float32 on the CPU, with the
-    manifest as ``.manifest``.
+    The network of the manifest's architecture (:class:`LearnedGenerator`,
+    :class:`bridges.grounded.GroundedGenerator`) in eval mode, float32 on
+    the CPU, with the manifest as ``.manifest``.
 
   Raises:
-    ValueError: for a missing, truncated or unreadable file, or a checksum
-      mismatch, naming the file and how to restore it.
+    ValueError: for a missing, truncated or unreadable file, a checksum
+      mismatch, an unknown architecture, an architecture other than the one
+      asked for, or weights that do not fit the architecture's network,
+      naming the file and what differs.
   """
   path = Path(name_or_path)
   if path.suffix != ".pt":
@@ -517,7 +552,30 @@ def load_generator(name_or_path=DEFAULT_WEIGHTS, *, return_logits: bool = False,
     raise ValueError(f"{path}: not a state dict of tensors; {restore}")
   if verify and state_checksum(state) != manifest.get("checksum"):
     raise ValueError(f"{path}: the weights do not match the manifest's checksum; {restore}")
-  model = LearnedGenerator(**manifest["config"], return_logits=return_logits)
-  model.load_state_dict({name: value.to(torch.float32) for name, value in state.items()})
+  recorded = manifest.get("architecture", ARCHITECTURE)
+  networks = architectures()
+  if recorded not in networks:
+    raise ValueError(f"{manifest_path}: unknown architecture {recorded!r} (known: "
+                     f"{', '.join(sorted(networks))})")
+  if architecture is not None and architecture != recorded:
+    raise ValueError(f"{path}: these are {recorded!r} weights, not {architecture!r}")
+  network = networks[recorded]
+  try:
+    model = network(**manifest["config"], return_logits=return_logits)
+  except (KeyError, TypeError) as error:
+    raise ValueError(f"{manifest_path}: its config does not fit the {recorded!r} network "
+                     f"({error})") from None
+  expected = set(model.state_dict())
+  if set(state) != expected:
+    missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
+    raise ValueError(f"{path}: the weights do not fit the {recorded!r} network (missing "
+                     f"{missing[:4]}, unexpected {unexpected[:4]}); are they another "
+                     f"architecture's?")
+  try:
+    model.load_state_dict({name: value.to(torch.float32) for name, value in state.items()})
+  except RuntimeError as error:
+    reason = str(error).splitlines()[-1].strip()
+    raise ValueError(f"{path}: the weights do not fit the {recorded!r} network "
+                     f"({reason})") from None
   model.manifest = manifest
   return model.eval()

@@ -1,0 +1,164 @@
+"""The grounded generator (issue 26): layout, hook, caching, weights, training, metrics."""
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import bridges  # noqa: E402
+from bridges.grounded import GroundedGenerator, load_grounded, token_subcell_targets  # noqa: E402
+from bridges.learned import RAY_SURFACE, save_weights  # noqa: E402
+from bridges.scenes import ball_depth_views  # noqa: E402
+from benchmarks._evidence_metrics import auc, surface_tokens  # noqa: E402
+from matisse_jax.app import training  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+TINY = dict(training.TINY_MODEL, token_grid=8, grid_size=32, position_frequencies=3)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+  torch.manual_seed(0)
+  return GroundedGenerator(**TINY).eval()
+
+
+def test_it_returns_the_protocol_shapes_and_keeps_sam3d_layout(tiny):
+  views = ball_depth_views(3)
+  output = tiny(views)
+  bridges.check_generator_output(output, num_views=3, token_grid=8, grid_size=32)
+  assert output.occupancy_logits.shape == (32, 32, 32)
+  assert output.evidence.shape == (3, 512) and bool((output.evidence >= 0).all())
+  module = bridges.find_cross_attention(tiny, block=0)
+  assert module is tiny.backbone.blocks[0].cross_attn["shape"]
+  assert module.qk_rms_norm and hasattr(module, "q_rms_norm") and hasattr(module, "k_rms_norm")
+
+
+def test_the_hook_reproduces_the_logits_and_the_evidence(tiny):
+  views = ball_depth_views(2)
+  module = bridges.find_cross_attention(tiny, block=0)
+  with torch.no_grad():  # a non-unit gain, so the test sees it
+    module.q_rms_norm.gain.mul_(1.7)
+  try:
+    with bridges.CrossAttentionRecorder(module, patch_start=tiny.patch_start,
+                                        patch_end=tiny.patch_start + 64,
+                                        keep_logits=True) as recorder:
+      recorder.start_view(0)
+      output = tiny(views)
+    raw = GroundedGenerator(**TINY, return_logits=True)
+    raw.load_state_dict(tiny.state_dict())
+    logits = raw.eval()(views).attention_logits  # [V, heads, Q, L]
+    torch.testing.assert_close(recorder.result().logits[0], logits, rtol=1e-5, atol=1e-5)
+    expected = bridges.mass_relative_evidence(logits, patch_start=5, patch_end=69)
+    torch.testing.assert_close(output.evidence, expected)
+    # Bounded: |logit| <= sqrt(d) * max gain_q * max gain_k.
+    bound = module.head_dim ** 0.5 * module.q_rms_norm.gain.abs().max() * (
+        module.k_rms_norm.gain.abs().max())
+    assert float(logits.abs().max()) <= float(bound) + 1e-4
+  finally:
+    with torch.no_grad():
+      module.q_rms_norm.gain.div_(1.7)
+
+
+@pytest.mark.parametrize("fusion", ["evidence", "mean-max"])
+def test_decoding_stacked_encodings_equals_the_forward_of_each_set(fusion):
+  torch.manual_seed(1)
+  model = GroundedGenerator(**TINY, fusion=fusion).eval()
+  views = ball_depth_views(4)
+  encoded = model.encode_views(views)
+  sets = [[0, 1, 2], [3, 1, 0]]
+  stacked = {name: torch.stack([value[s] for s in sets]) for name, value in encoded.items()}
+  batch = model.decode_views(stacked)
+  assert batch.evidence.shape == (2, 3, 512) and batch.occupancy_logits.shape == (2, 32, 32, 32)
+  for row, chosen in enumerate(sets):
+    alone = model(ball_depth_views(4).__class__(**{
+        name: (value[chosen] if isinstance(value, torch.Tensor) else value)
+        for name, value in vars(views).items()}))
+    torch.testing.assert_close(batch.evidence[row], alone.evidence, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(batch.occupancy_logits[row], alone.occupancy_logits,
+                               rtol=1e-4, atol=1e-4)
+
+
+def test_the_queries_do_not_depend_on_the_view(tiny):
+  # Only the keys see the views: permuting the views permutes the logits.
+  with torch.no_grad():
+    _, _, logits = tiny.attend(ball_depth_views(2))
+    _, _, again = tiny.attend(ball_depth_views(2).__class__(**{
+        name: (value.flip(0) if isinstance(value, torch.Tensor) else value)
+        for name, value in vars(ball_depth_views(2)).items()}))
+  torch.testing.assert_close(logits.flip(0), again)
+
+
+def test_weights_load_by_architecture_and_refuse_the_wrong_one(tmp_path, tiny):
+  path = tmp_path / "g.pt"
+  manifest = save_weights(tiny, path, {"name": "g"})
+  assert manifest["architecture"] == "learned-grounded"
+  loaded = bridges.load_generator(path)
+  assert isinstance(loaded, GroundedGenerator)
+  for name, value in tiny.state_dict().items():  # fp16 on disk
+    torch.testing.assert_close(loaded.state_dict()[name], value.half().float(), rtol=0, atol=0)
+  assert isinstance(load_grounded(path), GroundedGenerator)
+  with pytest.raises(ValueError, match=r"g\.pt.*'learned-grounded' weights, not 'learned-small'"):
+    bridges.load_generator(path, architecture="learned-small")
+  with pytest.raises(ValueError, match="'learned-small' weights, not 'learned-grounded'"):
+    load_grounded("learned-small")
+  # A manifest that claims the other architecture: the weights do not fit, and it says so.
+  data = json.loads(path.with_suffix(".json").read_text())
+  data["architecture"] = "learned-small"
+  data["config"] = training.TINY_MODEL
+  path.with_suffix(".json").write_text(json.dumps(data))
+  with pytest.raises(ValueError, match=r"g\.pt: the weights do not fit the 'learned-small'"):
+    bridges.load_generator(path)
+  data["architecture"] = "no-such-network"
+  path.with_suffix(".json").write_text(json.dumps(data))
+  with pytest.raises(ValueError, match="unknown architecture 'no-such-network'"):
+    bridges.load_generator(path)
+
+
+def test_the_auxiliary_targets_are_the_sub_cells_each_view_observed():
+  states = torch.zeros(2, 8 ** 3, dtype=torch.uint8)
+  grid = states.reshape(2, 8, 8, 8)
+  grid[0, 5, 2, 7] = RAY_SURFACE  # token (2, 1, 3), sub-cell (1, 0, 1) at 4 tokens a side
+  target = token_subcell_targets(states, token_grid=4)
+  assert target.shape == (2, 64, 8)
+  assert target.sum() == 1 and target[0, (2 * 4 + 1) * 4 + 3, (1 * 2 + 0) * 2 + 1] == 1
+
+
+def test_the_training_command_trains_it_and_records_the_architecture(tmp_path):
+  out = tmp_path / "tiny-grounded.pt"
+  assert training.main(["--architecture", "learned-grounded", "--tiny", "--shapes", "2",
+                        "--ycb-poses", "0", "--views", "2", "--steps", "2", "--batch", "1",
+                        "--validation", "0", "--cache", "", "--workers", "1",
+                        "--work", str(tmp_path / "work"), "--out", str(out),
+                        "--no-progress"]) == 0
+  manifest = json.loads(out.with_suffix(".json").read_text())
+  assert manifest["architecture"] == "learned-grounded"
+  assert manifest["training"]["architecture"] == "learned-grounded"
+  assert manifest["auxiliary_loss"]["weight"] == 0.5
+  assert isinstance(bridges.load_generator(out), GroundedGenerator)
+  # Resuming its checkpoint as the other architecture is refused.
+  with pytest.raises(ValueError, match="a checkpoint of 'learned-grounded'"):
+    training.main(["--tiny", "--shapes", "2", "--ycb-poses", "0", "--views", "2", "--steps",
+                   "3", "--batch", "1", "--validation", "0", "--cache", "", "--workers", "1",
+                   "--work", str(tmp_path / "work"), "--out", str(tmp_path / "s.pt"),
+                   "--no-progress"])
+
+
+def test_surface_tokens_and_auc():
+  grid = np.zeros((5, 5, 5), bool)
+  grid[1:4, 1:4, 1:4] = True
+  surface = surface_tokens(grid).reshape(5, 5, 5)
+  assert surface.sum() == 26 and not surface[2, 2, 2]
+  assert auc(np.array([0.1, 0.9, 0.5]), np.array([False, True, False])) == 1.0
+  assert auc(np.array([1.0, 1.0]), np.array([True, False])) == 0.5
+
+
+def test_the_training_statistics_equal_the_evidence_modules(tiny):
+  with torch.no_grad():
+    _, _, logits = tiny.attend(ball_depth_views(3))
+  mass, confidence = tiny.attention_statistics(logits)
+  expected = bridges.patch_attention_statistics(logits, patch_start=5, patch_end=69)
+  torch.testing.assert_close(mass, expected[0], rtol=1e-5, atol=1e-6)
+  torch.testing.assert_close(confidence, expected[1], rtol=1e-5, atol=1e-5)
