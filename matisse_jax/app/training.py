@@ -22,6 +22,14 @@ training). The recipe:
 * ``--validation`` held-out procedural solids (another seed stream) report
   the loss and IoU at the end; they never enter training.
 
+``--architecture learned-grounded`` trains :class:`bridges.grounded.GroundedGenerator`
+(weights ``bridges/weights/learned-grounded.pt``, checkpoints under
+``matisse-out/training-learned-grounded``) on the same data with the same
+recipe, plus its self-supervised auxiliary loss (``--auxiliary-weight``, 0.5:
+per view, the sub-cells that view's depth observed, from the input views
+alone); ``--model KEY=VALUE`` sets its constructor arguments (the ablations).
+The default command trains and writes ``learned-small`` as before.
+
 The data set is cached (``--cache``, keyed by the data recipe), checkpoints
 are written every ``--checkpoint-every`` steps and a run resumes from the
 latest one (``--resume``). The weights are saved as fp16 with a JSON
@@ -263,10 +271,37 @@ class TrainRecipe:
   warmup: int = 100
   seed: int = 0
   model: dict = dataclasses.field(default_factory=dict)
+  architecture: str = "learned-small"
+  auxiliary_weight: float = 0.0
+  """Weight of the network's self-supervised auxiliary loss (``learned-grounded`` only:
+  per view, the sub-cells that view's depth observed, from the input views alone)."""
+
+
+ARCHITECTURES = ("learned-small", "learned-grounded")
 
 
 def _checkpoint_path(directory: Path) -> Path:
   return Path(directory) / "checkpoint.pt"
+
+
+def new_model(recipe: TrainRecipe):
+  """The untrained network of the recipe's architecture (after its seed is set)."""
+  from bridges.learned import architectures  # pylint: disable=import-outside-toplevel
+
+  networks = architectures()
+  if recipe.architecture not in networks:
+    raise ValueError(f"unknown architecture {recipe.architecture!r} (known: "
+                     f"{', '.join(sorted(networks))})")
+  return networks[recipe.architecture](**recipe.model)
+
+
+def step_loss(model, recipe: TrainRecipe, views, target):
+  """``(loss, auxiliary loss or None)`` of one entry: occupancy BCE + Dice, plus the
+  weighted auxiliary loss where the recipe asks for it."""
+  if recipe.auxiliary_weight <= 0 or not hasattr(model, "training_outputs"):
+    return occupancy_loss(model.occupancy_logits(views), target), None
+  logits, auxiliary = model.training_outputs(views)
+  return occupancy_loss(logits, target) + recipe.auxiliary_weight * auxiliary, auxiliary
 
 
 def evaluate_set(model, data: dict, *, views_per_entry=(1, 2, 3, 5, 8)) -> dict:
@@ -294,7 +329,8 @@ def evaluate_set(model, data: dict, *, views_per_entry=(1, 2, 3, 5, 8)) -> dict:
 def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = True,
           checkpoint_every: int = 200, progress: bool = True, log=None,
           stop_after: int | None = None):
-  """Trains a :class:`bridges.LearnedGenerator` on ``data``; returns (model, history).
+  """Trains the recipe's network (:class:`bridges.LearnedGenerator` or
+  :class:`bridges.grounded.GroundedGenerator`) on ``data``; returns (model, history).
 
   Checkpoints (model, optimizer, step, RNG states, loss history) go to
   ``directory/checkpoint.pt``; with ``resume`` a run continues from it.
@@ -303,10 +339,8 @@ def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = Tr
   """
   import torch  # pylint: disable=import-outside-toplevel
   from tqdm import tqdm  # pylint: disable=import-outside-toplevel
-  from bridges.learned import LearnedGenerator  # pylint: disable=import-outside-toplevel
-
   torch.manual_seed(recipe.seed)
-  model = LearnedGenerator(**recipe.model)
+  model = new_model(recipe)
   optimizer = torch.optim.AdamW(model.parameters(), lr=recipe.learning_rate,
                                 weight_decay=recipe.weight_decay)
 
@@ -322,6 +356,9 @@ def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = Tr
   path = _checkpoint_path(directory)
   if resume and path.is_file():
     state = torch.load(path, map_location="cpu", weights_only=False)
+    if state.get("architecture", "learned-small") != recipe.architecture:
+      raise ValueError(f"{path}: a checkpoint of {state.get('architecture', 'learned-small')!r}, "
+                       f"not {recipe.architecture!r}; use another --work or --no-resume")
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
@@ -337,14 +374,17 @@ def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = Tr
     end = recipe.steps if stop_after is None else min(stop_after, recipe.steps)
     for step in range(start, end):
       optimizer.zero_grad(set_to_none=True)
-      total = 0.0
+      total, auxiliary_total = 0.0, 0.0
       for index in rng.choice(count, size=recipe.batch, replace=False):
         k = int(rng.integers(1, min(MAX_VIEWS, num_views) + 1))
         views = rng.choice(num_views, size=k, replace=False)
-        loss = occupancy_loss(model.occupancy_logits(view_batch(data, index, views)),
-                              target_occupancy(data, index)) / recipe.batch
+        loss, auxiliary = step_loss(model, recipe, view_batch(data, index, views),
+                                    target_occupancy(data, index))
+        loss = loss / recipe.batch
         loss.backward()
         total += float(loss.detach())
+        if auxiliary is not None:
+          auxiliary_total += float(auxiliary.detach()) / recipe.batch
       torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
       optimizer.step()
       scheduler.step()
@@ -353,13 +393,15 @@ def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = Tr
       bar.set_postfix(loss=f"{total:.3f}", ema=f"{average:.3f}")
       bar.update(1)
       if log is not None and (step + 1) % 50 == 0:
-        print(f"step {step + 1} loss {total:.4f} ema {average:.4f}", file=log, flush=True)
+        print(f"step {step + 1} loss {total:.4f} ema {average:.4f} auxiliary "
+              f"{auxiliary_total:.4f} {time.strftime('%H:%M:%S')}", file=log, flush=True)
       if (step + 1) % checkpoint_every == 0 or step + 1 == end:
         path.parent.mkdir(parents=True, exist_ok=True)
         temporary = path.with_name(path.name + ".partial")
         torch.save(dict(model=model.state_dict(), optimizer=optimizer.state_dict(),
                         scheduler=scheduler.state_dict(), numpy_rng=rng.bit_generator.state,
-                        torch_rng=torch.get_rng_state(), step=step + 1, history=history),
+                        torch_rng=torch.get_rng_state(), step=step + 1, history=history,
+                        architecture=recipe.architecture, model_config=recipe.model),
                    temporary)
         temporary.replace(path)
   model.eval()
@@ -369,10 +411,15 @@ def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = Tr
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog="python -m matisse_jax.app.training",
                                    description=__doc__.split("\n")[0])
-  parser.add_argument("--out", default="bridges/weights/learned-small.pt",
-                      help="weights path (.pt; the manifest goes beside it as .json)")
-  parser.add_argument("--work", default="matisse-out/training",
-                      help="checkpoints and the log")
+  parser.add_argument("--architecture", choices=ARCHITECTURES, default="learned-small",
+                      help="the network: learned-small (bridges.learned) or learned-grounded "
+                           "(bridges.grounded)")
+  parser.add_argument("--out", default=None,
+                      help="weights path (.pt; the manifest goes beside it as .json; default "
+                           "bridges/weights/<architecture>.pt)")
+  parser.add_argument("--work", default=None,
+                      help="checkpoints and the log (default matisse-out/training for "
+                           "learned-small, matisse-out/training-<architecture> otherwise)")
   parser.add_argument("--cache", default="~/.cache/matisse_jax/training",
                       help="rendered data sets ('' for none)")
   parser.add_argument("--shapes", type=int, default=DataRecipe.shapes)
@@ -383,7 +430,15 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument("--steps", type=int, default=TrainRecipe.steps)
   parser.add_argument("--batch", type=int, default=TrainRecipe.batch)
   parser.add_argument("--learning-rate", type=float, default=TrainRecipe.learning_rate)
+  parser.add_argument("--warmup", type=int, default=TrainRecipe.warmup,
+                      help="linear warm-up steps")
   parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--auxiliary-weight", type=float, default=None,
+                      help="weight of the self-supervised auxiliary loss (learned-grounded: "
+                           "default 0.5; learned-small has none)")
+  parser.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                      help="a constructor argument of the network (JSON value), e.g. "
+                           "fusion='\"mean-max\"' (ablations); repeatable")
   parser.add_argument("--workers", type=int, default=2, help="processes rendering the data")
   parser.add_argument("--tiny", action="store_true",
                       help="a tiny network (the CI check of this script)")
@@ -394,6 +449,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 TINY_MODEL = dict(channels=16, num_heads=2, top_channels=8, decoder_channels=16)
+DEFAULT_AUXILIARY_WEIGHT = {"learned-small": 0.0, "learned-grounded": 0.5}
+GENERATOR_DESCRIPTION = {
+    "learned-small": "LearnedGenerator (bridges.learned): direct 64^3 occupancy predictor",
+    "learned-grounded": "GroundedGenerator (bridges.grounded): direct 64^3 occupancy "
+                        "predictor whose keys carry the patches' surface points, queries the "
+                        "token position only, q/k RMS-normed logits, views fused by their "
+                        "evidence, visual-hull ray features only"}
+AUXILIARY_DESCRIPTION = (
+    "self-supervised from the input views alone: per view, binary cross-entropy of a head on "
+    "each token's post-attention state against which of its 4^3 sub-cells that view's depth "
+    "observed (bridges.grounded.token_subcell_targets); the attention map is not supervised "
+    "and no visibility enters the evidence")
+
+
+def _model_options(pairs) -> dict:
+  options = {}
+  for pair in pairs:
+    key, _, value = pair.partition("=")
+    try:
+      options[key] = json.loads(value)
+    except ValueError:
+      raise SystemExit(f"training: --model {pair!r}: the value must be JSON") from None
+  return options
 
 
 def main(argv=None) -> int:
@@ -402,6 +480,14 @@ def main(argv=None) -> int:
   from bridges.scenes import ball_depth_views  # pylint: disable=import-outside-toplevel
 
   args = build_parser().parse_args(argv)
+  architecture = args.architecture
+  out = args.out or f"bridges/weights/{architecture}.pt"
+  work_default = ("matisse-out/training" if architecture == "learned-small"
+                  else f"matisse-out/training-{architecture}")
+  auxiliary_weight = (DEFAULT_AUXILIARY_WEIGHT[architecture] if args.auxiliary_weight is None
+                      else args.auxiliary_weight)
+  if auxiliary_weight and architecture == "learned-small":
+    raise SystemExit("training: learned-small has no auxiliary loss")
   for name in ("shapes", "views", "steps", "batch"):
     if getattr(args, name) < 1:
       raise SystemExit(f"training: --{name} must be >= 1")
@@ -412,7 +498,7 @@ def main(argv=None) -> int:
   torch.set_num_threads(max(torch.get_num_threads(), 1))
   began = time.perf_counter()
   cache = Path(args.cache).expanduser() if args.cache else None
-  work = Path(args.work)
+  work = Path(args.work or work_default)
   work.mkdir(parents=True, exist_ok=True)
   data_recipe = DataRecipe(shapes=args.shapes, ycb_poses=args.ycb_poses, views=args.views,
                            seed=args.seed)
@@ -426,8 +512,16 @@ def main(argv=None) -> int:
     validation = load_or_build(validation_recipe, cache, workers=args.workers,
                                procedural_only=True, progress=progress, label="validation")
   data_s = time.perf_counter() - began
+  model_options = dict(TINY_MODEL if args.tiny else {}, **_model_options(args.model))
   recipe = TrainRecipe(steps=args.steps, batch=args.batch, learning_rate=args.learning_rate,
-                       seed=args.seed, model=TINY_MODEL if args.tiny else {})
+                       warmup=args.warmup, seed=args.seed, model=model_options,
+                       architecture=architecture,
+                       auxiliary_weight=auxiliary_weight)
+  if architecture == "learned-small":  # its manifest as before
+    recipe_fields = {k: v for k, v in dataclasses.asdict(recipe).items()
+                     if k not in ("architecture", "auxiliary_weight")}
+  else:
+    recipe_fields = dataclasses.asdict(recipe)
   with open(work / "train.log", "a", encoding="utf-8") as log:
     model, history = train(data, recipe, directory=work, resume=not args.no_resume,
                            checkpoint_every=args.checkpoint_every, progress=progress, log=log)
@@ -438,8 +532,8 @@ def main(argv=None) -> int:
   report = evaluate_set(model, validation) if validation is not None else {}
   fixed = model(ball_depth_views(3))
   manifest = dict(
-      name=Path(args.out).stem,
-      generator="LearnedGenerator (bridges.learned): direct 64^3 occupancy predictor",
+      name=Path(out).stem,
+      generator=GENERATOR_DESCRIPTION[architecture],
       command="python -m matisse_jax.app.training " + " ".join(argv or sys.argv[1:]),
       data=dict(dataclasses.asdict(data_recipe), ycb=list(TRAINING_YCB),
                 entries=int(len(data["depth"])), procedural=args.shapes,
@@ -447,7 +541,7 @@ def main(argv=None) -> int:
                          "objects never enter training"),
       validation=dict(shapes=args.validation, seed=args.seed + VALIDATION_SEED_OFFSET,
                       per_view_count=report),
-      training=dataclasses.asdict(recipe),
+      training=recipe_fields,
       final_loss_ema=float(history[-1]), loss_ema_every_100=[float(v) for v in history[99::100]],
       fixed_input=dict(views="bridges.scenes.ball_depth_views(3)",
                        occupied_fraction=float((fixed.occupancy_logits > 0).float().mean()),
@@ -455,8 +549,10 @@ def main(argv=None) -> int:
                        evidence_sum=float(fixed.evidence.sum())),
       seconds=dict(data=round(data_s, 1), train=round(train_s, 1)),
       torch=torch.__version__)
-  manifest = save_weights(model, args.out, manifest)
-  print(f"training: wrote {args.out} ({manifest['parameters']} parameters, checksum "
+  if auxiliary_weight:
+    manifest["auxiliary_loss"] = dict(weight=auxiliary_weight, what=AUXILIARY_DESCRIPTION)
+  manifest = save_weights(model, out, manifest)
+  print(f"training: wrote {out} ({manifest['parameters']} parameters, checksum "
         f"{manifest['checksum'][:12]}); final loss (EMA) {history[-1]:.4f}; data {data_s:.0f} s, "
         f"training {train_s:.0f} s")
   for k, values in report.items():
