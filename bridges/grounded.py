@@ -164,6 +164,9 @@ class GroundedGenerator(nn.Module):
     qk_norm: q/k RMS norm (True).
     qk_gain: initial gain of the RMS norms (1.5).
     fusion: ``"evidence"`` (Stream3D's Eq. 1 weights) or ``"mean-max"``.
+    aligned_init: start the query and key projections of positions from the
+      same weights (True; see :meth:`align_position_paths`); False: torch's
+      default initialization throughout.
     return_logits: return the attention logits instead of the evidence.
   """
 
@@ -174,7 +177,8 @@ class GroundedGenerator(nn.Module):
                latent_channels: int = 8, patch_size: int = 8, crop_size: int = 64,
                num_registers: int = 4, kappa: float = 8.0, position_frequencies: int = 5,
                surface_keys: bool = True, qk_norm: bool = True, qk_gain: float = 1.5,
-               fusion: str = "evidence", return_logits: bool = False):
+               fusion: str = "evidence", aligned_init: bool = True,
+               return_logits: bool = False):
     super().__init__()
     if grid_size % token_grid:
       raise ValueError(f"grid_size ({grid_size}) must be a multiple of token_grid "
@@ -190,7 +194,8 @@ class GroundedGenerator(nn.Module):
                        patch_size=patch_size, crop_size=crop_size,
                        num_registers=num_registers, kappa=kappa,
                        position_frequencies=position_frequencies, surface_keys=surface_keys,
-                       qk_norm=qk_norm, qk_gain=qk_gain, fusion=fusion)
+                       qk_norm=qk_norm, qk_gain=qk_gain, fusion=fusion,
+                       aligned_init=aligned_init)
     self.token_grid = token_grid
     self.grid_size = grid_size
     self.channels = channels
@@ -214,8 +219,7 @@ class GroundedGenerator(nn.Module):
     self.key_mlp = nn.Sequential(nn.GELU(), nn.Linear(channels, channels))
     self.cls_token = nn.Parameter(torch.randn(1, channels) * 0.02)
     self.register_tokens = nn.Parameter(torch.randn(num_registers, channels) * 0.02)
-    self.token_embed = nn.Sequential(nn.Linear(fourier, channels), nn.GELU(),
-                                     nn.Linear(channels, channels))
+    self.token_embed = nn.Linear(fourier, channels)
     self.backbone = _Backbone(channels, num_heads, qk_norm, qk_gain)
     self.observed_head = nn.Linear(channels, self.subcell ** 3)
     self.position_embed = nn.Linear(self.anchor_grid ** 2, channels, bias=False)
@@ -228,6 +232,35 @@ class GroundedGenerator(nn.Module):
                                 nn.Conv3d(16, 1, 1))
     self.register_buffer("centers", token_centers(token_grid), persistent=False)
     self.register_buffer("cell_centers", token_centers(grid_size), persistent=False)
+    if aligned_init and surface_keys:
+      self.align_position_paths()
+
+  @torch.no_grad()
+  def align_position_paths(self) -> None:
+    """Initial weights under which a query and a key start alike when the token's centre
+    and the patch's surface points coincide (all of them are trained afterwards).
+
+    The surface features of the keys start with the token embedding's weights, the key
+    MLP's residual starts at zero, the patch convolution small, and the attention's key
+    projection equal to its query projection (biases zero): the logits then start as a
+    (normalized) similarity of the Fourier features of the token centre and of the patch's
+    surface points, so the attention can find the patch that sees a token from the first
+    step instead of having to discover the match. This is an initialization, not a term of
+    the logits: nothing geometric is added to them, and training may undo it.
+    """
+    fourier = self.token_embed.weight.shape[1]
+    self.surface_embed.weight[:, :fourier].copy_(self.token_embed.weight)
+    self.surface_embed.weight[:, fourier:].zero_()
+    self.surface_embed.bias.copy_(self.token_embed.bias)
+    self.key_mlp[-1].weight.zero_()
+    self.key_mlp[-1].bias.zero_()
+    self.patch_embed.weight.mul_(0.1)
+    self.patch_embed.bias.mul_(0.1)
+    attention = self.cross_attention
+    channels = self.channels
+    attention.to_q.bias.zero_()
+    attention.to_kv.weight[:channels].copy_(attention.to_q.weight)
+    attention.to_kv.bias[:channels].zero_()
 
   @property
   def cross_attention(self) -> CrossAttention:

@@ -56,7 +56,7 @@ def test_the_hook_reproduces_the_logits_and_the_evidence(tiny):
     # Bounded: |logit| <= sqrt(d) * max gain_q * max gain_k.
     bound = module.head_dim ** 0.5 * module.q_rms_norm.gain.abs().max() * (
         module.k_rms_norm.gain.abs().max())
-    assert float(logits.abs().max()) <= float(bound) + 1e-4
+    assert float(logits.abs().max()) <= float(bound.detach()) + 1e-4
   finally:
     with torch.no_grad():
       module.q_rms_norm.gain.div_(1.7)
@@ -162,3 +162,16 @@ def test_the_training_statistics_equal_the_evidence_modules(tiny):
   expected = bridges.patch_attention_statistics(logits, patch_start=5, patch_end=69)
   torch.testing.assert_close(mass, expected[0], rtol=1e-5, atol=1e-6)
   torch.testing.assert_close(confidence, expected[1], rtol=1e-5, atol=1e-5)
+
+
+def test_the_aligned_initialization_starts_queries_and_keys_alike():
+  torch.manual_seed(2)
+  model = GroundedGenerator(**TINY)
+  attention = model.cross_attention
+  channels = model.channels
+  torch.testing.assert_close(attention.to_kv.weight[:channels], attention.to_q.weight)
+  fourier = model.token_embed.weight.shape[1]
+  torch.testing.assert_close(model.surface_embed.weight[:, :fourier], model.token_embed.weight)
+  unaligned = GroundedGenerator(**TINY, aligned_init=False)
+  assert not torch.equal(unaligned.cross_attention.to_kv.weight[:channels],
+                         unaligned.cross_attention.to_q.weight)
