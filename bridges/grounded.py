@@ -29,6 +29,9 @@ showed):
   refinement keeps only the visual-hull part of the ray features (carved by
   some view, share of views that do not know the cell); where the surface is
   and what lies behind it must come through the attention;
+* **the whole view after the attention**: the mean of each view's patch tokens
+  is added to every token's state after the attention, so that the attention
+  is not needed as a global pooling of the view;
 * **a self-supervised auxiliary head** (training only, from the input views
   alone): from each view's token state right after the attention (position
   and what it attended, nothing else), predict which of the token's 4^3
@@ -224,6 +227,7 @@ class GroundedGenerator(nn.Module):
     self.observed_head = nn.Linear(channels, self.subcell ** 3)
     self.position_embed = nn.Linear(self.anchor_grid ** 2, channels, bias=False)
     self.depth_embed = nn.Linear(2 * _DEPTH_FREQUENCIES, channels)
+    self.view_embed = nn.Linear(channels, channels)
     self.to_latent = nn.Linear(channels, latent_channels)
     self.top_channels = top_channels
     self.fuse = nn.Linear(channels * (2 if fusion == "mean-max" else 1), top_channels)
@@ -338,7 +342,12 @@ class GroundedGenerator(nn.Module):
       attention.store_logits = False
       attention.last_logits = None
     grounded = queries + attended
-    hidden = grounded + self.view_terms(views)
+    # What the whole view shows (its patches' mean), offered to every token after the
+    # attention: without it, a uniform attention over the patches is the cheapest way to
+    # a global shape descriptor, and training flattened the attention into one (the
+    # entropy confidence fell to about 0.005 for every token).
+    whole_view = self.view_embed(context[:, self.patch_start:].mean(dim=1))
+    hidden = grounded + self.view_terms(views) + whole_view[:, None]
     hidden = hidden + block.mlp(block.norm_mlp(hidden))
     return grounded, hidden, logits
 
