@@ -239,6 +239,17 @@ class GroundedGenerator(nn.Module):
     if aligned_init and surface_keys:
       self.align_position_paths()
 
+  def logit_parameter_names(self) -> list[str]:
+    """The parameters that form the attention logits: the query and key paths (training
+    may give them a smaller learning rate, so that the aligned start is not scrambled by
+    the first steps of Adam)."""
+    prefixes = ("token_embed.", "surface_embed.", "no_surface", "key_mlp.", "patch_embed.",
+                "backbone.blocks.0.norm_q.", "backbone.blocks.0.cross_attn.shape.to_q.",
+                "backbone.blocks.0.cross_attn.shape.to_kv.",
+                "backbone.blocks.0.cross_attn.shape.q_rms_norm.",
+                "backbone.blocks.0.cross_attn.shape.k_rms_norm.")
+    return [name for name, _ in self.named_parameters() if name.startswith(prefixes)]
+
   @torch.no_grad()
   def align_position_paths(self) -> None:
     """Initial weights under which a query and a key start alike when the token's centre

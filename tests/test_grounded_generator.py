@@ -131,10 +131,12 @@ def test_the_training_command_trains_it_and_records_the_architecture(tmp_path):
   assert training.main(["--architecture", "learned-grounded", "--tiny", "--shapes", "2",
                         "--ycb-poses", "0", "--views", "2", "--steps", "2", "--batch", "1",
                         "--validation", "0", "--cache", "", "--workers", "1",
+                        "--attention-lr-scale", "0.1",
                         "--work", str(tmp_path / "work"), "--out", str(out),
                         "--no-progress"]) == 0
   manifest = json.loads(out.with_suffix(".json").read_text())
   assert manifest["architecture"] == "learned-grounded"
+  assert manifest["training"]["attention_lr_scale"] == 0.1
   assert manifest["training"]["architecture"] == "learned-grounded"
   assert manifest["auxiliary_loss"]["weight"] == 0.5
   assert isinstance(bridges.load_generator(out), GroundedGenerator)

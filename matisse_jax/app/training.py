@@ -273,6 +273,9 @@ class TrainRecipe:
   model: dict = dataclasses.field(default_factory=dict)
   architecture: str = "learned-small"
   auxiliary_weight: float = 0.0
+  attention_lr_scale: float = 1.0
+  """Learning-rate factor of the parameters that form the attention logits (the network's
+  ``logit_parameter_names``; ``learned-grounded`` only)."""
   """Weight of the network's self-supervised auxiliary loss (``learned-grounded`` only:
   per view, the sub-cells that view's depth observed, from the input views alone)."""
 
@@ -341,7 +344,14 @@ def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = Tr
   from tqdm import tqdm  # pylint: disable=import-outside-toplevel
   torch.manual_seed(recipe.seed)
   model = new_model(recipe)
-  optimizer = torch.optim.AdamW(model.parameters(), lr=recipe.learning_rate,
+  parameters = model.parameters()
+  if recipe.attention_lr_scale != 1.0:
+    slow = set(model.logit_parameter_names())
+    named = list(model.named_parameters())
+    parameters = [dict(params=[p for n, p in named if n not in slow]),
+                  dict(params=[p for n, p in named if n in slow],
+                       lr=recipe.learning_rate * recipe.attention_lr_scale)]
+  optimizer = torch.optim.AdamW(parameters, lr=recipe.learning_rate,
                                 weight_decay=recipe.weight_decay)
 
   def rate(step):
@@ -430,6 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument("--steps", type=int, default=TrainRecipe.steps)
   parser.add_argument("--batch", type=int, default=TrainRecipe.batch)
   parser.add_argument("--learning-rate", type=float, default=TrainRecipe.learning_rate)
+  parser.add_argument("--attention-lr-scale", type=float, default=1.0,
+                      help="learning-rate factor of the parameters forming the attention "
+                           "logits (learned-grounded)")
   parser.add_argument("--warmup", type=int, default=TrainRecipe.warmup,
                       help="linear warm-up steps")
   parser.add_argument("--seed", type=int, default=0)
@@ -515,11 +528,11 @@ def main(argv=None) -> int:
   model_options = dict(TINY_MODEL if args.tiny else {}, **_model_options(args.model))
   recipe = TrainRecipe(steps=args.steps, batch=args.batch, learning_rate=args.learning_rate,
                        warmup=args.warmup, seed=args.seed, model=model_options,
-                       architecture=architecture,
+                       architecture=architecture, attention_lr_scale=args.attention_lr_scale,
                        auxiliary_weight=auxiliary_weight)
   if architecture == "learned-small":  # its manifest as before
     recipe_fields = {k: v for k, v in dataclasses.asdict(recipe).items()
-                     if k not in ("architecture", "auxiliary_weight")}
+                     if k not in ("architecture", "auxiliary_weight", "attention_lr_scale")}
   else:
     recipe_fields = dataclasses.asdict(recipe)
   with open(work / "train.log", "a", encoding="utf-8") as log:
