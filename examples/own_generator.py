@@ -81,6 +81,7 @@ def main(argv=None) -> dict:
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--mesh", default="025_mug")
   parser.add_argument("--seeds", default="0,1")
+  parser.add_argument("--planners", default="matisse-g,random")
   parser.add_argument("--small", action="store_true",
                       help="a 64 x 64 camera and a 32^3 grid (a quick run)")
   args = parser.parse_args(argv)
@@ -97,7 +98,7 @@ def main(argv=None) -> dict:
               for seed in seeds]
   obj = scene.objects[0]
   results = {}
-  for planner in ("matisse-g", "random"):
+  for planner in args.planners.split(","):
     records, timings = bridges.play_episodes(
         generator, sim.stack_scenes([arrays]), configs, episodes, planner=planner,
         render=lambda s, o, view: render(view), cube_centers=np.asarray(obj.center)[None, None],

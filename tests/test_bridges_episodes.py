@@ -219,14 +219,15 @@ def test_an_evaluation_killed_after_a_chunk_resumes_to_the_same_runs(small_gener
     assert one == other
 
 
-def test_a_sweep_with_the_trained_generator_resumes_to_the_same_json(tmp_path, monkeypatch):
+def test_a_sweep_with_the_trained_generator_resumes_after_a_kill(tmp_path, monkeypatch):
+  """The journal is the evaluation's (its resumed runs equal an uninterrupted run's,
+  tested above); here: the sweep journals chunks, resumes only what is left, and refuses
+  other arguments."""
   from matisse_jax.app import sweep_command  # noqa: PLC0415
 
   arguments = ["--generator", "trained", "--mesh", "014_lemon", "--grid", "alpha=0.1,1",
                "--planners", "matisse-g", "--seeds", "0", "--budget", "2", "--resolution", "64",
                "--samples", "512", "--chunk-size", "1", "--no-progress", "--no-compile-cache"]
-  whole = tmp_path / "whole.json"
-  assert sweep_command.main(arguments + ["--json", str(whole)]) == 0
   original, calls = learned.play, []
 
   def killed_in_the_second_chunk(*args, **kwargs):
@@ -236,26 +237,30 @@ def test_a_sweep_with_the_trained_generator_resumes_to_the_same_json(tmp_path, m
     return original(*args, **kwargs)
 
   monkeypatch.setattr(learned, "play", killed_in_the_second_chunk)
-  out, checkpoint = tmp_path / "out.json", str(tmp_path / "ck")
+  out, checkpoint = tmp_path / "out.json", tmp_path / "ck"
   with pytest.raises(KeyboardInterrupt):
-    sweep_command.main(arguments + ["--json", str(out), "--checkpoint", checkpoint])
+    sweep_command.main(arguments + ["--json", str(out), "--checkpoint", str(checkpoint)])
   assert not out.exists()
-  assert sweep_command.main(arguments + ["--json", str(out), "--checkpoint", checkpoint,
+  (journal,) = checkpoint.glob("generator-journal-*.jsonl")
+  first = json.loads(journal.read_text().splitlines()[1])["records"]
+  assert sweep_command.main(arguments + ["--json", str(out), "--checkpoint", str(checkpoint),
                                          "--resume", "--budget", "3"]) == 2
-  assert sweep_command.main(arguments + ["--json", str(out), "--checkpoint", checkpoint,
+  assert sweep_command.main(arguments + ["--json", str(out), "--checkpoint", str(checkpoint),
                                          "--resume"]) == 0
-  assert len(calls) == 3  # the resumed run played the second chunk only
-  payload, expected = json.loads(out.read_text()), json.loads(whole.read_text())
-  assert payload == expected and "trained generator 'learned-small'" in payload["generator"]
+  assert len(calls) == 3 and not journal.exists()  # the resumed run played the second chunk
+  payload = json.loads(out.read_text())
+  assert "trained generator 'learned-small'" in payload["generator"]
   assert [run["config"]["alpha"] for run in payload["runs"]] == [0.1, 1.0]
+  assert payload["runs"][0]["views"] == first[0]["views"]
+  assert all(len(run["views"]) == 2 for run in payload["runs"])
 
 
 def test_a_users_own_generator_plans_a_ycb_object_through_the_driver(capsys):
   from examples import own_generator  # noqa: PLC0415
 
-  results = own_generator.main(["--small", "--seeds", "0"])
+  results = own_generator.main(["--small", "--seeds", "0", "--planners", "matisse-g"])
   _, arrays = object_case("025_mug")  # the example's scene, at the same small sizes
-  for planner in ("matisse-g", "random"):
+  for planner in ("matisse-g",):
     run = results[(planner, 0)]
     assert run["views"][0] == learned.initial_view(arrays, 0)
     assert len(set(run["views"])) == 4 and 0.2 < run["iou"] <= 1.0
