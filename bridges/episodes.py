@@ -456,7 +456,8 @@ def _play_chunk(episodes: Sequence[Episode], num_real: int, scenes, configs, gro
   chunk_start = time.perf_counter()
   scene_index = np.array([e.scene for e in episodes], np.int32)
   config_index = np.array([e.config for e in episodes], np.int32)
-  keys = jnp.stack([jnp.asarray(e.key) for e in episodes])
+  # Stacked on the host: an eager jnp.stack would compile once per chunk size.
+  keys = jnp.asarray(np.stack([np.asarray(e.key) for e in episodes]))
   labels = [e.label or f"episode {i}" for i, e in enumerate(episodes)]
   real = np.arange(size) < num_real
   step_inputs = (scenes, configs, jnp.asarray(scene_index), jnp.asarray(config_index))

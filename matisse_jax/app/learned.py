@@ -145,7 +145,9 @@ class SceneGenerator:
 
 
 def _stack_configs(configs: Sequence[PlannerConfig]) -> PlannerConfig:
-  return jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *configs)
+  # Stacked on the host: an eager jnp.stack would compile once per number of configs.
+  return jax.tree_util.tree_map(lambda *x: jnp.asarray(np.stack([np.asarray(v) for v in x])),
+                                *configs)
 
 
 def _scene_cubes(scenes: Sequence[Scene], num_objects: int) -> tuple[np.ndarray, np.ndarray]:
