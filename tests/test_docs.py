@@ -21,13 +21,28 @@ def test_no_file_points_outside_the_repository():
   assert not offenders
 
 
+# Runs every block as its own __main__ script, one after the other in one interpreter:
+# a block sees none of another's names, and the suite pays for one start-up and one
+# import of JAX instead of one per block.
+_RUN_BLOCKS = """
+import runpy, sys, traceback
+for path in sys.argv[1:]:
+  try:
+    runpy.run_path(path, run_name="__main__")
+  except BaseException:
+    traceback.print_exc()
+    sys.exit(f"{path} failed")
+"""
+
+
 def test_the_code_blocks_of_the_readme_and_the_docs_run(tmp_path):
   blocks = [code for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
             for code in python_blocks(path)]
   assert len(python_blocks(ROOT / "README.md")) >= 1, "the README has an API example"
+  scripts = []
   for number, code in enumerate(blocks):
-    script = tmp_path / f"block_{number}.py"
-    script.write_text(code)
-    run = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
-                         text=True, timeout=300)
-    assert run.returncode == 0, run.stderr[-2000:]
+    scripts.append(tmp_path / f"block_{number}.py")
+    scripts[-1].write_text(code)
+  run = subprocess.run([sys.executable, "-c", _RUN_BLOCKS, *map(str, scripts)], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=600)
+  assert run.returncode == 0, run.stderr[-2000:]

@@ -108,12 +108,11 @@ def test_training_runs_a_few_steps_and_the_loss_falls(tmp_path):
   data = training.build_dataset(recipe, workers=1, progress=False)
   train = training.TrainRecipe(steps=16, batch=2, learning_rate=3e-3, warmup=2,
                                model=training.TINY_MODEL)
-  _, history = training.train(data, train, directory=tmp_path / "a", progress=False)
+  straight, history = training.train(data, train, directory=tmp_path / "a", progress=False)
   assert history[-1] < history[0]
   # Stopped after 8 steps and resumed from its checkpoint, it ends where the straight run did.
   training.train(data, train, directory=tmp_path / "b", progress=False, stop_after=8)
   resumed, again = training.train(data, train, directory=tmp_path / "b", progress=False)
-  straight, _ = training.train(data, train, directory=tmp_path / "c", progress=False)
   assert again == history
   for a, b in zip(resumed.state_dict().values(), straight.state_dict().values()):
     torch.testing.assert_close(a, b, rtol=0, atol=0)
