@@ -14,6 +14,8 @@ Prints the seconds of each, the seconds per configuration and their ratio,
 and whether the sweep's views of the subset equal the evaluations' views
 (both start from the same initial views and play the same planning step).
 Writes ``benchmarks/results/sweep_trained.json``. ``--quick``: 4 meshes.
+``--sweep-only``: the sweep alone (the 15-minute target of the full grid on
+the 30 meshes), without the loop; writes ``sweep_trained_sweep_only.json``.
 Every figure comes from the trained generator ``learned-small``, not SAM 3D.
 """
 
@@ -44,6 +46,7 @@ def _matisse(*arguments) -> float:
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--quick", action="store_true")
+  parser.add_argument("--sweep-only", action="store_true", help="time the sweep, not the loop")
   args = parser.parse_args(argv)
   from matisse_jax.sim import SINGLE_OBJECT_DEV_SET  # noqa: PLC0415
 
@@ -58,7 +61,7 @@ def main(argv=None) -> int:
                        "--json", str(sweep_json))
     sweep = json.loads(sweep_json.read_text())
     loop_s, agree = 0.0, []
-    for alpha, lam in SUBSET:
+    for alpha, lam in () if args.sweep_only else SUBSET:
       out = Path(folder) / f"evaluate_{alpha}_{lam}.json"
       loop_s += _matisse("evaluate", "--generator", "trained", "--setting", "object",
                          *mesh_args, "--planners", "matisse-g", "--seeds", "0", "--budget",
@@ -70,17 +73,23 @@ def main(argv=None) -> int:
           agree.append(runs[run["scene"]] == run["views"])
   configs = len(ALPHAS) * len(LAMS)
   record = dict(meshes=len(meshes), configurations=configs, sweep_s=sweep_s,
-                sweep_s_per_config=sweep_s / configs, loop_configs=len(SUBSET), loop_s=loop_s,
-                loop_s_per_config=loop_s / len(SUBSET),
-                ratio_per_config=(loop_s / len(SUBSET)) / (sweep_s / configs),
-                views_equal=f"{sum(agree)}/{len(agree)}",
+                sweep_s_per_config=sweep_s / configs,
+                views=[len(run["views"]) for run in sweep["runs"]],
                 generator="trained generator 'learned-small', not SAM 3D Objects",
                 environment=environment())
-  for name in ("sweep_s", "sweep_s_per_config", "loop_s", "loop_s_per_config",
-               "ratio_per_config"):
+  names = ["sweep_s", "sweep_s_per_config"]
+  if not args.sweep_only:
+    record.update(loop_configs=len(SUBSET), loop_s=loop_s, loop_s_per_config=loop_s / len(SUBSET),
+                  ratio_per_config=(loop_s / len(SUBSET)) / (sweep_s / configs),
+                  views_equal=f"{sum(agree)}/{len(agree)}")
+    names += ["loop_s", "loop_s_per_config", "ratio_per_config"]
+  for name in names:
     print(f"sweep_trained {name}: {record[name]:.2f}")
-  print(f"sweep_trained views_equal: {record['views_equal']}")
-  path = RESULTS_DIR / ("sweep_trained_quick.json" if args.quick else "sweep_trained.json")
+  if not args.sweep_only:
+    print(f"sweep_trained views_equal: {record['views_equal']}")
+  print(f"sweep_trained views_per_episode_mean: {sum(record['views']) / len(record['views']):.2f}")
+  suffix = "_sweep_only" if args.sweep_only else ""
+  path = RESULTS_DIR / (f"sweep_trained{'_quick' if args.quick else ''}{suffix}.json")
   path.write_text(json.dumps(record, indent=1) + "\n")
   return 0
 
