@@ -85,6 +85,39 @@ def test_the_driver_equals_the_per_step_rebuild_of_every_objects_memory(small_ge
     np.testing.assert_allclose(result["uncertainty"][o], np.asarray(expected), rtol=1e-6)
 
 
+def test_the_grounded_generator_plays_through_the_driver_and_loads_by_weights(tmp_path):
+  """The same shapes as the lockstep test above (object case, batch 2, budget 3): its
+  compiled planning programs are reused."""
+  from bridges.grounded import GroundedGenerator  # noqa: PLC0415
+  from bridges.learned import save_weights  # noqa: PLC0415
+  from matisse_jax.app import training  # noqa: PLC0415
+
+  torch.manual_seed(0)
+  tiny = GroundedGenerator(**dict(training.TINY_MODEL, token_grid=8, grid_size=32,
+                                  position_frequencies=3)).eval()
+  path = tmp_path / "g.pt"
+  save_weights(tiny, path, {"name": "g"})
+  generator = learned.load_trained_generator(str(path))
+  label = learned.generator_label(generator, ["025_mug"])
+  assert "'g' (bridges.GroundedGenerator" in label
+  scene, arrays = object_case()
+  episodes = [bridges.Episode(scene=0, first=s, key=jax.random.PRNGKey(s)) for s in (0, 1)]
+  records, _ = learned.play([scene], [arrays], generator, [mj.planner_config(tau_occ=0.0,
+                                                                            budget=3)],
+                            episodes, planner="matisse-g", batch=2)
+  for record, episode in zip(records, episodes):
+    assert record.views[0] == episode.first and len(set(record.views)) == 3
+    assert record.occupancy.shape == (3, 1, 32 ** 3)
+  # --weights belongs to the trained generator: refused elsewhere, before any work.
+  out = tmp_path / "x.json"
+  for command in (["evaluate", "--mesh", "014_lemon"], ["sweep", "--mesh", "014_lemon"]):
+    try:
+      code = cli.main(command + ["--weights", str(path), "--json", str(out)])
+    except SystemExit as exit_:
+      code = exit_.code
+    assert code == 2 and not out.exists()
+
+
 class _PerPairOnly:
   """The small generator without encode_views/decode_views: the driver calls it per pair."""
 

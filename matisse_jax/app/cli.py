@@ -47,6 +47,7 @@ def _add_demo(commands) -> None:
   demo.add_argument("--generator", choices=GENERATORS, default="geometric",
                     help="where the evidence comes from (default: the geometric stand-in)")
   demo_lib.add_arguments(demo)
+  evaluation.add_weights_argument(demo)
   demo.add_argument("--logits", action="store_true",
                     help="torch-reference only: the generator returns raw attention logits "
                          "and the evidence is computed in JAX")
@@ -66,6 +67,7 @@ def _add_evaluate(commands) -> None:
   evaluate.add_argument("--generator", choices=EVALUATION_GENERATORS, default="geometric",
                         help="geometric stand-in (default), or the trained generator in the "
                              "loop (every setting; needs the torch extra)")
+  evaluation.add_weights_argument(evaluate)
   evaluate.add_argument("--mesh", action="append", default=None, metavar="NAME_OR_PATH",
                         help="YCB name or mesh path (repeat; default: the setting's "
                              "development set)")
@@ -105,6 +107,7 @@ def _add_keyframes(commands) -> None:
   keyframes.add_argument("--generator", choices=EVALUATION_GENERATORS, default="geometric",
                          help="geometric stand-in (default), or the trained generator in the "
                               "loop (needs the torch extra)")
+  evaluation.add_weights_argument(keyframes)
   keyframes.add_argument("--frames", type=int, default=96, metavar="N",
                          help="frames of the spiral (default 96)")
   keyframes.add_argument("--budget", type=int, default=None,
@@ -208,7 +211,7 @@ def _run_evaluate(args) -> int:
     from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
     if args.planners.strip() == "all":
       planners = [p for p in planners if p != evaluation.REFINED_PLANNER]
-    generator = learned.load_trained_generator()
+    generator = learned.load_trained_generator(args.weights)
     batch = bridges_default_batch() if args.batch is None else args.batch
     journal = Journal(Path(str(args.json) + ".journal"), learned.evaluation_fingerprint(
         specs, planners, seeds, generator, args.budget, overrides, batch), resume=args.resume)
@@ -251,7 +254,7 @@ def _run_keyframes(args) -> int:
   generator, label = None, evaluation.STAND_IN
   if args.generator == "trained":
     from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
-    generator = learned.load_trained_generator()
+    generator = learned.load_trained_generator(args.weights)
     label = learned.generator_label(generator)
   scene = trajectory_scene(args.mesh, num_frames=args.frames, width=args.width,
                            height=args.height)
@@ -286,6 +289,8 @@ def _run_keyframes(args) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+  if args.command in ("demo", "evaluate", "keyframes"):
+    evaluation.check_weights_argument(args)
   if args.command == "demo":
     return _run_demo(args)
   if args.command == "evaluate":

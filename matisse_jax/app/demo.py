@@ -149,7 +149,7 @@ def run_trained(args: argparse.Namespace) -> int:
   planners = [p for p in planners if p != evaluation.REFINED_PLANNER]
   if args.budget < 1:
     raise ValueError(f"--budget must be >= 1, got {args.budget}")
-  generator = learned.load_trained_generator()
+  generator = learned.load_trained_generator(args.weights)
   note = learned.generator_label(generator)
   out = Path(args.out).resolve()
   print(f"matisse demo: {note}; the single-object scene only.")

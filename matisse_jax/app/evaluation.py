@@ -66,6 +66,20 @@ STAND_IN = "geometric stand-in generator (space carving + geometric evidence), n
 plot captions)."""
 
 
+def add_weights_argument(parser) -> None:
+  """``--weights``: which trained generator ``--generator trained`` loads."""
+  parser.add_argument("--weights", default=None, metavar="NAME_OR_PT",
+                      help="--generator trained: the weights, a name under bridges/weights "
+                           "(learned-small, the default, or learned-grounded) or a .pt path "
+                           "with its .json manifest beside it")
+
+
+def check_weights_argument(args) -> None:
+  """Refuses ``--weights`` without ``--generator trained`` (ValueError)."""
+  if getattr(args, "weights", None) is not None and args.generator != "trained":
+    raise ValueError(f"--weights applies to --generator trained, not {args.generator}")
+
+
 def scene_config(arrays: SceneArrays, **overrides) -> PlannerConfig:
   """The paper's configuration for a scene (with the scene's ell)."""
   options = dict(ell=float(arrays.ell))

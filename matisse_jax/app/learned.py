@@ -60,18 +60,21 @@ def generator_label(generator, evaluated: Sequence[str] = ()) -> str:
   which = (f"of the evaluated meshes, trained on {', '.join(seen)}" if seen
            else "none of the evaluated meshes" if meshes or not trained_on
            else "the evaluated meshes unnamed")
-  return (f"trained generator '{name}' (bridges.LearnedGenerator; trained on procedural "
+  network = ("bridges.GroundedGenerator" if manifest.get("architecture") == "learned-grounded"
+             else "bridges.LearnedGenerator")
+  return (f"trained generator '{name}' ({network}; trained on procedural "
           f"solids and {len(trained_on) or 13} YCB objects, {which}), not SAM 3D Objects")
 
 
-def load_trained_generator(name: str = DEFAULT_WEIGHTS):
-  """The shipped trained generator (imports torch; needs the ``torch`` extra)."""
+def load_trained_generator(name: str | None = DEFAULT_WEIGHTS):
+  """A trained generator: shipped weights by name (None: ``learned-small``) or a ``.pt``
+  path (imports torch; needs the ``torch`` extra)."""
   try:
     import bridges  # pylint: disable=import-outside-toplevel
   except ImportError as error:
     raise ValueError("the trained generator needs the torch extra "
                      f"(pip install 'matisse_jax[torch]'): {error}") from None
-  return bridges.load_generator(name)
+  return bridges.load_generator(DEFAULT_WEIGHTS if name is None else name)
 
 
 def _check_scene(scene: Scene) -> None:

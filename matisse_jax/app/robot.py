@@ -299,7 +299,7 @@ def run(args) -> int:
   generator = None
   if args.generator == "trained":
     from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
-    generator = learned.load_trained_generator()
+    generator = learned.load_trained_generator(args.weights)
   payload = evaluate(planners, seeds, budget=budget, meshes=args.mesh, layouts=args.scenes,
                      overrides=overrides, progress=not args.no_progress, generator=generator)
   tau_occ = overrides.get("tau_occ", evaluation.DEFAULT_TAU_OCC)

@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matisse_jax.app.evaluation import STAND_IN
+from matisse_jax.app.evaluation import STAND_IN, add_weights_argument, check_weights_argument
 from matisse_jax.sim.io import atomic_write_all
 from matisse_jax.episode import PLANNERS
 from matisse_jax.sim import checkpoint as checkpoint_lib
@@ -89,6 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "or the trained generator in the loop (torch; episodes in "
                            "lockstep, --chunk-size at a time, each process with its own "
                            "generator)")
+  add_weights_argument(parser)
   parser.add_argument("--json", required=True, metavar="OUT", help="output JSON (PNG beside it)")
   parser.add_argument("--checkpoint", default=None, metavar="DIR",
                       help="save the sweep state after every chunk (orbax)")
@@ -181,6 +182,10 @@ def _check_args(args):
   Raises:
     UsageError: naming the bad argument.
   """
+  try:
+    check_weights_argument(args)
+  except ValueError as error:
+    raise UsageError(str(error)) from None
   grid = _parse_grid(args.grid)
   planners = _parse_list("--planners", args.planners, str, PLANNERS)
   seeds = _parse_list("--seeds", args.seeds, int)
@@ -503,7 +508,7 @@ def _run_with_generator(args, grid, planners, seeds, specs, process, count, prog
   from matisse_jax.config import planner_config  # noqa: PLC0415
 
   try:
-    generator = learned.load_trained_generator()
+    generator = learned.load_trained_generator(args.weights)
   except ValueError as error:
     raise UsageError(str(error)) from None
   if (args.grid_size, args.token_grid) != (generator.grid_size, generator.token_grid):
