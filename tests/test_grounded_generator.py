@@ -177,4 +177,3 @@ def test_the_aligned_initialization_starts_queries_and_keys_alike():
   unaligned = GroundedGenerator(**TINY, aligned_init=False)
   assert not torch.equal(unaligned.cross_attention.to_kv.weight[:channels],
                          unaligned.cross_attention.to_q.weight)
-
