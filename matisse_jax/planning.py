@@ -377,7 +377,7 @@ def observed_tokens(state: PlannerState, scene: PlanningScene, *,
 
   The occupancy baselines' notion of "observed": geometric, the same for
   every generator. Each acquired candidate's camera renders the current
-  token occupancy (every object and the static boxes in one depth buffer),
+  token occupancy (every object and the static boxes occlude; one buffer per object),
   so a token counts as observed when some view taken so far sees it as the
   reconstruction stands now. Evidence is not read: a learned generator's
   attention gives every token some evidence from any view, which would mark
@@ -395,10 +395,13 @@ def observed_tokens(state: PlannerState, scene: PlanningScene, *,
   num_points = occluders.shape[0]
   sizes = jnp.broadcast_to(jnp.reshape(scene.token_size, (-1, 1)), occupied.shape).reshape(-1)
   cameras = scene.cameras[jnp.maximum(state.views, 0)]  # [B]
+  num_objects = occupied.shape[0]
   index, visible = visibility_lib.compact_visibility(
       cameras, scene.token_centers.reshape(-1, 3), occluders, sizes, scene.occluder_boxes,
-      max_occupied=max_occupied, buffer_size=visibility_lib.DEFAULT_BUFFER_SIZE,
-      splats=visibility_lib.resolve_splats(None, max_occupied or num_points))
+      visibility_lib.object_blocks(num_objects, occupied.shape[1]), max_occupied=max_occupied,
+      buffer_size=visibility_lib.DEFAULT_BUFFER_SIZE,
+      splats=visibility_lib.resolve_splats(None, max_occupied or num_points),
+      num_objects=num_objects)
   seen = jnp.any(visible & state.taken[:, None], axis=0)  # [M]
   # Unused compact slots carry index P and land in the dropped last entry.
   observed = jnp.zeros(num_points + 1, bool).at[index].max(seen)[:num_points]

@@ -292,9 +292,9 @@ def _occluders(occupied, token_grid):
   return visibility.exposed_tokens(grid).reshape(occupied.shape)
 
 
-def soft_visibility(camera: Camera, points, in_buffer, half_size, occluder_boxes=None, *,
-                    depth_temperature, depth_offset, pixel_temperature, buffer_size: int,
-                    splats: int) -> jax.Array:
+def soft_visibility(camera: Camera, points, in_buffer, half_size, occluder_boxes=None,
+                    group=None, *, depth_temperature, depth_offset, pixel_temperature,
+                    buffer_size: int, splats: int, num_groups: int = 1) -> jax.Array:
   """Soft visibility [M] of M tokens from one camera (see the module docstring).
 
   Unbatched (one camera); no checks. Temperatures and the offset are in
@@ -309,6 +309,8 @@ def soft_visibility(camera: Camera, points, in_buffer, half_size, occluder_boxes
     in_buffer: [M] bool tokens that enter the depth buffer (the others get 0).
     half_size: [M] half token edges.
     occluder_boxes: optional [K, 2, 3] static boxes.
+    group: optional [M] int32 object of each token: one buffer per object
+      (static ``num_groups`` of them), as in the hard kernel.
     depth_temperature: scalar ``t_d`` in token edges.
     depth_offset: scalar ``delta`` in token edges.
     pixel_temperature: scalar ``t_px`` in pixels.
@@ -320,14 +322,17 @@ def soft_visibility(camera: Camera, points, in_buffer, half_size, occluder_boxes
   """
   half_extent = jnp.broadcast_to(half_size[:, None], (half_size.shape[0], 3))
   samples = visibility.ray_samples(camera, points, in_buffer, half_extent, occluder_boxes,
-                                   buffer_size=buffer_size, splats=splats)
-  num_cells = buffer_size * buffer_size
+                                   group, buffer_size=buffer_size, splats=splats,
+                                   num_groups=num_groups)
+  num_cells = num_groups * buffer_size * buffer_size
   nearest = jnp.zeros((num_cells + 1,), samples.entry.dtype)
   nearest = nearest.at[samples.cell.reshape(-1)].max(samples.entry.reshape(-1),
                                                      mode="promise_in_bounds")
   # Depths (1 / inverse depth) of the sample's own entry and of its cell's front.
   depth = 1.0 / jnp.where(samples.hit, samples.entry, 1.0)
-  front = 1.0 / jnp.where(samples.hit, nearest[samples.cell], 1.0)
+  front = (nearest[samples.cell] if samples.lookup is None
+           else jnp.max(nearest[samples.lookup], axis=-1))
+  front = 1.0 / jnp.where(samples.hit, front, 1.0)
   edge = 2.0 * half_size[:, None]
   # The hard test's tie tolerance, so that the sharp limit equals it exactly.
   front = front * (1.0 + visibility.TIE_TOLERANCE)
@@ -379,10 +384,11 @@ def _surrogate(position, intrinsics, target, token_centers, token_size, occupied
   index, mask = visibility.compact_indices(in_buffer, max_occupied)
   gather = jnp.minimum(index, points.shape[0] - 1)
   boxes = None if occluder_boxes is None else occluder_boxes.astype(dtype)
-  visible = soft_visibility(camera, points[gather], mask, half[gather], boxes,
+  group = visibility.object_blocks(num_objects, num_tokens)[gather]
+  visible = soft_visibility(camera, points[gather], mask, half[gather], boxes, group,
                             depth_temperature=depth_temperature, depth_offset=depth_offset,
                             pixel_temperature=pixel_temperature, buffer_size=buffer_size,
-                            splats=splats)
+                            splats=splats, num_groups=num_objects)
   weight = scoring.token_weights(occupied, uncertainty.astype(dtype), active)
   weight = jnp.concatenate([weight, jnp.zeros(1, weight.dtype)])[index]
   return visible @ weight

@@ -262,9 +262,11 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
   with ``visible`` from :func:`~matisse_jax.visible_tokens_batched`, but
   reduced in the compacted token space: the gain is linear in the visibility,
   so each compact token gets its weight ``U / (|Q_i| * #counted objects)`` and
-  the [N, O, Q] visibility is never built. All objects share one depth buffer
-  per camera, so they occlude each other, and the static boxes occlude them
-  all; a static box is never gain.
+  the [N, O, Q] visibility is never built. Each object has its own depth
+  buffer per camera, at its own resolution, into which the other objects'
+  tokens are splatted too (``object_ids`` of
+  :func:`~matisse_jax.visible_tokens_batched`), so they occlude each other,
+  and the static boxes occlude them all; a static box is never gain.
 
   Args:
     cameras: a :class:`~matisse_jax.Camera` with batch shape [N].
@@ -346,18 +348,22 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
     compacted, bound = in_buffer, max_occupied
   splats = visibility.resolve_splats(splats, bound or points.shape[0])
   gains = _scene_gains(cameras, points, compacted, per_point, occupied, uncertainty, active,
-                       boxes, max_occupied=bound, buffer_size=buffer_size, splats=splats)
+                       boxes, max_occupied=bound, buffer_size=buffer_size, splats=splats,
+                       num_objects=num_objects)
   if return_overflow:
     return gains, visibility.buffer_overflow(in_buffer, max_occupied)
   return gains
 
 
-@functools.partial(jax.jit, static_argnames=("max_occupied", "buffer_size", "splats"))
+@functools.partial(jax.jit, static_argnames=("max_occupied", "buffer_size", "splats",
+                                             "num_objects"))
 def _scene_gains(cameras, points, in_buffer, token_size, occupied, uncertainty, active,
-                 occluder_boxes, *, max_occupied, buffer_size, splats):
+                 occluder_boxes, *, max_occupied, buffer_size, splats, num_objects):
   index, visible = visibility.compact_visibility(
-      cameras, points, in_buffer, token_size, occluder_boxes, max_occupied=max_occupied,
-      buffer_size=buffer_size, splats=splats)
+      cameras, points, in_buffer, token_size, occluder_boxes,
+      visibility.object_blocks(num_objects, points.shape[0] // num_objects),
+      max_occupied=max_occupied, buffer_size=buffer_size, splats=splats,
+      num_objects=num_objects)
   weight = token_weights(occupied, uncertainty, active)
   weight = jnp.concatenate([weight, jnp.zeros(1, weight.dtype)])[index]  # [M]
   return visible.astype(weight.dtype) @ weight

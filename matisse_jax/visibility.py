@@ -27,6 +27,21 @@ occupied tokens instead of every pixel:
 4. Each cell keeps the nearest entry (``scatter-max`` of inverse depth), and
    a token is visible when one of its samples is the nearest in its cell.
 
+Several objects (``object_ids``; :func:`~matisse_jax.scene_gains` and the
+planner pass them): each object gets its own buffer per camera, laid over its
+own tokens' screen box and sized by its own footprints as in step 2, so a
+small object beside a large one (a tabletop, a room) is sampled at its own
+resolution. Each token's samples enter its own object's buffer (one flat
+scatter over all buffers and cameras); a sample wins when it is the nearest
+entry of its cell and no other object's buffer holds a nearer entry in the
+cell that contains the sample's ray. That cross-object test reads the other
+object's depth at its own cell centre, so it can err within one of that
+object's cells of its silhouette; objects sit apart in depth, so the depth
+compared there is the other object's. An object with no token in the image
+(a padded one) has an empty buffer: it shows and hides nothing. Splatting
+every token into every object's buffer instead was measured too (the same F1
+on the tabletops, about 1.4x slower; docs/benchmarks.md).
+
 With one-pixel cells this is the exact rendering. With coarser cells it is
 the exact rendering at the cell centres, so the only error left is the
 sampling: a token that shows less than a cell of itself can be missed.
@@ -81,6 +96,9 @@ class RaySamples(typing.NamedTuple):
     u_range: ``(u_min, u_max)``, each [M], the token's screen box along u
       (unclipped; empty for tokens that take no part).
     v_range: the same along v.
+    lookup: with G > 1 buffers, [M, S*S, G] int32 the cell of every buffer
+      that holds the sample's ray (``G * R * R``, always empty, where that
+      buffer does not reach it); ``None`` with one buffer (the sample's cell).
   """
 
   cell: jax.Array
@@ -88,6 +106,7 @@ class RaySamples(typing.NamedTuple):
   hit: jax.Array
   u_range: tuple
   v_range: tuple
+  lookup: jax.Array | None = None
 
 
 def _slab_coefficients(low, high):
@@ -141,12 +160,16 @@ def _round_up_to_ladder(x):
 
 
 def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent: jax.Array,
-                boxes: jax.Array | None = None, *, buffer_size: int,
-                splats: int) -> RaySamples:
-  """Samples the footprints of M tokens in one camera's buffer (no checks).
+                boxes: jax.Array | None = None, group: jax.Array | None = None, *,
+                buffer_size: int, splats: int, num_groups: int = 1) -> RaySamples:
+  """Samples the footprints of M tokens in one camera's G buffers (no checks).
 
   The building block of :func:`compact_visibility` and of the soft
-  visibility of :mod:`matisse_jax.refine`.
+  visibility of :mod:`matisse_jax.refine`. Buffer ``g`` is laid over the
+  screen box of the tokens of group ``g`` (one object) at the resolution
+  their footprints set; every token is sampled in every buffer it overlaps,
+  so the other groups' tokens occlude there. A group without a token in the
+  image has an empty buffer.
 
   Args:
     camera: unbatched camera.
@@ -154,11 +177,15 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
     valid: [M] bool, tokens that take part (occupied).
     half_extent: [M, 3] half edge lengths of each token's box.
     boxes: optional [K, 2, 3] static boxes (min, max corners) that occlude.
+    group: optional [M] int32 group (object) of each token in ``[0, G)``;
+      default: all in group 0.
     buffer_size: static R, buffer cells per axis.
     splats: static S, samples per axis of a footprint.
+    num_groups: static G, the number of buffers.
 
   Returns:
-    :class:`RaySamples`.
+    :class:`RaySamples`, with ``cell`` and ``entry`` [M, G*S*S] (buffer ``g``
+    owns cells ``g*R*R .. (g+1)*R*R - 1``; ``G*R*R`` is none).
   """
   # Written component by component: XLA:CPU runs tiny (size-3) dots and
   # reductions through a slow generic path, elementwise code vectorizes well.
@@ -192,55 +219,66 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
   in_image = in_front & (u_hi > u_lo) & (v_hi > v_lo)
 
   big = jnp.float32(1e30)
-  # The buffer starts on a pixel corner, so that with one-pixel cells its
+  if group is None:
+    group = jnp.zeros(in_image.shape, jnp.int32)
+  member = in_image[:, None] & (group[:, None] == jnp.arange(num_groups, dtype=jnp.int32))
+  in_use = jnp.any(member, axis=0)  # [G] groups with a token in the image
+  group_min = lambda x: jnp.min(jnp.where(member, x[:, None], big), axis=0)  # pylint: disable=unnecessary-lambda-assignment
+  group_max = lambda x: jnp.max(jnp.where(member, x[:, None], -big), axis=0)  # pylint: disable=unnecessary-lambda-assignment
+  # Each buffer starts on a pixel corner, so that with one-pixel cells its
   # cell centres are exactly the pixel centres of the exact rendering.
-  origin_u = jnp.floor(jnp.min(jnp.where(in_image, u_lo, big)))
-  origin_v = jnp.floor(jnp.min(jnp.where(in_image, v_lo, big)))
-  extent_u = jnp.max(jnp.where(in_image, u_hi, -big)) - origin_u
-  extent_v = jnp.max(jnp.where(in_image, v_hi, -big)) - origin_v
-  # The cell is sized by the largest footprint, but at most MEAN_SPANS times
-  # the mean one: a few near tokens (or a larger object's tokens) would
-  # otherwise coarsen the whole buffer; they keep their middle S x S cells.
+  origin_u = jnp.where(in_use, jnp.floor(group_min(u_lo)), 0.0)
+  origin_v = jnp.where(in_use, jnp.floor(group_min(v_lo)), 0.0)
+  extent_u = jnp.where(in_use, group_max(u_hi) - origin_u, 0.0)
+  extent_v = jnp.where(in_use, group_max(v_hi) - origin_v, 0.0)
+  # The cell is sized by the group's largest footprint, but at most
+  # MEAN_SPANS times its mean one: a few near tokens would otherwise coarsen
+  # the whole buffer; they keep their middle S x S cells.
   span = jnp.where(in_image, jnp.maximum(u_hi - u_lo, v_hi - v_lo), 0.0)
-  mean_span = jnp.sum(span) / jnp.maximum(jnp.sum(in_image), 1)
-  sized_by = jnp.minimum(jnp.max(span), MEAN_SPANS * mean_span)
+  mean_span = (jnp.sum(jnp.where(member, span[:, None], 0.0), axis=0)
+               / jnp.maximum(jnp.sum(member, axis=0), 1))
+  sized_by = jnp.minimum(jnp.maximum(group_max(span), 0.0), MEAN_SPANS * mean_span)
   # The small factor keeps the last cell centre inside the buffer.
   cell = jnp.maximum(jnp.maximum(sized_by / splats, 1.0),
                      jnp.maximum(extent_u, extent_v) * (1.0001 / buffer_size))
   # Rounded up to a ladder of 8 steps per octave: piecewise constant in the
   # pose, so the soft visibility of refine is smooth between the steps (its
   # gradient is exact there), and one-pixel cells stay exact.
-  cell = _round_up_to_ladder(cell)
+  cell = _round_up_to_ladder(cell)  # [G]
+
+  # Each token is sampled in its own group's buffer only.
+  own = lambda a: a[group] if num_groups > 1 else a[0]  # pylint: disable=unnecessary-lambda-assignment
+  own_cell, own_u, own_v = own(cell), own(origin_u), own(origin_v)
 
   def covered_cells(low, high, origin):
     """First cell [M] and the count [M] (at most S) of cell centres in [low, high].
 
     A footprint wider than S cells keeps the S middle ones.
     """
-    first = jnp.ceil((low - origin) / cell - 0.5)
-    count = jnp.floor((high - origin) / cell - 0.5) - first + 1.0
+    first = jnp.ceil((low - origin) / own_cell - 0.5)
+    count = jnp.floor((high - origin) / own_cell - 0.5) - first + 1.0
     first = first + jnp.floor(jnp.maximum(count - splats, 0.0) / 2.0)
     return first, jnp.where(in_image, jnp.clip(count, 0.0, splats), 0.0)
 
-  col_first, col_count = covered_cells(u_lo, u_hi, origin_u)
-  row_first, row_count = covered_cells(v_lo, v_hi, origin_v)
+  col_first, col_count = covered_cells(u_lo, u_hi, own_u)
+  row_first, row_count = covered_cells(v_lo, v_hi, own_v)
 
   # The ray through the centre of cell (col, row), scaled to camera depth 1,
   # is affine in (col, row): corner + col * step_u + row * step_v.
-  corner_u = (origin_u + 0.5 * cell - cx) / fx
-  corner_v = (origin_v + 0.5 * cell - cy) / fy
+  corner_u = (own_u + 0.5 * own_cell - cx) / fx
+  corner_v = (own_v + 0.5 * own_cell - cy) / fy
   corner = [pose[a, 2] + pose[a, 0] * corner_u + pose[a, 1] * corner_v for a in range(3)]
-  step_u = [pose[a, 0] * (cell / fx) for a in range(3)]
-  step_v = [pose[a, 1] * (cell / fy) for a in range(3)]
+  step_u = [pose[a, 0] * (own_cell / fx) for a in range(3)]
+  step_v = [pose[a, 1] * (own_cell / fy) for a in range(3)]
 
-  column = lambda a: a[:, None]  # pylint: disable=unnecessary-lambda-assignment
+  column = lambda a: a[:, None] if jnp.ndim(a) else a  # pylint: disable=unnecessary-lambda-assignment
   j = jnp.arange(splats * splats, dtype=jnp.int32)
   j_col = (j % splats).astype(jnp.float32)[None]
   j_row = (j // splats).astype(jnp.float32)[None]
   sample_col = column(col_first) + j_col  # [M, S*S]
   sample_row = column(row_first) + j_row
   direction = [column(corner[a] + step_u[a] * col_first + step_v[a] * row_first)
-               + step_u[a] * j_col + step_v[a] * j_row for a in range(3)]
+               + column(step_u[a]) * j_col + column(step_v[a]) * j_row for a in range(3)]
   entry = jnp.full(sample_col.shape, jnp.inf)
   leave = jnp.zeros(sample_col.shape)
   for a in range(3):
@@ -256,30 +294,54 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
         box_entry, box_leave = _narrow(box_entry, box_leave, direction[a], coefficients)
       # The ray meets the box (in front of the camera) before the token.
       hit = hit & ~((box_leave <= box_entry) & (box_entry > entry))
-  num_cells = buffer_size * buffer_size
-  cell_index = jnp.where(hit, sample_row * buffer_size + sample_col, num_cells).astype(jnp.int32)
+  cells_per_buffer = buffer_size * buffer_size
+  num_cells = num_groups * cells_per_buffer
+  cell_index = sample_row * buffer_size + sample_col
+  if num_groups > 1:
+    cell_index = cell_index + column(group * cells_per_buffer).astype(jnp.float32)
+  cell_index = jnp.where(hit, cell_index, num_cells).astype(jnp.int32)
   entry = jnp.where(hit, entry, 0.0)
+  lookup = None
+  if num_groups > 1:
+    # The other buffers' cells that hold the sample's ray: there the other
+    # objects' nearest entries (at their own cells' centres) may hide it.
+    u = column(own_u) + (sample_col + 0.5) * column(own_cell)
+    v = column(own_v) + (sample_row + 0.5) * column(own_cell)
+    col = jnp.floor((u[..., None] - origin_u) / cell)  # [M, S*S, G]
+    row = jnp.floor((v[..., None] - origin_v) / cell)
+    inside = (in_use & (col >= 0) & (col < buffer_size) & (row >= 0) & (row < buffer_size)
+              & hit[..., None])
+    groups = jnp.arange(num_groups, dtype=jnp.float32) * cells_per_buffer
+    lookup = jnp.where(inside, groups + row * buffer_size + col, num_cells).astype(jnp.int32)
+    # Its own buffer: exactly the sample's cell.
+    lookup = jnp.where(group[:, None, None] == jnp.arange(num_groups), cell_index[..., None],
+                       lookup)
   return RaySamples(cell=cell_index, entry=entry, hit=hit, u_range=(u_min, u_max),
-                    v_range=(v_min, v_max))
+                    v_range=(v_min, v_max), lookup=lookup)
 
 
-def _buffer_winners(cell, entry, hit, *, num_cells):
+def _buffer_winners(cell, entry, hit, lookup, *, num_cells):
   """[B, M] bool: which tokens hold the nearest entry of one of their cells, for B buffers.
 
   One flat scatter-max over all B buffers: XLA's CPU scatter is several times
   faster on a flat index than on a batched one. Ties (two cubes entered at
   the same depth, to a relative :data:`TIE_TOLERANCE`) count for both tokens.
+  With ``lookup`` ([B, M, S*S, G], several buffers per camera) a sample must
+  also be at least as near as every other buffer's entry at its ray.
   """
   batch = cell.shape[0]
   stride = num_cells + 1  # the last cell of each buffer absorbs the samples that missed
-  index = cell + (jnp.arange(batch, dtype=jnp.int32) * stride).reshape(batch, 1, 1)
+  offset = jnp.arange(batch, dtype=jnp.int32) * stride
+  index = cell + offset.reshape(batch, 1, 1)
+  look = None if lookup is None else lookup + offset.reshape(batch, 1, 1, 1)
 
-  def depth_test(index, entry, hit):
+  def depth_test(index, look, entry, hit):
     buffer = jnp.zeros(batch * stride, entry.dtype)
     buffer = buffer.at[index.reshape(-1)].max(entry.reshape(-1), mode="promise_in_bounds")
+    front = buffer[index] if look is None else jnp.max(buffer[look], axis=-1)
     # Within a relative 1e-6: two cubes entered at the same point (a shared
     # face seen edge-on) both win, whatever the rounding of their entries.
-    wins = hit & (entry >= buffer[index] * (1.0 - TIE_TOLERANCE))
+    wins = hit & (entry >= front * (1.0 - TIE_TOLERANCE))
     # An int8 max is reduced in its own kernel; a boolean `any` over the few
     # samples got fused into its consumers and redone for every output.
     return jnp.max(wins.astype(jnp.int8), axis=-1) > 0
@@ -288,34 +350,43 @@ def _buffer_winners(cell, entry, hit, *, num_cells):
   # conditional, instead of fusing the per-sample arithmetic into the serial
   # loop of the scatter (which made the whole kernel about 2x slower).
   return jax.lax.cond(index[0, 0, 0] >= 0, depth_test, lambda *args: ~depth_test(*args),
-                      index, entry, hit)
+                      index, look, entry, hit)
 
 
 @functools.lru_cache(maxsize=None)
-def _depth_test(num_cells: int):
+def _depth_test(num_cells: int, grouped: bool):
   """The one-camera depth test [M, S*S] -> [M], with a flat batching rule."""
 
   @jax.custom_batching.custom_vmap
-  def depth_test(cell, entry, hit):
-    return _buffer_winners(cell[None], entry[None], hit[None], num_cells=num_cells)[0]
+  def depth_test(cell, entry, hit, lookup):
+    return _buffer_winners(cell[None], entry[None], hit[None],
+                           lookup[None] if grouped else None, num_cells=num_cells)[0]
 
   @depth_test.def_vmap
-  def _batched(axis_size, in_batched, cell, entry, hit):
-    cell, entry, hit = (x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
-                        for x, batched in zip((cell, entry, hit), in_batched))
-    return _buffer_winners(cell, entry, hit, num_cells=num_cells), True
+  def _batched(axis_size, in_batched, cell, entry, hit, lookup):
+    cell, entry, hit, lookup = (x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+                                for x, batched in zip((cell, entry, hit, lookup), in_batched))
+    return _buffer_winners(cell, entry, hit, lookup if grouped else None,
+                           num_cells=num_cells), True
 
   return depth_test
 
 
-def token_visibility(camera: Camera, points, valid, half_extent, boxes=None, *,
-                     buffer_size: int, splats: int) -> jax.Array:
-  """[M] bool visibility of M tokens from one camera (no checks; vmap it over cameras)."""
-  samples = ray_samples(camera, points, valid, half_extent, boxes, buffer_size=buffer_size,
-                        splats=splats)
+def token_visibility(camera: Camera, points, valid, half_extent, boxes=None, group=None, *,
+                     buffer_size: int, splats: int, num_groups: int = 1) -> jax.Array:
+  """[M] bool visibility of M tokens from one camera (no checks; vmap it over cameras).
+
+  ``group`` [M] and the static ``num_groups``: one buffer per group
+  (:func:`ray_samples`); a token is visible when one of its samples in any
+  buffer is the nearest entry of its cell.
+  """
+  samples = ray_samples(camera, points, valid, half_extent, boxes, group,
+                        buffer_size=buffer_size, splats=splats, num_groups=num_groups)
   # Visibility is piecewise constant in the pose: no gradient flows through it.
   entry = jax.lax.stop_gradient(samples.entry)
-  return _depth_test(buffer_size * buffer_size)(samples.cell, entry, samples.hit)
+  lookup = samples.cell if samples.lookup is None else samples.lookup
+  return _depth_test(num_groups * buffer_size * buffer_size, samples.lookup is not None)(
+      samples.cell, entry, samples.hit, lookup)
 
 
 def check_visibility_inputs(points, occupied, token_size):
@@ -332,6 +403,27 @@ def check_visibility_inputs(points, occupied, token_size):
   _checks.check_finite("points", points)
   _checks.check_finite("token_size", token_size)
   _checks.check_positive("token_size", token_size)
+
+
+def check_object_ids(object_ids, num_points: int):
+  """Checks optional concrete object ids [P] in ``[0, O)``; returns ``(ids int32 or None, O)``."""
+  if object_ids is None:
+    return None, 1
+  if not _checks.is_concrete(object_ids):
+    raise ValueError("object_ids must be concrete (a NumPy array): the number of objects sets "
+                     "the number of depth buffers, a static size")
+  ids = np.asarray(object_ids)
+  if ids.shape != (num_points,) or not np.issubdtype(ids.dtype, np.integer):
+    raise ValueError(f"object_ids must be integers of shape ({num_points},), got {ids.dtype} "
+                     f"{ids.shape}")
+  if ids.size and ids.min() < 0:
+    raise ValueError(f"object_ids must be >= 0, got {ids.min()}")
+  return jnp.asarray(ids, jnp.int32), int(ids.max()) + 1 if ids.size else 1
+
+
+def object_blocks(num_objects: int, num_tokens: int) -> jax.Array:
+  """[O * Q] int32 object of each token of O objects of Q tokens laid out object by object."""
+  return jnp.repeat(jnp.arange(num_objects, dtype=jnp.int32), num_tokens)
 
 
 def check_occluder_boxes(occluder_boxes):
@@ -464,13 +556,14 @@ def _compaction(points, occupied, token_size, max_occupied):
   return jnp.asarray(exposed), min(bound, int(occupied.shape[0]))
 
 
-def _compact_tokens(points, occupied, token_size, max_occupied):
+def _compact_tokens(points, occupied, token_size, max_occupied, object_ids=None):
   """The occupied tokens compacted to M slots (no checks).
 
   Returns:
-    ``(index, mask, centers, half_extent)``: [M] int32 point index of each
-    slot (``P`` for unused slots), [M] bool used slots, [M, 3] float32 slot
-    centres and [M, 3] half edges.
+    ``(index, mask, centers, half_extent, group)``: [M] int32 point index of
+    each slot (``P`` for unused slots), [M] bool used slots, [M, 3] float32
+    slot centres, [M, 3] half edges and [M] int32 object of each slot (None
+    without ``object_ids``).
   """
   num_points = points.shape[0]
   half = 0.5 * jnp.broadcast_to(jnp.asarray(token_size, jnp.float32), (num_points,))
@@ -478,51 +571,57 @@ def _compact_tokens(points, occupied, token_size, max_occupied):
   gather = jnp.minimum(index, num_points - 1)
   centers = jnp.asarray(points)[gather].astype(jnp.float32)
   half_extent = jnp.broadcast_to(half[gather][:, None], (index.shape[0], 3))
-  return index, mask, centers, half_extent
+  group = None if object_ids is None else jnp.asarray(object_ids, jnp.int32)[gather]
+  return index, mask, centers, half_extent, group
 
 
-def compact_visibility(cameras: Camera, points, occupied, token_size, occluder_boxes=None, *,
-                       max_occupied, buffer_size, splats):
+def compact_visibility(cameras: Camera, points, occupied, token_size, occluder_boxes=None,
+                       object_ids=None, *, max_occupied, buffer_size, splats,
+                       num_objects: int = 1):
   """Visibility of the occupied tokens only, in compacted order (no checks).
 
   The building block of :func:`visible_tokens_batched` for consumers that
   reduce over tokens right away (the scene gain): they avoid the [N, P]
-  expansion.
+  expansion. ``object_ids`` [P] int32 in ``[0, num_objects)`` (static
+  count): one buffer per object; ``None``: one buffer for all.
 
   Returns:
     ``(index, visible)``: [M] int32 point index of each compact slot (``P``
     for unused slots) and [N, M] bool visibility of the slots.
   """
-  index, mask, centers, half_extent = _compact_tokens(points, occupied, token_size,
-                                                      max_occupied)
-  kernel = functools.partial(token_visibility, buffer_size=buffer_size, splats=splats)
-  visible = jax.vmap(kernel, in_axes=(0, None, None, None, None))(
-      cameras, centers, mask, half_extent, occluder_boxes)
+  index, mask, centers, half_extent, group = _compact_tokens(points, occupied, token_size,
+                                                             max_occupied, object_ids)
+  kernel = functools.partial(token_visibility, buffer_size=buffer_size, splats=splats,
+                             num_groups=num_objects if object_ids is not None else 1)
+  visible = jax.vmap(kernel, in_axes=(0, None, None, None, None, None))(
+      cameras, centers, mask, half_extent, occluder_boxes, group)
   return index, visible
 
 
-def _visible_tokens(camera, points, occupied, token_size, occluder_boxes, *, max_occupied,
-                    buffer_size, splats):
+def _visible_tokens(camera, points, occupied, token_size, occluder_boxes, object_ids=None, *,
+                    max_occupied, buffer_size, splats, num_objects=1):
   """[P] bool visibility from one camera (no checks); vmap it over cameras."""
-  index, mask, centers, half_extent = _compact_tokens(points, occupied, token_size,
-                                                      max_occupied)
-  compact_visible = token_visibility(camera, centers, mask, half_extent, occluder_boxes,
-                                     buffer_size=buffer_size, splats=splats)
+  index, mask, centers, half_extent, group = _compact_tokens(points, occupied, token_size,
+                                                             max_occupied, object_ids)
+  compact_visible = token_visibility(camera, centers, mask, half_extent, occluder_boxes, group,
+                                     buffer_size=buffer_size, splats=splats,
+                                     num_groups=num_objects if object_ids is not None else 1)
   # Back to [P] by a gather: point p reads its compact slot, or a False slot.
   slot = jnp.cumsum(occupied) - 1
   slot = jnp.where(occupied & (slot < index.shape[0]), slot, index.shape[0])
   return jnp.concatenate([compact_visible, jnp.zeros(1, bool)])[slot]
 
 
-_visible_tokens_one = jax.jit(_visible_tokens,
-                              static_argnames=("max_occupied", "buffer_size", "splats"))
+_STATIC_OPTIONS = ("max_occupied", "buffer_size", "splats", "num_objects")
+_visible_tokens_one = jax.jit(_visible_tokens, static_argnames=_STATIC_OPTIONS)
 
 
-@functools.partial(jax.jit, static_argnames=("max_occupied", "buffer_size", "splats"))
-def _visible_tokens_batched(cameras, points, occupied, token_size, occluder_boxes, **options):
+@functools.partial(jax.jit, static_argnames=_STATIC_OPTIONS)
+def _visible_tokens_batched(cameras, points, occupied, token_size, occluder_boxes, object_ids,
+                            **options):
   one_camera = functools.partial(_visible_tokens, **options)
-  return jax.vmap(one_camera, in_axes=(0, None, None, None, None))(
-      cameras, points, occupied, token_size, occluder_boxes)
+  return jax.vmap(one_camera, in_axes=(0, None, None, None, None, None))(
+      cameras, points, occupied, token_size, occluder_boxes, object_ids)
 
 
 def _checked_inputs(points, occupied, token_size, occluder_boxes, max_occupied, buffer_size,
@@ -553,15 +652,19 @@ def _warn_footprint_scale(footprint_scale):
 
 
 def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
-                           occluder_boxes=None, max_occupied: int | None = None,
+                           occluder_boxes=None, object_ids=None,
+                           max_occupied: int | None = None,
                            buffer_size: int = DEFAULT_BUFFER_SIZE,
                            splats: int | None = None, footprint_scale=None,
                            return_overflow: bool = False):
   """Visibility of the tokens from N cameras at once.
 
   The occupied tokens are compacted once and the one-camera kernel is vmapped
-  over the cameras. All points share one depth buffer per camera, so tokens of
-  several objects occlude each other, and the static boxes occlude them all.
+  over the cameras. With ``object_ids`` each object gets its own depth buffer
+  per camera, laid over its own screen box at the resolution of its own
+  footprints, and every other object's tokens that overlap it are splatted
+  into it too, so objects occlude each other at every object's resolution;
+  without, all points share one buffer. The static boxes occlude them all.
 
   Args:
     cameras: a :class:`Camera` with batch shape [N].
@@ -571,6 +674,11 @@ def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
     occluder_boxes: optional [K, 2, 3] (min, max) corners of static boxes
       (table top, walls, furniture): they hide what lies behind them and are
       never reported. ``None`` (default) or K = 0: nothing static.
+    object_ids: optional [P] int, the object of each point (concrete, in
+      ``[0, O)``): one buffer per object, O buffers in all (an object without
+      a token in the image costs its samples but sees nothing). Several
+      objects should pass it (:func:`~matisse_jax.scene_gains` and the
+      planner do); ``None`` (default): one buffer for all points.
     max_occupied: static bound on the number of occupied tokens. Default: on
       concrete inputs the interior tokens are dropped and the bound is the
       count of the rest rounded up to a multiple of 64; under ``jit`` with a
@@ -593,15 +701,18 @@ def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
   check_camera(cameras, 1)
   points, in_buffer, boxes, bound, splats = _checked_inputs(
       points, occupied, token_size, occluder_boxes, max_occupied, buffer_size, splats)
-  visible = _visible_tokens_batched(cameras, points, in_buffer, token_size, boxes,
-                                    max_occupied=bound, buffer_size=buffer_size, splats=splats)
+  ids, num_objects = check_object_ids(object_ids, points.shape[0])
+  visible = _visible_tokens_batched(cameras, points, in_buffer, token_size, boxes, ids,
+                                    max_occupied=bound, buffer_size=buffer_size, splats=splats,
+                                    num_objects=num_objects)
   if return_overflow:
     return visible, buffer_overflow(occupied, max_occupied)
   return visible
 
 
 def visible_tokens(camera: Camera, points, occupied, *, token_size, occluder_boxes=None,
-                   max_occupied: int | None = None, buffer_size: int = DEFAULT_BUFFER_SIZE,
+                   object_ids=None, max_occupied: int | None = None,
+                   buffer_size: int = DEFAULT_BUFFER_SIZE,
                    splats: int | None = None, footprint_scale=None) -> jax.Array:
   """Visibility of the tokens from one camera, or from N cameras at once.
 
@@ -617,14 +728,17 @@ def visible_tokens(camera: Camera, points, occupied, *, token_size, occluder_box
   if isinstance(camera, Camera) and len(camera.batch_shape) == 1:
     _warn_footprint_scale(footprint_scale)
     return visible_tokens_batched(camera, points, occupied, token_size=token_size,
-                                  occluder_boxes=occluder_boxes, max_occupied=max_occupied,
-                                  buffer_size=buffer_size, splats=splats)
+                                  occluder_boxes=occluder_boxes, object_ids=object_ids,
+                                  max_occupied=max_occupied, buffer_size=buffer_size,
+                                  splats=splats)
   _warn_footprint_scale(footprint_scale)
   check_camera(camera, 0)
   points, in_buffer, boxes, bound, splats = _checked_inputs(
       points, occupied, token_size, occluder_boxes, max_occupied, buffer_size, splats)
-  return _visible_tokens_one(camera, points, in_buffer, token_size, boxes, max_occupied=bound,
-                             buffer_size=buffer_size, splats=splats)
+  ids, num_objects = check_object_ids(object_ids, points.shape[0])
+  return _visible_tokens_one(camera, points, in_buffer, token_size, boxes, ids,
+                             max_occupied=bound, buffer_size=buffer_size, splats=splats,
+                             num_objects=num_objects)
 
 
 def resolve_splats(splats: int | None, num_tokens: int) -> int:

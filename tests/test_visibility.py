@@ -460,8 +460,10 @@ def test_scene_gains_equals_gain_of_the_visibility_for_several_objects():
   eyes = np.array([[0.6, 0.0, 0.0], [0.0, 0.6, 0.2], [-0.5, -0.3, 0.3]], np.float32)
   poses = look_at(jnp.asarray(eyes), jnp.zeros(3))
   cameras = make_camera(INTRINSICS, poses, width=WIDTH, height=HEIGHT)
+  object_ids = np.repeat(np.arange(3), centers.shape[1])
   visible = np.asarray(visible_tokens_batched(cameras, centers.reshape(-1, 3),
-                                              occupied.reshape(-1), token_size=size))
+                                              occupied.reshape(-1), token_size=size,
+                                              object_ids=object_ids))
   expected = scene_information_gain(uncertainty, visible.reshape(3, 3, -1), occupied, active)
   gains = scene_gains(cameras, centers, occupied, uncertainty, active, token_size=size)
   np.testing.assert_allclose(gains, expected, rtol=1e-5, atol=1e-7)
@@ -470,6 +472,24 @@ def test_scene_gains_equals_gain_of_the_visibility_for_several_objects():
                 for i in (0, 1)]
   np.testing.assert_allclose(gains[0], np.mean(per_object), rtol=1e-5)
   assert np.all(np.asarray(gains) > 0)
+  # One buffer per object: the NumPy algorithm, where the empty (padded)
+  # object has no buffer at all, so it neither shows nor hides anything.
+  splats = visibility.resolve_splats(None, 64 * -(-int(occupied.sum()) // 64))
+  for i, pose in enumerate(np.asarray(poses)):
+    reference = sampled_visible_numpy(INTRINSICS, pose, WIDTH, HEIGHT, centers.reshape(-1, 3),
+                                      occupied.reshape(-1), size, object_ids=object_ids,
+                                      splats=splats)
+    assert np.count_nonzero(visible[i] != reference) <= 1
+  assert not visible.reshape(3, 3, -1)[:, 2].any()
+  # The objects' numbering changes nothing (same shapes: no new compilation).
+  renumbered = np.asarray(visible_tokens_batched(cameras, centers.reshape(-1, 3),
+                                                 occupied.reshape(-1), token_size=size,
+                                                 object_ids=(object_ids + 1) % 3))
+  np.testing.assert_array_equal(renumbered, visible)
+  for bad in (object_ids[:-1], object_ids - 1, object_ids.astype(np.float32)):
+    with pytest.raises(ValueError, match="object_ids"):
+      visible_tokens_batched(cameras, centers.reshape(-1, 3), occupied.reshape(-1),
+                             token_size=size, object_ids=bad)
 
 
 @settings(max_examples=10)

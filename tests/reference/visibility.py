@@ -86,14 +86,19 @@ def _pixel_box(k, pose, width, height, lo, hi):
 
 
 def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int, points,
-                          occupied, token_size, *, occluder_boxes=None, buffer_size: int = 64,
-                          splats: int = 3) -> np.ndarray:
+                          occupied, token_size, *, occluder_boxes=None, object_ids=None,
+                          buffer_size: int = 64, splats: int = 3) -> np.ndarray:
   """The sampled ray z-buffer of :mod:`matisse_jax.visibility`, written plainly in NumPy.
 
   Same algorithm, one camera, float32 where the JAX path is, with a loop
   over tokens and their samples and a plain slab test per sample ray (the
   JAX kernel's division-free form is not used): a reference for the JAX
   implementation.
+
+  With ``object_ids`` every object has its own buffer, framed and sized by
+  its own tokens alone; a sample enters its own object's buffer, and it wins
+  when its entry is the nearest of its cell and no other object's buffer
+  holds a nearer entry in the cell that contains the sample's pixel position.
   """
   f32 = np.float32
   k = np.asarray(intrinsics, f32)
@@ -120,15 +125,20 @@ def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int
       boxes_in.append((p, u0, u1, v0, v1))
   if not boxes_in:
     return visible
-  table = np.array([b[1:] for b in boxes_in], f32)
-  origin_u, origin_v = np.floor(table[:, 0].min()), np.floor(table[:, 2].min())
-  spans = np.maximum(table[:, 1] - table[:, 0], table[:, 3] - table[:, 2])
-  sized_by = min(spans.max(), f32(1.5) * spans.mean())  # at most the kernel's MEAN_SPANS x mean
-  extent = max(table[:, 1].max() - origin_u, table[:, 3].max() - origin_v)
-  cell = f32(max(sized_by / splats, 1.0, extent * (1.0001 / buffer_size)))
-  # Rounded up to 8 steps per octave (m * 2^e, m in 1, 9/8, ..., 15/8).
-  exponent = np.floor(np.log2(cell))
-  cell = f32(np.ceil(cell / 2.0 ** exponent * 8.0 - 1e-6) / 8.0 * 2.0 ** exponent)
+  ids = (np.zeros(points.shape[0], np.int64) if object_ids is None
+         else np.asarray(object_ids, np.int64))
+  frames = {}  # object -> (origin_u, origin_v, cell)
+  for g in sorted({ids[b[0]] for b in boxes_in}):
+    table = np.array([b[1:] for b in boxes_in if ids[b[0]] == g], f32)
+    origin_u, origin_v = np.floor(table[:, 0].min()), np.floor(table[:, 2].min())
+    spans = np.maximum(table[:, 1] - table[:, 0], table[:, 3] - table[:, 2])
+    sized_by = min(spans.max(), f32(1.5) * spans.mean())  # at most the kernel's MEAN_SPANS x mean
+    extent = max(table[:, 1].max() - origin_u, table[:, 3].max() - origin_v)
+    cell = f32(max(sized_by / splats, 1.0, extent * (1.0001 / buffer_size)))
+    # Rounded up to 8 steps per octave (m * 2^e, m in 1, 9/8, ..., 15/8).
+    exponent = np.floor(np.log2(cell))
+    cell = f32(np.ceil(cell / 2.0 ** exponent * 8.0 - 1e-6) / 8.0 * 2.0 ** exponent)
+    frames[g] = (origin_u, origin_v, cell)
 
   def slab_entry(direction, lo, hi):
     """Ray parameter (camera depth) where origin + t * direction enters [lo, hi], or inf."""
@@ -140,8 +150,9 @@ def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int
     enter, leave = np.max(np.minimum(t0, t1)), np.min(np.maximum(t0, t1))
     return max(enter, 0.0) if leave >= max(enter, 0.0) else np.inf
 
-  samples = []  # (token, cell, depth)
+  samples = []  # (token, (object, cell), depth, (u, v))
   for p, u0, u1, v0, v1 in boxes_in:
+    origin_u, origin_v, cell = frames[ids[p]]
     first_col = np.ceil((u0 - origin_u) / cell - 0.5)
     first_row = np.ceil((v0 - origin_v) / cell - 0.5)
     cols = int(np.floor((u1 - origin_u) / cell - 0.5) - first_col + 1)
@@ -161,12 +172,17 @@ def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int
           continue
         if any(slab_entry(direction, lo, hi) < depth for lo, hi in boxes):
           continue
-        samples.append((p, int(row * buffer_size + col), depth))
+        samples.append((p, (ids[p], int(row * buffer_size + col)), depth, (u, v)))
   nearest = {}
-  for _, c, depth in samples:
+  for _, c, depth, _ in samples:
     nearest[c] = min(nearest.get(c, np.inf), depth)
-  for p, c, depth in samples:
-    if depth <= nearest[c] * (1 + 1e-6):  # the kernel's tie tolerance
+  for p, c, depth, (u, v) in samples:
+    front = nearest[c]
+    for g, (origin_u, origin_v, cell) in frames.items():
+      col, row = np.floor((u - origin_u) / cell), np.floor((v - origin_v) / cell)
+      if g != ids[p] and 0 <= col < buffer_size and 0 <= row < buffer_size:
+        front = min(front, nearest.get((g, int(row * buffer_size + col)), np.inf))
+    if depth <= front * (1 + 1e-6):  # the kernel's tie tolerance
       visible[p] = True
   return visible
 
