@@ -110,19 +110,20 @@ def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int
   rotation, origin = pose[:3, :3], pose[:3, 3]
   fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
   visible = np.zeros(points.shape[0], bool)
-  boxes_in = []
-  for p in np.flatnonzero(occupied):
-    local = (points[p] - origin) @ rotation
-    reach = half[p] * np.abs(rotation).sum(axis=0)  # along the camera axes
-    near, far = local[2] - reach[2], local[2] + reach[2]
-    if not near > 1e-6:
-      continue
-    corners_u = [fx * (local[0] + s * reach[0]) / z + cx for s in (-1, 1) for z in (near, far)]
-    corners_v = [fy * (local[1] + s * reach[1]) / z + cy for s in (-1, 1) for z in (near, far)]
-    u0, u1 = np.clip([min(corners_u), max(corners_u)], 0, width)
-    v0, v1 = np.clip([min(corners_v), max(corners_v)], 0, height)
-    if u1 > u0 and v1 > v0:
-      boxes_in.append((p, u0, u1, v0, v1))
+  # Every occupied token's screen box (the corners of [x +- reach] / [z +- reach_z]).
+  index = np.flatnonzero(occupied)
+  local = (points[index] - origin) @ rotation
+  reach = half[index, None] * np.abs(rotation).sum(axis=0)  # along the camera axes
+  near, far = local[:, 2] - reach[:, 2], local[:, 2] + reach[:, 2]
+  with np.errstate(divide="ignore", invalid="ignore"):
+    corners_u = np.stack([fx * (local[:, 0] + s * reach[:, 0]) / z + cx
+                          for s in (-1, 1) for z in (near, far)])
+    corners_v = np.stack([fy * (local[:, 1] + s * reach[:, 1]) / z + cy
+                          for s in (-1, 1) for z in (near, far)])
+  u0, u1 = np.clip(corners_u.min(axis=0), 0, width), np.clip(corners_u.max(axis=0), 0, width)
+  v0, v1 = np.clip(corners_v.min(axis=0), 0, height), np.clip(corners_v.max(axis=0), 0, height)
+  keep = (near > 1e-6) & (u1 > u0) & (v1 > v0)
+  boxes_in = list(zip(index[keep], u0[keep], u1[keep], v0[keep], v1[keep]))
   if not boxes_in:
     return visible
   ids = (np.zeros(points.shape[0], np.int64) if object_ids is None
@@ -142,37 +143,37 @@ def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int
 
   def slab_entry(direction, lo, hi):
     """Ray parameter (camera depth) where origin + t * direction enters [lo, hi], or inf."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-      t0 = (lo - origin) / direction
-      t1 = (hi - origin) / direction
+    t0 = (lo - origin) / direction  # under the caller's errstate: a zero component is fine
+    t1 = (hi - origin) / direction
     t0 = np.where(np.isnan(t0), -np.inf, t0)
     t1 = np.where(np.isnan(t1), np.inf, t1)
     enter, leave = np.max(np.minimum(t0, t1)), np.min(np.maximum(t0, t1))
     return max(enter, 0.0) if leave >= max(enter, 0.0) else np.inf
 
   samples = []  # (token, (object, cell), depth, (u, v))
-  for p, u0, u1, v0, v1 in boxes_in:
-    origin_u, origin_v, cell = frames[ids[p]]
-    first_col = np.ceil((u0 - origin_u) / cell - 0.5)
-    first_row = np.ceil((v0 - origin_v) / cell - 0.5)
-    cols = int(np.floor((u1 - origin_u) / cell - 0.5) - first_col + 1)
-    rows = int(np.floor((v1 - origin_v) / cell - 0.5) - first_row + 1)
-    # A box wider than S cells keeps its S middle cells.
-    first_col += max(cols - splats, 0) // 2
-    first_row += max(rows - splats, 0) // 2
-    cols, rows = min(cols, splats), min(rows, splats)
-    for i in range(max(rows, 0)):
-      for j in range(max(cols, 0)):
-        col, row = first_col + j, first_row + i
-        u = origin_u + (col + 0.5) * cell
-        v = origin_v + (row + 0.5) * cell
-        direction = rotation @ np.array([(u - cx) / fx, (v - cy) / fy, 1.0], f32)
-        depth = slab_entry(direction, points[p] - half[p], points[p] + half[p])
-        if not np.isfinite(depth):
-          continue
-        if any(slab_entry(direction, lo, hi) < depth for lo, hi in boxes):
-          continue
-        samples.append((p, (ids[p], int(row * buffer_size + col)), depth, (u, v)))
+  with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to a slab
+    for p, u0, u1, v0, v1 in boxes_in:
+      origin_u, origin_v, cell = frames[ids[p]]
+      first_col = np.ceil((u0 - origin_u) / cell - 0.5)
+      first_row = np.ceil((v0 - origin_v) / cell - 0.5)
+      cols = int(np.floor((u1 - origin_u) / cell - 0.5) - first_col + 1)
+      rows = int(np.floor((v1 - origin_v) / cell - 0.5) - first_row + 1)
+      # A box wider than S cells keeps its S middle cells.
+      first_col += max(cols - splats, 0) // 2
+      first_row += max(rows - splats, 0) // 2
+      cols, rows = min(cols, splats), min(rows, splats)
+      for i in range(max(rows, 0)):
+        for j in range(max(cols, 0)):
+          col, row = first_col + j, first_row + i
+          u = origin_u + (col + 0.5) * cell
+          v = origin_v + (row + 0.5) * cell
+          direction = rotation @ np.array([(u - cx) / fx, (v - cy) / fy, 1.0], f32)
+          depth = slab_entry(direction, points[p] - half[p], points[p] + half[p])
+          if not np.isfinite(depth):
+            continue
+          if any(slab_entry(direction, lo, hi) < depth for lo, hi in boxes):
+            continue
+          samples.append((p, (ids[p], int(row * buffer_size + col)), depth, (u, v)))
   nearest = {}
   for _, c, depth, _ in samples:
     nearest[c] = min(nearest.get(c, np.inf), depth)
