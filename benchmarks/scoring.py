@@ -251,6 +251,28 @@ def _tradeoff_timing(per_axis: int, settings, *, rounds: int, repeats: int) -> d
   return {key: value / per_axis ** 3 for key, value in seconds.items()}
 
 
+def _scene_timing(view_set, settings, *, rounds: int, repeats: int) -> dict:
+  """Per (buffer_size, splats, per_object): (seconds per candidate, compile seconds) of the
+  jitted default call on one scene with all its candidates (arrays closed over)."""
+  functions, compile_s = {}, {}
+  cameras = view_set.cameras
+  for buffer_size, splats, per_object in settings:
+    ids = view_set.object_ids if per_object else None
+    fn = jax.jit(lambda cams, b=buffer_size, s=splats, ids=ids: visible_tokens_batched(
+        cams, view_set.points, view_set.occupied, token_size=view_set.token_size,
+        occluder_boxes=view_set.boxes, object_ids=ids, buffer_size=b, splats=s))
+    key = (buffer_size, splats, per_object)
+    compile_s[key] = time_compile(fn, cameras)
+    functions[key] = lambda fn=fn: fn(cameras)
+  seconds = _interleaved(functions, rounds, repeats)
+  count = cameras.world_from_camera.shape[0]
+  return {key: (value / count, compile_s[key]) for key, value in seconds.items()}
+
+
+# The per-object kernel's trade-off on the tabletops: (buffer_size, splats, per_object).
+SCENE_TRADE_OFF = ((64, 3, False), (64, 3, True), (64, 4, True), (64, 5, True), (64, 6, True))
+
+
 # --------------------------------------------------------------------------- F1 sets
 
 
@@ -267,9 +289,11 @@ class ViewSet:
     exact: [len(views), P] bool exact visibility.
   """
 
-  def __init__(self, label, groups, boxes, cameras, views):
+  def __init__(self, label, groups, boxes, cameras, views, scene=None):
     self.label = label
+    self.scene = scene
     self.points = np.concatenate([g.points for g in groups]).astype(np.float32)
+    self.object_ids = np.repeat(np.arange(len(groups)), [g.points.shape[0] for g in groups])
     self.occupied = np.concatenate([g.occupied for g in groups])
     sizes = [g.token_size for g in groups]
     self.token_size = (np.float32(sizes[0]) if len(set(sizes)) == 1 else np.concatenate(
@@ -284,9 +308,12 @@ class ViewSet:
                            for i in self.views]) if len(self.views) else np.zeros(
                                (0, self.points.shape[0]), bool)
 
-  def predict(self, buffer_size=None, splats=None) -> np.ndarray:
+  def predict(self, buffer_size=None, splats=None, per_object=True) -> np.ndarray:
     """[len(views), P] the library's batched call (default options unless given).
 
+    ``per_object``: one buffer per object (``object_ids``, what
+    :func:`~matisse_jax.scene_gains` and the planner use); ``False``: all
+    objects in one buffer (the kernel before, the flat call's default).
     It runs on all the scene's candidates and the valid rows are kept (each
     row depends on its own camera only), so that scenes of one shape share
     one compiled kernel.
@@ -294,15 +321,17 @@ class ViewSet:
     options = {} if buffer_size is None else dict(buffer_size=buffer_size)
     if splats is not None:
       options["splats"] = splats
+    ids = self.object_ids if per_object and self.object_ids.max() > 0 else None
     visible = visible_tokens_batched(self.cameras, self.points, self.occupied,
                                      token_size=self.token_size, occluder_boxes=self.boxes,
-                                     **options)
+                                     object_ids=ids, **options)
     return np.asarray(visible)[self.views]
 
 
 def _scene_views(label, scene) -> ViewSet:
   groups = [TokenGroup(o.token_centers, o.occupied_tokens, o.token_size) for o in scene.objects]
-  return ViewSet(label, groups, scene.static_boxes, scene.cameras, np.flatnonzero(scene.valid))
+  return ViewSet(label, groups, scene.static_boxes, scene.cameras, np.flatnonzero(scene.valid),
+                 scene)
 
 
 def _object_set(names):
@@ -325,7 +354,20 @@ def _room_set(count, stride):
     groups = [TokenGroup(o.token_centers, o.occupied_tokens, o.token_size)
               for o in scene.objects]
     views = np.flatnonzero(scene.valid)[::stride]
-    sets.append(ViewSet(f"room{seed}:{name}", groups, scene.static_boxes, scene.cameras, views))
+    sets.append(ViewSet(f"room{seed}:{name}", groups, scene.static_boxes, scene.cameras, views,
+                        scene))
+  return sets
+
+
+def _robot_set(count, stride):
+  from matisse_jax.sim.robot import robot_scene  # pylint: disable=import-outside-toplevel
+  sets = []
+  for seed in range(count):
+    scene = robot_scene(seed=seed).scene
+    groups = [TokenGroup(o.token_centers, o.occupied_tokens, o.token_size)
+              for o in scene.objects]
+    views = np.flatnonzero(scene.valid)[::stride]
+    sets.append(ViewSet(f"robot{seed}", groups, scene.static_boxes, scene.cameras, views, scene))
   return sets
 
 
@@ -450,6 +492,76 @@ def _torch_agreement(sets) -> list[dict]:
   return records
 
 
+# --------------------------------------------------------------------------- regret
+
+
+REGRET_FIELDS = 20  # uncertainty fields per scene and kind
+REGRET_WITHIN = 0.01
+
+
+def _token_weights(view_set, uncertainty) -> np.ndarray:
+  """[P] each token's share of the object-balanced scene gain (``scoring.token_weights``)."""
+  weight = np.zeros(view_set.points.shape[0])
+  counted = [o for o in range(view_set.object_ids.max() + 1)
+             if view_set.occupied[view_set.object_ids == o].any()]
+  for o in counted:
+    mine = (view_set.object_ids == o) & view_set.occupied
+    weight[mine] = uncertainty[mine] / (mine.sum() * len(counted))
+  return weight
+
+
+def _evidence_pool(view_set, count, rng):
+  """``(views, [count, P] evidence)``: the planner's geometric evidence of random valid views."""
+  from matisse_jax.sim import live  # pylint: disable=import-outside-toplevel
+  from matisse_jax.sim.precompute import surface_samples  # pylint: disable=import-outside-toplevel
+  scene = view_set.scene
+  views = rng.choice(view_set.views, size=min(count, len(view_set.views)), replace=False)
+  samples = surface_samples(scene, num_samples=64)
+  geometry = live.cube_geometry(scene)
+  evidence = np.stack([np.asarray(live.observe(scene, scene.camera(int(v)), samples,
+                                               geometry=geometry).evidence).reshape(-1)
+                       for v in views])
+  return views, evidence
+
+
+def _uncertainty_fields(view_set, rng) -> dict:
+  """Per kind, [F, P] uncertainty fields: i.i.d. uniform, and the planner's evidential
+  uncertainty ``1 / (1 + E / alpha)`` (alpha = 1) after 1 and 2 random views."""
+  num_points = view_set.points.shape[0]
+  fields = {"iid": rng.uniform(1e-3, 1.0, (REGRET_FIELDS, num_points))}
+  if view_set.scene is not None and len(view_set.views) > 2:
+    _, evidence = _evidence_pool(view_set, REGRET_FIELDS, rng)
+    pool = len(evidence)
+    fields["evidential_1"] = 1.0 / (1.0 + evidence)
+    pairs = [rng.choice(pool, size=2, replace=False) for _ in range(REGRET_FIELDS)]
+    fields["evidential_2"] = np.stack([1.0 / (1.0 + evidence[a] + evidence[b]) for a, b in pairs])
+  return fields
+
+
+def _regret_rows(view_sets, predictions: dict, rng) -> list[dict]:
+  """Per scene, kind, field and kernel: the exact gain lost by the kernel's best candidate."""
+  rows = []
+  for index, view_set in enumerate(view_sets):
+    exact = view_set.exact.astype(np.float64)
+    for kind, fields in _uncertainty_fields(view_set, rng).items():
+      for field, uncertainty in enumerate(fields):
+        weight = _token_weights(view_set, uncertainty)
+        exact_gain = exact @ weight
+        best = float(exact_gain.max())
+        for kernel, predicted in predictions.items():
+          gain = predicted[index].astype(np.float64) @ weight
+          lost = (best - float(exact_gain[int(np.argmax(gain))])) / best if best > 0 else 0.0
+          rows.append(dict(scene=view_set.label, kind=kind, field=field, kernel=kernel,
+                           regret=lost))
+  return rows
+
+
+def _regret_summary(rows) -> dict:
+  regret = np.array([r["regret"] for r in rows])
+  return dict(mean=float(regret.mean()), worst=float(regret.max()),
+              within_1pct=float(np.mean(regret <= REGRET_WITHIN)), trials=len(regret))
+
+
 def _f1_benchmark(args) -> list[dict]:
   quick = args.quick
   from matisse_jax.sim.scene import SINGLE_OBJECT_DEV_SET  # pylint: disable=import-outside-toplevel
@@ -460,6 +572,7 @@ def _f1_benchmark(args) -> list[dict]:
       "object": _object_set(names),
       "tabletop": _tabletop_set(2 if quick else 12),
       "room": _room_set(1 if quick else 4, room_stride),
+      "robot": _robot_set(1 if quick else 2, max(room_stride, 4 if quick else 2)),
       "primitives": _primitive_set(20 if quick else 48),
   }
   build_s = time.perf_counter() - start
@@ -470,13 +583,16 @@ def _f1_benchmark(args) -> list[dict]:
   if room_stride > 1:
     print(f"note: room set reduced to every {room_stride}th valid position")
 
-  check = _validate_renderer([s for view_sets in sets.values() for s in view_sets[:1]],
+  # The robot scenes are left out: the NumPy rendering of their many tokens takes minutes.
+  check = _validate_renderer([s for name, view_sets in sets.items() if name != "robot"
+                              for s in view_sets[:1]],
                              per_set=1 if quick else 3)
   records.append(report("scoring.exact_render.agreement_vs_numpy",
                         1.0 - check["differing"] / max(check["visible_tokens"], 1), "fraction",
                         **check))
 
-  summaries = {}
+  summaries, before_summaries, regrets = {}, {}, {}
+  rng = np.random.default_rng(0)
   for name, view_sets in sets.items():
     start = time.perf_counter()
     predictions = [s.predict() for s in view_sets]
@@ -484,6 +600,26 @@ def _f1_benchmark(args) -> list[dict]:
     rows = _f1_rows(view_sets, predictions)
     summary = _f1_summary(rows)
     summaries[name] = summary
+    if name in ("tabletop", "room", "robot"):
+      # The kernel before (all objects in one buffer), in the same run.
+      before = [s.predict(per_object=False) for s in view_sets]
+      before_summaries[name] = _f1_summary(_f1_rows(view_sets, before))
+      records.append(report(f"scoring.f1.{name}.one_buffer", before_summaries[name]["mean"],
+                            "F1", **_fmt(before_summaries[name])))
+    else:
+      before = predictions
+    if name != "primitives":
+      start = time.perf_counter()
+      regret_rows = _regret_rows(view_sets, dict(per_object=predictions, one_buffer=before), rng)
+      regret_s = time.perf_counter() - start
+      for kernel in ("per_object", "one_buffer"):
+        for kind in sorted({r["kind"] for r in regret_rows}):
+          chosen = [r for r in regret_rows if r["kernel"] == kernel and r["kind"] == kind]
+          regret = _regret_summary(chosen)
+          regrets[(name, kernel, kind)] = regret
+          records.append(report(f"scoring.regret.{name}.{kernel}.{kind}", regret["mean"],
+                                "fraction", **_fmt(regret), scenes=len(view_sets),
+                                fields_per_scene=REGRET_FIELDS, seconds=round(regret_s, 1)))
     worst = sorted(rows, key=lambda r: r["f1"])[:5]
     splats = [default_options(s.points, s.occupied, s.token_size)["splats"] for s in view_sets]
     values, counts = np.unique(splats, return_counts=True)
@@ -530,20 +666,57 @@ def _f1_benchmark(args) -> list[dict]:
                           times[(buffer_size, splats)] * 1e6, "us", buffer_size=buffer_size,
                           splats=splats, N=512, object=TIMING_OBJECT, **extra))
 
+  # Trade-off on the tabletops: F1 and regret against us per tabletop candidate (jitted).
+  start = time.perf_counter()
+  table_times = _scene_timing(sets["tabletop"][0], SCENE_TRADE_OFF, rounds=2 if quick else 3,
+                              repeats=3 if quick else 5)
+  print(f"(tabletop timing took {time.perf_counter() - start:.0f} s)")
+  for buffer_size, splats, per_object in SCENE_TRADE_OFF:
+    predictions = [s.predict(buffer_size, splats, per_object) for s in sets["tabletop"]]
+    summary = _f1_summary(_f1_rows(sets["tabletop"], predictions))
+    regret = _regret_summary(_regret_rows(sets["tabletop"], dict(k=predictions),
+                                          np.random.default_rng(1)))
+    per_candidate, compile_s = table_times[(buffer_size, splats, per_object)]
+    kind = "per_object" if per_object else "one_buffer"
+    records.append(report(
+        f"scoring.tradeoff.tabletop.{kind}.b{buffer_size}_s{splats}", per_candidate * 1e6, "us",
+        buffer_size=buffer_size, splats=splats, per_object=per_object,
+        scene=sets["tabletop"][0].label, N=int(sets["tabletop"][0].cameras.world_from_camera
+                                                 .shape[0]),
+        compile_s=round(compile_s, 2), f1_mean=round(summary["mean"], 4),
+        f1_min=round(summary["min"], 4), regret_mean=round(regret["mean"], 4),
+        regret_worst=round(regret["worst"], 4), within_1pct=round(regret["within_1pct"], 3),
+        load_avg=_load_average()))
+
   print("\nF1 against the exact rendering (per view; views where both are empty left out)")
   print(f"{'set':<11}{'mean':>8}{'min':>8}{'p5':>8}{'p50':>8}{'pooled':>8}{'views':>7}"
         f"{'empty':>7}")
   for name, s in summaries.items():
     print(f"{name:<11}{s['mean']:>8.4f}{s['min']:>8.4f}{s['p5']:>8.4f}{s['p50']:>8.4f}"
           f"{s['pooled']:>8.4f}{s['views']:>7}{s['empty_views']:>7}")
+  print("\nbefore (one buffer for all objects), same run")
+  for name, s in before_summaries.items():
+    print(f"{name:<11}{s['mean']:>8.4f}{s['min']:>8.4f}{s['p5']:>8.4f}{s['p50']:>8.4f}"
+          f"{s['pooled']:>8.4f}{s['views']:>7}{s['empty_views']:>7}")
+  print("\nregret of the kernel's best candidate (mean / worst / share within 1%)")
+  for (name, kernel, kind), r in regrets.items():
+    print(f"{name:<10}{kernel:<12}{kind:<14}{r['mean']:>8.4f}{r['worst']:>8.4f}"
+          f"{r['within_1pct']:>8.3f}{r['trials']:>6}")
   print("\ntrade-off (F1 mean/min; us per candidate, mustard N=512)")
   print(f"{'(R, S)':<10}{'object':>16}{'tabletop':>16}{'us/cand':>10}")
   for record in records:
-    if record["name"].startswith("scoring.tradeoff."):
+    if record["name"].startswith("scoring.tradeoff.b"):
       print(f"{str((record['buffer_size'], record['splats'])):<10}"
             f"{record['object_mean']:>8.4f}/{record['object_min']:<7.4f}"
             f"{record['tabletop_mean']:>8.4f}/{record['tabletop_min']:<7.4f}"
             f"{record['value']:>10.1f}")
+  print("\ntabletop trade-off (F1 mean/min, regret mean/worst/within 1%; us per tabletop "
+        "candidate, jitted)")
+  for record in records:
+    if record["name"].startswith("scoring.tradeoff.tabletop."):
+      print(f"{record['name'][26:]:<24}{record['f1_mean']:>8.4f}/{record['f1_min']:<7.4f}"
+            f"{record['regret_mean']:>8.4f}/{record['regret_worst']:.4f}/"
+            f"{record['within_1pct']:<6.3f}{record['value']:>10.1f}")
   print()
   return records
 
