@@ -568,13 +568,15 @@ def _f1_benchmark(args) -> list[dict]:
   names = SINGLE_OBJECT_DEV_SET[:3] if quick else SINGLE_OBJECT_DEV_SET
   room_stride = args.room_stride
   start = time.perf_counter()
-  sets = {
-      "object": _object_set(names),
-      "tabletop": _tabletop_set(2 if quick else 12),
-      "room": _room_set(1 if quick else 4, room_stride),
-      "robot": _robot_set(1 if quick else 2, max(room_stride, 4 if quick else 2)),
-      "primitives": _primitive_set(20 if quick else 48),
+  builders = {
+      "object": lambda: _object_set(names),
+      "tabletop": lambda: _tabletop_set(2 if quick else 12),
+      "room": lambda: _room_set(1 if quick else 4, room_stride),
+      "robot": lambda: _robot_set(1 if quick else 2, max(room_stride, 4 if quick else 2)),
+      "primitives": lambda: _primitive_set(20 if quick else 48),
   }
+  chosen = args.sets.split(",") if args.sets else list(builders)
+  sets = {name: builders[name]() for name in chosen}
   build_s = time.perf_counter() - start
   records = [report("scoring.f1.build_and_exact_render", build_s, "s",
                     views={name: int(sum(len(s.views) for s in view_sets))
@@ -650,6 +652,8 @@ def _f1_benchmark(args) -> list[dict]:
                             buffer_size=256, splats=20, **_fmt(fine)))
 
   records += _torch_agreement(sets)
+  if args.sets:  # the trade-offs need every set and the timing machine time
+    return records
 
   # Trade-off: F1 on the object and tabletop sets against time (mustard, N = 512).
   start = time.perf_counter()
@@ -728,6 +732,10 @@ def main(argv=None):
                            "few timing repeats: checks that it runs")
   parser.add_argument("--skip-f1", action="store_true", help="timings only")
   parser.add_argument("--skip-memory", action="store_true")
+  parser.add_argument("--sets", default="",
+                      help="comma-separated F1/regret sets only (object, tabletop, room, robot, "
+                           "primitives): no timings, no trade-offs; writes "
+                           "scoring_sets_<names>.json")
   parser.add_argument("--room-stride", type=int, default=1,
                       help="score every k-th valid room position (default: all)")
   args = parser.parse_args(argv)
@@ -737,13 +745,17 @@ def main(argv=None):
   print(f"matisse_jax/visibility.py sha1 {kernel}")
   rounds, repeats = (1, 3) if args.quick else (3, 10)
   records = []
-  records += _timing(3, rounds=rounds, repeats=repeats * 3)
-  records += _timing(8, rounds=rounds, repeats=repeats)
+  if not args.sets:
+    records += _timing(3, rounds=rounds, repeats=repeats * 3)
+    records += _timing(8, rounds=rounds, repeats=repeats)
   if not args.skip_f1:
     records += _f1_benchmark(args)
-  if not args.skip_memory:
+  if not args.skip_memory and not args.sets:
     records += memory_benchmark.measure()
-  write_results("scoring_quick" if args.quick else "scoring", records, visibility_sha1=kernel,
+  name = "scoring_quick" if args.quick else "scoring"
+  if args.sets:
+    name = "scoring_sets_" + args.sets.replace(",", "_") + ("_quick" if args.quick else "")
+  write_results(name, records, visibility_sha1=kernel,
                 note="timings: default calls on 006_mustard_bottle; F1: against the exact "
                      "rendering of the occupied token cubes (and occluder boxes)")
 
