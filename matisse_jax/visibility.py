@@ -39,8 +39,9 @@ object's depth at its own cell centre, so it can err within one of that
 object's cells of its silhouette; objects sit apart in depth, so the depth
 compared there is the other object's. An object with no token in the image
 (a padded one) has an empty buffer: it shows and hides nothing. Splatting
-every token into every object's buffer instead was measured too (the same F1
-on the tabletops, about 1.4x slower; docs/benchmarks.md).
+every token into every object's buffer instead was measured too (on three
+tabletops about the same mean F1 and a lower worst view, about 1.4x slower;
+docs/benchmarks.md).
 
 With one-pixel cells this is the exact rendering. With coarser cells it is
 the exact rendering at the cell centres, so the only error left is the
@@ -88,7 +89,7 @@ class RaySamples(typing.NamedTuple):
   """One camera's samples of M tokens (the output of :func:`ray_samples`).
 
   Attributes:
-    cell: [M, S*S] int32 buffer cell of each sample (``R * R`` for none).
+    cell: [M, S*S] int32 buffer cell of each sample (``G * R * R`` for none).
     entry: [M, S*S] float32 inverse depth (1 / camera z) at which the
       sample's ray enters the token's cube; larger is nearer.
     hit: [M, S*S] bool, the sample lies in the token's footprint, its ray
@@ -167,9 +168,10 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
   The building block of :func:`compact_visibility` and of the soft
   visibility of :mod:`matisse_jax.refine`. Buffer ``g`` is laid over the
   screen box of the tokens of group ``g`` (one object) at the resolution
-  their footprints set; every token is sampled in every buffer it overlaps,
-  so the other groups' tokens occlude there. A group without a token in the
-  image has an empty buffer.
+  their footprints set, and each token is sampled in its own group's buffer;
+  ``lookup`` names, for every sample, the cell of each other buffer that
+  holds its ray, where the other groups' tokens may hide it. A group without
+  a token in the image has an empty buffer.
 
   Args:
     camera: unbatched camera.
@@ -184,7 +186,7 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
     num_groups: static G, the number of buffers.
 
   Returns:
-    :class:`RaySamples`, with ``cell`` and ``entry`` [M, G*S*S] (buffer ``g``
+    :class:`RaySamples`; ``cell`` indexes all G buffers at once (buffer ``g``
     owns cells ``g*R*R .. (g+1)*R*R - 1``; ``G*R*R`` is none).
   """
   # Written component by component: XLA:CPU runs tiny (size-3) dots and
