@@ -86,14 +86,19 @@ def _pixel_box(k, pose, width, height, lo, hi):
 
 
 def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int, points,
-                          occupied, token_size, *, occluder_boxes=None, buffer_size: int = 64,
-                          splats: int = 3) -> np.ndarray:
+                          occupied, token_size, *, occluder_boxes=None, object_ids=None,
+                          buffer_size: int = 64, splats: int = 3) -> np.ndarray:
   """The sampled ray z-buffer of :mod:`matisse_jax.visibility`, written plainly in NumPy.
 
   Same algorithm, one camera, float32 where the JAX path is, with a loop
   over tokens and their samples and a plain slab test per sample ray (the
   JAX kernel's division-free form is not used): a reference for the JAX
   implementation.
+
+  With ``object_ids`` every object has its own buffer, framed and sized by
+  its own tokens alone; a sample enters its own object's buffer, and it wins
+  when its entry is the nearest of its cell and no other object's buffer
+  holds a nearer entry in the cell that contains the sample's pixel position.
   """
   f32 = np.float32
   k = np.asarray(intrinsics, f32)
@@ -105,68 +110,80 @@ def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int
   rotation, origin = pose[:3, :3], pose[:3, 3]
   fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
   visible = np.zeros(points.shape[0], bool)
-  boxes_in = []
-  for p in np.flatnonzero(occupied):
-    local = (points[p] - origin) @ rotation
-    reach = half[p] * np.abs(rotation).sum(axis=0)  # along the camera axes
-    near, far = local[2] - reach[2], local[2] + reach[2]
-    if not near > 1e-6:
-      continue
-    corners_u = [fx * (local[0] + s * reach[0]) / z + cx for s in (-1, 1) for z in (near, far)]
-    corners_v = [fy * (local[1] + s * reach[1]) / z + cy for s in (-1, 1) for z in (near, far)]
-    u0, u1 = np.clip([min(corners_u), max(corners_u)], 0, width)
-    v0, v1 = np.clip([min(corners_v), max(corners_v)], 0, height)
-    if u1 > u0 and v1 > v0:
-      boxes_in.append((p, u0, u1, v0, v1))
+  # Every occupied token's screen box (the corners of [x +- reach] / [z +- reach_z]).
+  index = np.flatnonzero(occupied)
+  local = (points[index] - origin) @ rotation
+  reach = half[index, None] * np.abs(rotation).sum(axis=0)  # along the camera axes
+  near, far = local[:, 2] - reach[:, 2], local[:, 2] + reach[:, 2]
+  with np.errstate(divide="ignore", invalid="ignore"):
+    corners_u = np.stack([fx * (local[:, 0] + s * reach[:, 0]) / z + cx
+                          for s in (-1, 1) for z in (near, far)])
+    corners_v = np.stack([fy * (local[:, 1] + s * reach[:, 1]) / z + cy
+                          for s in (-1, 1) for z in (near, far)])
+  u0, u1 = np.clip(corners_u.min(axis=0), 0, width), np.clip(corners_u.max(axis=0), 0, width)
+  v0, v1 = np.clip(corners_v.min(axis=0), 0, height), np.clip(corners_v.max(axis=0), 0, height)
+  keep = (near > 1e-6) & (u1 > u0) & (v1 > v0)
+  boxes_in = list(zip(index[keep], u0[keep], u1[keep], v0[keep], v1[keep]))
   if not boxes_in:
     return visible
-  table = np.array([b[1:] for b in boxes_in], f32)
-  origin_u, origin_v = np.floor(table[:, 0].min()), np.floor(table[:, 2].min())
-  spans = np.maximum(table[:, 1] - table[:, 0], table[:, 3] - table[:, 2])
-  sized_by = min(spans.max(), f32(1.5) * spans.mean())  # at most the kernel's MEAN_SPANS x mean
-  extent = max(table[:, 1].max() - origin_u, table[:, 3].max() - origin_v)
-  cell = f32(max(sized_by / splats, 1.0, extent * (1.0001 / buffer_size)))
-  # Rounded up to 8 steps per octave (m * 2^e, m in 1, 9/8, ..., 15/8).
-  exponent = np.floor(np.log2(cell))
-  cell = f32(np.ceil(cell / 2.0 ** exponent * 8.0 - 1e-6) / 8.0 * 2.0 ** exponent)
+  ids = (np.zeros(points.shape[0], np.int64) if object_ids is None
+         else np.asarray(object_ids, np.int64))
+  frames = {}  # object -> (origin_u, origin_v, cell)
+  for g in sorted({ids[b[0]] for b in boxes_in}):
+    table = np.array([b[1:] for b in boxes_in if ids[b[0]] == g], f32)
+    origin_u, origin_v = np.floor(table[:, 0].min()), np.floor(table[:, 2].min())
+    spans = np.maximum(table[:, 1] - table[:, 0], table[:, 3] - table[:, 2])
+    sized_by = min(spans.max(), f32(1.5) * spans.mean())  # at most the kernel's MEAN_SPANS x mean
+    extent = max(table[:, 1].max() - origin_u, table[:, 3].max() - origin_v)
+    cell = f32(max(sized_by / splats, 1.0, extent * (1.0001 / buffer_size)))
+    # Rounded up to 8 steps per octave (m * 2^e, m in 1, 9/8, ..., 15/8).
+    exponent = np.floor(np.log2(cell))
+    cell = f32(np.ceil(cell / 2.0 ** exponent * 8.0 - 1e-6) / 8.0 * 2.0 ** exponent)
+    frames[g] = (origin_u, origin_v, cell)
 
   def slab_entry(direction, lo, hi):
     """Ray parameter (camera depth) where origin + t * direction enters [lo, hi], or inf."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-      t0 = (lo - origin) / direction
-      t1 = (hi - origin) / direction
+    t0 = (lo - origin) / direction  # under the caller's errstate: a zero component is fine
+    t1 = (hi - origin) / direction
     t0 = np.where(np.isnan(t0), -np.inf, t0)
     t1 = np.where(np.isnan(t1), np.inf, t1)
     enter, leave = np.max(np.minimum(t0, t1)), np.min(np.maximum(t0, t1))
     return max(enter, 0.0) if leave >= max(enter, 0.0) else np.inf
 
-  samples = []  # (token, cell, depth)
-  for p, u0, u1, v0, v1 in boxes_in:
-    first_col = np.ceil((u0 - origin_u) / cell - 0.5)
-    first_row = np.ceil((v0 - origin_v) / cell - 0.5)
-    cols = int(np.floor((u1 - origin_u) / cell - 0.5) - first_col + 1)
-    rows = int(np.floor((v1 - origin_v) / cell - 0.5) - first_row + 1)
-    # A box wider than S cells keeps its S middle cells.
-    first_col += max(cols - splats, 0) // 2
-    first_row += max(rows - splats, 0) // 2
-    cols, rows = min(cols, splats), min(rows, splats)
-    for i in range(max(rows, 0)):
-      for j in range(max(cols, 0)):
-        col, row = first_col + j, first_row + i
-        u = origin_u + (col + 0.5) * cell
-        v = origin_v + (row + 0.5) * cell
-        direction = rotation @ np.array([(u - cx) / fx, (v - cy) / fy, 1.0], f32)
-        depth = slab_entry(direction, points[p] - half[p], points[p] + half[p])
-        if not np.isfinite(depth):
-          continue
-        if any(slab_entry(direction, lo, hi) < depth for lo, hi in boxes):
-          continue
-        samples.append((p, int(row * buffer_size + col), depth))
+  samples = []  # (token, (object, cell), depth, (u, v))
+  with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to a slab
+    for p, u0, u1, v0, v1 in boxes_in:
+      origin_u, origin_v, cell = frames[ids[p]]
+      first_col = np.ceil((u0 - origin_u) / cell - 0.5)
+      first_row = np.ceil((v0 - origin_v) / cell - 0.5)
+      cols = int(np.floor((u1 - origin_u) / cell - 0.5) - first_col + 1)
+      rows = int(np.floor((v1 - origin_v) / cell - 0.5) - first_row + 1)
+      # A box wider than S cells keeps its S middle cells.
+      first_col += max(cols - splats, 0) // 2
+      first_row += max(rows - splats, 0) // 2
+      cols, rows = min(cols, splats), min(rows, splats)
+      for i in range(max(rows, 0)):
+        for j in range(max(cols, 0)):
+          col, row = first_col + j, first_row + i
+          u = origin_u + (col + 0.5) * cell
+          v = origin_v + (row + 0.5) * cell
+          direction = rotation @ np.array([(u - cx) / fx, (v - cy) / fy, 1.0], f32)
+          depth = slab_entry(direction, points[p] - half[p], points[p] + half[p])
+          if not np.isfinite(depth):
+            continue
+          if any(slab_entry(direction, lo, hi) < depth for lo, hi in boxes):
+            continue
+          samples.append((p, (ids[p], int(row * buffer_size + col)), depth, (u, v)))
   nearest = {}
-  for _, c, depth in samples:
+  for _, c, depth, _ in samples:
     nearest[c] = min(nearest.get(c, np.inf), depth)
-  for p, c, depth in samples:
-    if depth <= nearest[c] * (1 + 1e-6):  # the kernel's tie tolerance
+  for p, c, depth, (u, v) in samples:
+    front = nearest[c]
+    for g, (origin_u, origin_v, cell) in frames.items():
+      col, row = np.floor((u - origin_u) / cell), np.floor((v - origin_v) / cell)
+      if g != ids[p] and 0 <= col < buffer_size and 0 <= row < buffer_size:
+        front = min(front, nearest.get((g, int(row * buffer_size + col)), np.inf))
+    if depth <= front * (1 + 1e-6):  # the kernel's tie tolerance
       visible[p] = True
   return visible
 
