@@ -263,10 +263,11 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
   reduced in the compacted token space: the gain is linear in the visibility,
   so each compact token gets its weight ``U / (|Q_i| * #counted objects)`` and
   the [N, O, Q] visibility is never built. Each object has its own depth
-  buffer per camera, at its own resolution, into which the other objects'
-  tokens are splatted too (``object_ids`` of
-  :func:`~matisse_jax.visible_tokens_batched`), so they occlude each other,
-  and the static boxes occlude them all; a static box is never gain.
+  buffer per camera, at its own resolution (``object_ids`` of
+  :func:`~matisse_jax.visible_tokens_batched`); a sample counts only when no
+  other object's buffer holds a nearer entry on its ray, so the objects
+  occlude each other, and the static boxes occlude them all; a static box is
+  never gain.
 
   Args:
     cameras: a :class:`~matisse_jax.Camera` with batch shape [N].
