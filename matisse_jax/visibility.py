@@ -664,8 +664,8 @@ def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
   The occupied tokens are compacted once and the one-camera kernel is vmapped
   over the cameras. With ``object_ids`` each object gets its own depth buffer
   per camera, laid over its own screen box at the resolution of its own
-  footprints, and every other object's tokens that overlap it are splatted
-  into it too, so objects occlude each other at every object's resolution;
+  footprints; a sample counts only when no other object's buffer holds a
+  nearer entry in the cell its ray crosses, so objects occlude each other;
   without, all points share one buffer. The static boxes occlude them all.
 
   Args:
