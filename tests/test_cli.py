@@ -92,6 +92,17 @@ def test_demo_with_the_torch_reference_generator(capsys):
   assert "selected [" in out
 
 
+def test_a_planner_registered_later_stays_out_of_the_demo_default(monkeypatch):
+  """The demo's default is the built-in compiled planners, whatever was registered since
+  (a registered name made every later `matisse demo` in the process exit 2)."""
+  from matisse_jax import planning  # noqa: PLC0415
+
+  monkeypatch.setitem(planning._REGISTRY, "test-later", planning.PLANNERS["random"])  # pylint: disable=protected-access
+  default = cli.build_parser().parse_args(["demo"]).planners.split(",")
+  assert "test-later" not in default and "matisse-g" in default
+  assert evaluation.parse_planners(",".join(default)) == default
+
+
 def test_bad_arguments_exit_with_usage(capsys):
   # The one run of ``python -m matisse_jax.cli`` as a process (its exit code).
   result = _matisse("demo", "--generator", "no-such-generator")

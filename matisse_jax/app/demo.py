@@ -32,7 +32,6 @@ import numpy as np
 from matisse_jax import sim
 from matisse_jax import planning
 from matisse_jax.app import evaluation
-from matisse_jax.episode import PLANNERS
 from matisse_jax.episode import observe_precomputed
 
 STAND_IN_NOTE = evaluation.STAND_IN
@@ -44,8 +43,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="YCB object name or mesh path of the single-object scene")
   parser.add_argument("--tabletop", type=int, default=0,
                       help="index of the tabletop development scene (0-11); -1 skips it")
-  parser.add_argument("--planners", default=",".join(PLANNERS),
-                      help="comma-separated planners (default: all)")
+  # The built-in compiled planners, fixed at import: a planner registered later (a user's,
+  # or a test's) is not one the demo knows.
+  compiled = [p for p in evaluation.EVALUATION_PLANNERS if p != evaluation.REFINED_PLANNER]
+  parser.add_argument("--planners", default=",".join(compiled),
+                      help="comma-separated planners (default: every compiled planner)")
   parser.add_argument("--budget", type=int, default=5, help="views per episode, the first included")
   parser.add_argument("--seed", type=int, default=0, help="picks the initial view")
   parser.add_argument("--out", default="matisse-out", help="output directory")
