@@ -99,12 +99,15 @@ def test_surrogate_gradient_matches_finite_differences(view_index, offset):
     values, gradients = jax.vmap(jax.value_and_grad(score))(points)
     gradient = np.asarray(gradients[0])
     assert gradient.dtype == np.float64
-    values = np.asarray(values[1:]).reshape(2, 2, 3)
+    here, values = float(values[0]), np.asarray(values[1:]).reshape(2, 2, 3)
     estimates = (values[:, 0] - values[:, 1]) / (2 * steps[:, None])  # [h, axis]
   # The buffer's cell layout is piecewise constant, so the surrogate is
   # piecewise smooth: a difference that straddles a jump shows as a
-  # disagreement of the two step sizes and is no test of the gradient.
+  # disagreement of the two step sizes and is no test of the gradient. A point
+  # on a jump itself (both sides equal, the point apart: central differences
+  # agree there) shows as a second difference far above its smooth h^2 size.
   assume(np.all(np.abs(estimates[0] - estimates[1]) <= 1e-6 + 1e-4 * np.abs(estimates[0])))
+  assume(np.all(np.abs(values[1, 0] + values[1, 1] - 2 * here) <= 1e-9))
   # float64 central differences at h = 1e-6 are accurate to ~1e-9 here.
   np.testing.assert_allclose(gradient, estimates[0], rtol=1e-4, atol=1e-7)
   assert np.any(np.abs(gradient) > 1e-5)  # not a trivially flat point
