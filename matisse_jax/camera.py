@@ -157,7 +157,7 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> jax.Array:
   return _look_at(*jnp.broadcast_arrays(eye, target, up))
 
 
-def _look_at(eye, target, up, normalize=None) -> jax.Array:
+def look_at_unchecked(eye, target, up, normalize=None) -> jax.Array:
   """:func:`look_at` without checks, on broadcast [..., 3] arrays of one dtype.
 
   ``normalize`` replaces the unit-vector map (refinement passes one whose
@@ -181,6 +181,9 @@ def _look_at(eye, target, up, normalize=None) -> jax.Array:
   top = jnp.concatenate([rotation, eye[..., None]], axis=-1)
   bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype), top.shape[:-2] + (1, 4))
   return jnp.concatenate([top, bottom], axis=-2)
+
+
+_look_at = jax.jit(look_at_unchecked, static_argnames=("normalize",))
 
 
 def project(camera: Camera, points: jax.Array) -> tuple[jax.Array, jax.Array]:

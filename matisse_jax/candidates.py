@@ -9,12 +9,15 @@ or too close to occupied geometry is not valid (:func:`valid_positions`).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
-from matisse_jax.camera import Camera, look_at, make_camera
+from matisse_jax import camera as camera_lib
+from matisse_jax.camera import Camera, make_camera
 
 # The golden angle pi * (3 - sqrt(5)) spreads successive azimuths evenly.
 _GOLDEN_ANGLE = float(np.pi * (3.0 - np.sqrt(5.0)))
@@ -61,6 +64,11 @@ def cube_grid_positions(*, center, size, per_axis: int) -> jax.Array:
   center = _vector3("center", center)
   size = _scalar("size", size)
   _checks.check_positive("size", size)
+  return _cube_grid(center, size, per_axis)
+
+
+@functools.partial(jax.jit, static_argnums=(2,))
+def _cube_grid(center, size, per_axis):
   if per_axis == 1:
     unit = jnp.zeros((1,), jnp.float32)
   else:
@@ -101,7 +109,11 @@ def spherical_cap_positions(*, center, radius, half_angle_deg, count: int,
     raise ValueError(f"half_angle_deg must lie in (0, 180], got {float(half_angle_deg)}")
   if _checks.is_concrete(axis) and not float(jnp.linalg.norm(axis)) > 0.0:
     raise ValueError("axis must be non-zero")
+  return _cap_positions(center, axis, radius, half_angle_deg, count)
 
+
+@functools.partial(jax.jit, static_argnums=(4,))
+def _cap_positions(center, axis, radius, half_angle_deg, count):
   pole = axis / jnp.maximum(jnp.linalg.norm(axis), 1e-30)
   # A helper axis far from the pole gives a well-conditioned tangent frame.
   helper = jnp.where(jnp.abs(pole[0]) < 0.9, jnp.array([1.0, 0.0, 0.0]),
@@ -149,12 +161,23 @@ def cameras_looking_at(positions, target, *, intrinsics, width: int, height: int
   if jnp.shape(target) not in ((3,), jnp.shape(positions)):
     raise ValueError(f"target must have shape (3,) or {jnp.shape(positions)}, "
                      f"got {jnp.shape(target)}")
+  up = jnp.asarray(up, jnp.float32)
+  if jnp.ndim(up) < 1 or jnp.shape(up)[-1] != 3:
+    raise ValueError(f"up must have shape [..., 3], got {jnp.shape(up)}")
+  _checks.check_finite("positions", positions)
+  _checks.check_finite("target", target)
+  _checks.check_finite("up", up)
+  poses = _poses_looking_at(positions, target, up)
+  return make_camera(intrinsics, poses, width=width, height=height)
+
+
+@jax.jit
+def _poses_looking_at(positions, target, up):
   positions = positions.astype(jnp.float32)
   target = jnp.broadcast_to(target.astype(jnp.float32), positions.shape)
   coincident = jnp.all(positions == target, axis=-1, keepdims=True)
   target = jnp.where(coincident, positions + jnp.array([1.0, 0.0, 0.0]), target)
-  poses = look_at(positions, target, up)
-  return make_camera(intrinsics, poses, width=width, height=height)
+  return camera_lib.look_at_unchecked(*jnp.broadcast_arrays(positions, target, up))
 
 
 def valid_positions(positions, points, occupied, *, token_size, min_distance) -> jax.Array:

@@ -430,6 +430,7 @@ def _accumulated(memory: EvidenceMemory, frames: jax.Array) -> jax.Array:
   return jnp.sum(jnp.where(hit, memory.evidence, 0), axis=-1)
 
 
+@jax.jit
 def _retained(memory: EvidenceMemory) -> jax.Array:
   """[..., Q] per-token sum of all filled slots (no checks)."""
   return jnp.sum(jnp.where(memory.filled, memory.evidence, 0), axis=-1)

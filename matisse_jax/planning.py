@@ -31,6 +31,10 @@ one means adding an entry with :func:`register_planner`.
 Everything here is pure and jit-able: no Python loops over tokens, candidates
 or branches, and no checks (the public entry points, e.g. ``run_episode``,
 check their inputs once). ``vmap`` over states, scenes or configurations.
+The exported functions are ``jax.jit``-compiled, so a loop of the user's own
+that calls them one by one dispatches one compiled program per call (with
+its static arguments, and the scene's and config's static fields, as keys)
+instead of one per array operation; inside a caller's ``jit`` they inline.
 """
 
 from __future__ import annotations
@@ -184,6 +188,7 @@ class PlannerState:
     return self.views >= 0
 
 
+@functools.partial(jax.jit, static_argnames=("memory_depth", "budget"))
 def init_state(scene: PlanningScene, *, memory_depth: int, budget: int,
                occupancy=None) -> PlannerState:
   """The state before any view: empty memories, every real object active.
@@ -215,6 +220,7 @@ def init_state(scene: PlanningScene, *, memory_depth: int, budget: int,
       updated=jnp.zeros((budget, num_objects), bool), max_occluders=jnp.int32(0))
 
 
+@jax.jit
 def update_active(active, deltas, updated, *, tau_occ, has_previous) -> jax.Array:
   """Occupancy-stability termination: freeze the objects that stopped changing.
 
@@ -236,6 +242,7 @@ def update_active(active, deltas, updated, *, tau_occ, has_previous) -> jax.Arra
   return active & ~(updated & stable)
 
 
+@jax.jit
 def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
             occluders=0, freezable=None) -> PlannerState:
   """The state after acquiring ``view``: memory, reconstruction, termination.
@@ -272,6 +279,7 @@ def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
                     occluders=occluders, freezable=freezable)
 
 
+@jax.jit
 def observe_views(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
                   occluders=0, freezable=None) -> PlannerState:
   """:func:`observe` for a generator that re-reads every view taken so far.
@@ -371,6 +379,7 @@ def evidential_token_uncertainty(state: PlannerState, config: PlannerConfig) -> 
   return evidential_uncertainty(voted_evidence(state, config), config.alpha)
 
 
+@functools.partial(jax.jit, static_argnames=("max_occupied",))
 def observed_tokens(state: PlannerState, scene: PlanningScene, *,
                     max_occupied: int | None = None) -> jax.Array:
   """[O, Q] bool tokens of the current reconstruction that an acquired view sees.
@@ -556,6 +565,11 @@ def _buffer_bound(scene, max_occupied: int | None) -> int:
   return scene.num_objects * scene.num_tokens if max_occupied is None else max_occupied
 
 
+def _static_items(options) -> tuple | None:
+  """Static options (a dict or its items) as a hashable, ordered tuple of items, or None."""
+  return None if options is None else tuple(sorted(dict(options).items()))
+
+
 def candidate_gains(state: PlannerState, scene: PlanningScene, config: PlannerConfig, *,
                     planner: str, max_occupied: int | None = None,
                     visibility=None) -> tuple[jax.Array, jax.Array]:
@@ -565,17 +579,25 @@ def candidate_gains(state: PlannerState, scene: PlanningScene, config: PlannerCo
   ``visibility``: optional static depth-buffer options (``buffer_size``,
   ``splats``; a dict or its items) for a gain that takes them (Matisse's).
   """
+  return _candidate_gains(state, scene, config, planner=planner, max_occupied=max_occupied,
+                          visibility=_static_items(visibility))
+
+
+@functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "visibility"))
+def _candidate_gains(state, scene, config, *, planner, max_occupied, visibility):
   return PLANNERS[planner].gains(state, scene, config,
                                  max_occupied=_buffer_bound(scene, max_occupied),
-                                 **dict(visibility or {}))
+                                 **dict(visibility or ()))
 
 
+@jax.jit
 def exploration(state: PlannerState, scene: PlanningScene, config: PlannerConfig) -> jax.Array:
   """[N] exploration factor ``w(c; S)`` of every candidate, given the poses taken."""
   return scoring._exploration_factor(scene.positions, state.poses, state.taken, lam=config.lam,
                                      ell=config.ell, metric=scene.metric, center=scene.target)
 
 
+@functools.partial(jax.jit, static_argnames=("planner", "max_occupied"))
 def candidate_scores(state: PlannerState, scene: PlanningScene, config: PlannerConfig, *,
                      planner: str,
                      max_occupied: int | None = None) -> tuple[jax.Array, jax.Array]:
@@ -638,6 +660,12 @@ def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig
   Returns:
     A :class:`ViewChoice`.
   """
+  return _select_view(state, scene, config, key, planner=planner, max_occupied=max_occupied,
+                      method=method, visibility=_static_items(visibility))
+
+
+@functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method", "visibility"))
+def _select_view(state, scene, config, key, *, planner, max_occupied, method, visibility):
   entry = PLANNERS[planner]
   allowed = allowed_candidates(state, scene)
   factor = exploration(state, scene, config)

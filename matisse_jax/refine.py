@@ -372,7 +372,7 @@ def _surrogate(position, intrinsics, target, token_centers, token_size, occupied
                depth_offset, pixel_temperature, max_occupied, buffer_size, splats):
   dtype = position.dtype
   # The floored norm keeps the surrogate's gradient finite everywhere.
-  pose = camera_lib._look_at(position, jnp.asarray(target, dtype),
+  pose = camera_lib.look_at_unchecked(position, jnp.asarray(target, dtype),
                              jnp.asarray((0.0, 0.0, 1.0), dtype), normalize=_normalize)
   camera = Camera(intrinsics=intrinsics.astype(dtype), world_from_camera=pose, width=width,
                   height=height)

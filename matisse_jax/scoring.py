@@ -140,6 +140,11 @@ def pose_distance(a, b, *, metric: str, center=None) -> jax.Array:
   b = _check_points("b", b)
   center = _check_metric(metric, center)
   _leading_shapes(a=a.shape[:-1], b=b.shape[:-1])
+  return _pose_distance(a, b, metric=metric, center=center)
+
+
+@functools.partial(jax.jit, static_argnames=("metric",))
+def _pose_distance(a, b, *, metric, center):
   if metric == "euclidean":
     return jnp.linalg.norm(a - b, axis=-1)
   return jnp.sqrt(_pose_distance_squared_and_angle(a, b, metric, center))
@@ -194,6 +199,7 @@ def exploration_factor(candidates, acquired, acquired_mask, *, lam, ell,
                              metric=metric, center=center)
 
 
+@functools.partial(jax.jit, static_argnames=("metric",))
 def _exploration_factor(candidates, acquired, acquired_mask, *, lam, ell, metric, center):
   """:func:`exploration_factor` without checks (for callers that checked once)."""
   lam, ell = jnp.asarray(lam), jnp.asarray(ell)
@@ -240,6 +246,7 @@ def greedy_select(scores, valid) -> jax.Array:
   return _greedy_select(scores, valid)
 
 
+@jax.jit
 def _greedy_select(scores, valid) -> jax.Array:
   """:func:`greedy_select` without checks (for callers that checked once)."""
   scores, valid = jnp.broadcast_arrays(scores, valid)

@@ -47,8 +47,12 @@ def evidential_uncertainty(accumulated, alpha) -> jax.Array:
   accumulated, alpha = _as_array(accumulated), _as_array(alpha)
   _check_alpha_evidence(accumulated, alpha)
   _check_broadcast(accumulated=accumulated, alpha=alpha)
-  accumulated = jnp.asarray(accumulated)
-  return alpha / (alpha + accumulated)
+  return _uncertainty(accumulated, alpha)
+
+
+@jax.jit
+def _uncertainty(accumulated, alpha):
+  return alpha / (alpha + jnp.asarray(accumulated))
 
 
 def token_information_gain(accumulated, candidate_evidence, alpha, dim) -> jax.Array:
@@ -79,9 +83,12 @@ def token_information_gain(accumulated, candidate_evidence, alpha, dim) -> jax.A
     _checks.check_positive("dim", dim)
   _check_broadcast(accumulated=accumulated, candidate_evidence=candidate_evidence,
                    alpha=alpha, dim=dim)
-  accumulated = jnp.asarray(accumulated)
-  candidate_evidence = jnp.asarray(candidate_evidence)
-  return 0.5 * dim * jnp.log1p(candidate_evidence / (alpha + accumulated))
+  return _token_information_gain(accumulated, candidate_evidence, alpha, dim)
+
+
+@jax.jit
+def _token_information_gain(accumulated, candidate_evidence, alpha, dim):
+  return 0.5 * dim * jnp.log1p(jnp.asarray(candidate_evidence) / (alpha + jnp.asarray(accumulated)))
 
 
 def view_information_gain(uncertainty, visible, occupied) -> jax.Array:
@@ -107,6 +114,10 @@ def view_information_gain(uncertainty, visible, occupied) -> jax.Array:
     if jnp.ndim(value) < 1:
       raise ValueError(f"{name} must have shape [..., Q], got {jnp.shape(value)}")
   _check_broadcast(uncertainty=uncertainty, visible=visible, occupied=occupied)
-  uncertainty = jnp.asarray(uncertainty)
+  return _view_information_gain(uncertainty, visible, occupied)
+
+
+@jax.jit
+def _view_information_gain(uncertainty, visible, occupied):
   mask = jnp.logical_and(visible, occupied)
-  return jnp.sum(jnp.where(mask, uncertainty, 0), axis=-1)
+  return jnp.sum(jnp.where(mask, jnp.asarray(uncertainty), 0), axis=-1)
