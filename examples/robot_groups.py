@@ -43,9 +43,13 @@ import jax.numpy as jnp
 import numpy as np
 
 import matisse_jax as mj
-from examples import robot_loop
 from matisse_jax import sim
 from matisse_jax.sim import robot as robot_setting
+
+try:  # python -m examples.robot_groups
+  from examples import robot_loop
+except ModuleNotFoundError:  # python examples/robot_groups.py: its folder is on the path
+  import robot_loop
 
 
 class BaseState(NamedTuple):

@@ -40,3 +40,11 @@ def test_no_torch_import_in_the_core_or_the_simulator():
   offenders = [str(path) for path in files
                if "import torch" in path.read_text() or "from torch" in path.read_text()]
   assert files and not offenders
+
+
+def test_the_version_is_written_in_one_place():
+  import importlib.metadata
+  import pathlib
+  pyproject = (pathlib.Path(matisse_jax.__file__).parents[1] / "pyproject.toml").read_text()
+  assert 'dynamic = ["version"]' in pyproject and '\nversion = "' not in pyproject
+  assert importlib.metadata.version("matisse_jax") == matisse_jax.__version__
