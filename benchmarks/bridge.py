@@ -158,8 +158,8 @@ def measure() -> list[dict]:
           jnp.float32(0.5), jnp.float32(0.3), None)
   static = dict(token_grid=TOKEN_GRID, token_size=CUBE_EDGE / TOKEN_GRID, metric="euclidean",
                 visibility=())
-  compile_s = time_compile(planner._score_step, *args, **static)
-  score_s = time_steady(planner._score_step, *args, **static, repeats=20)
+  compile_s = time_compile(planner.score_step, *args, **static)
+  score_s = time_steady(planner.score_step, *args, **static, repeats=20)
   records += [
       report("bridge.jax_memory_rebuild", memory_s, "s", **shape,
              note="memory_init + V memory_update + uncertainty + token pooling"),

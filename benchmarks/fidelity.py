@@ -42,7 +42,7 @@ from matisse_jax.app import evaluation
 from matisse_jax.app.report import paired_difference
 from matisse_jax.scene_arrays import initial_reconstruction
 from matisse_jax.sim import precompute
-from matisse_jax.sim.metrics import (METRIC_NAMES, _pairwise_nearest, metrics_per_view,
+from matisse_jax.sim.metrics import (METRIC_NAMES, pairwise_nearest, metrics_per_view,
                                      sample_cells, surface_cells)
 from matisse_jax.sim.scene import TABLETOP_DEV_SPECS, tabletop_scene
 from matisse_jax.sim.sweep import initial_view
@@ -92,7 +92,7 @@ def _keep_frozen_gains(state, scene, config, *, max_occupied):
 def _final_metrics(arrays, planner, config) -> list[dict]:
   starts = jnp.asarray([initial_view(arrays, s) for s in SEEDS], jnp.int32)
   keys = jnp.stack([jax.random.PRNGKey(s) for s in SEEDS])
-  result = evaluation._batched_episode(planner)(arrays, config, starts, keys)  # pylint: disable=protected-access
+  result = evaluation.batched_episode(planner)(arrays, config, starts, keys)
   rows = []
   for i in range(len(SEEDS)):
     per_view = metrics_per_view(arrays, result.views[i], updated=result.updated[i])
@@ -130,8 +130,8 @@ def _directed_chamfer_mm(arrays, occupancy) -> tuple[float, float]:
   ijk = jnp.stack([index // (grid * grid), (index // grid) % grid, index % grid], axis=-1)
   points = arrays.cube_origin[0] + (ijk.astype(jnp.float32) + 0.5) * arrays.cell_size[0]
   samples = arrays.samples[0]
-  to_truth, to_reconstruction = _pairwise_nearest(points, mask, samples,
-                                                  jnp.ones(samples.shape[0], bool), 1024)
+  to_truth, to_reconstruction = pairwise_nearest(points, mask, samples,
+                                                 jnp.ones(samples.shape[0], bool), 1024)
   forward = float(jnp.sum(jnp.where(mask, to_truth, 0.0)) / jnp.maximum(jnp.sum(mask), 1))
   backward = float(jnp.mean(to_reconstruction))
   return 500.0 * (forward + backward), 1000.0 * backward

@@ -68,7 +68,7 @@ F1_MEAN_FLAG, F1_MIN_FLAG = 0.97, 0.90
 def default_options(points, occupied, token_size) -> dict:
   """The (buffer_size, splats) the library's default call resolves to for these tokens."""
   # The default splats follow the compacted token count.
-  _, bound = visibility_lib._compaction(points, occupied, token_size, None)  # pylint: disable=protected-access
+  _, bound = visibility_lib.default_compaction(points, occupied, token_size, None)
   splats = visibility_lib.resolve_splats(None, bound or np.shape(points)[0])
   return dict(buffer_size=visibility_lib.DEFAULT_BUFFER_SIZE, splats=int(splats))
 

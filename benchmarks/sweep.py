@@ -126,12 +126,12 @@ def _statics(config):
 
 @functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))
 def _STEP(state, arrays, config, key, *, planner, max_occupied, method):
-  return episode_lib._step(state, arrays, config, key, planner=planner,
-                           max_occupied=max_occupied, method=method)
+  return episode_lib.episode_step(state, arrays, config, key, planner=planner,
+                                  max_occupied=max_occupied, method=method)
 
 
 
-_INIT = jax.jit(episode_lib._initial_state)
+_INIT = jax.jit(episode_lib.initial_state)
 
 
 def _step_loop(scenes, base, points, seed=0, *, eager=False):
@@ -140,7 +140,7 @@ def _step_loop(scenes, base, points, seed=0, *, eager=False):
   With ``eager``, (d): the same loop with every operation dispatched eagerly (no jit).
   """
   key = jax.random.PRNGKey(seed)
-  init, step = (episode_lib._initial_state, episode_lib._step) if eager else (_INIT, _STEP)
+  init, step = (episode_lib.initial_state, episode_lib.episode_step) if eager else (_INIT, _STEP)
   views = []
   with jax.disable_jit(eager):
     for point in points:
@@ -153,7 +153,7 @@ def _step_loop(scenes, base, points, seed=0, *, eager=False):
               jax.tree_util.tree_map(jnp.asarray, state), arrays, config, key,
               planner="matisse-g", max_occupied=arrays.num_objects * arrays.num_tokens,
               method="auto"))
-        result = episode_lib._result(jax.tree_util.tree_map(jnp.asarray, state))
+        result = episode_lib.episode_result(jax.tree_util.tree_map(jnp.asarray, state))
         block(episode_metrics(arrays, result))
         row.append(np.asarray(result.views))
       views.append(row)

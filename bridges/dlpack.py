@@ -55,7 +55,7 @@ import jax
 import jax.numpy as jnp
 import torch
 
-from matisse_jax import _checks
+from matisse_jax import checks
 
 ON_COPY = ("warn", "raise", "allow")
 DTYPE_POLICIES = ("raise", "cast")
@@ -184,7 +184,7 @@ def reset_transfer_stats() -> None:
 
 
 def _check_policy(on_copy: str) -> None:
-  _checks.check_choice("on_copy", on_copy, ON_COPY)
+  checks.check_choice("on_copy", on_copy, ON_COPY)
 
 
 def _implicit(reasons) -> list[str]:
@@ -281,8 +281,8 @@ def to_jax(tensor: torch.Tensor, *, on_copy: str = "warn", dtype_policy: str = "
     report)`` when ``return_report`` is True.
   """
   _check_policy(on_copy)
-  _checks.check_choice("dtype_policy", dtype_policy, DTYPE_POLICIES)
-  _checks.check_type("tensor", tensor, torch.Tensor)
+  checks.check_choice("dtype_policy", dtype_policy, DTYPE_POLICIES)
+  checks.check_type("tensor", tensor, torch.Tensor)
   if device is not None and not isinstance(device, jax.Device):
     raise ValueError(f"device must be a jax.Device or None, got {type(device).__name__}")
   source_dtype, source_device = str(tensor.dtype), str(tensor.device)
@@ -410,7 +410,7 @@ def to_torch(array: jax.Array, *, on_copy: str = "warn", copy: bool = False,
   _check_policy(on_copy)
   if isinstance(array, jax.core.Tracer):
     raise ValueError("array must be a concrete jax.Array, got a tracer (inside jit or vmap)")
-  _checks.check_type("array", array, jax.Array)
+  checks.check_type("array", array, jax.Array)
   if array.is_deleted():
     raise ValueError("array has been deleted (donated or freed)")
   if len(array.devices()) != 1:

@@ -20,7 +20,7 @@ import math
 
 import torch
 
-from matisse_jax import _checks
+from matisse_jax import checks
 
 MIN_RELATIVE_MASS = 1e-6  # Stream3D's floor on the relative mass
 
@@ -95,7 +95,7 @@ def patch_attention_statistics(logits: torch.Tensor, *, patch_start: int, patch_
   Returns:
     ``(mass, confidence)``: [V, Q] each, in [0, 1].
   """
-  _checks.check_type("logits", logits, torch.Tensor)
+  checks.check_type("logits", logits, torch.Tensor)
   if not logits.dtype.is_floating_point:
     raise ValueError(f"logits must be a floating-point tensor, got dtype {logits.dtype}")
   if logits.dim() not in (4, 5):

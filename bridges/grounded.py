@@ -53,7 +53,7 @@ from torch import nn
 
 from bridges.evidence import (differentiable_evidence, evidence_from_statistics,
                               mass_relative_evidence, patch_attention_statistics)
-from bridges.learned import (INPUT_CHANNELS, RAY_FREE, RAY_SURFACE, RAY_UNKNOWN, _Decoder,
+from bridges.learned import (INPUT_CHANNELS, RAY_FREE, RAY_SURFACE, RAY_UNKNOWN, Decoder,
                              cell_ray_states, load_generator, pixel_channels)
 from bridges.protocol import BatchOutput, GeneratorOutput, ViewBatch
 from bridges.reference import CrossAttention, patch_grid_features, token_centers
@@ -231,7 +231,7 @@ class GroundedGenerator(nn.Module):
     self.to_latent = nn.Linear(channels, latent_channels)
     self.top_channels = top_channels
     self.fuse = nn.Linear(channels * (2 if fusion == "mean-max" else 1), top_channels)
-    self.decoder = _Decoder(top_channels, decoder_channels, self.subcell ** 3)
+    self.decoder = Decoder(top_channels, decoder_channels, self.subcell ** 3)
     self.refine = nn.Sequential(nn.Conv3d(1 + _HULL_CHANNELS, 16, 1), nn.SiLU(),
                                 nn.Conv3d(16, 1, 1))
     self.register_buffer("centers", token_centers(token_grid), persistent=False)

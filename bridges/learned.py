@@ -165,7 +165,7 @@ def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
   return nn.Sequential(nn.Conv3d(cin, cout, 3, stride=stride, padding=1), nn.SiLU())
 
 
-class _Decoder(nn.Module):
+class Decoder(nn.Module):
   """[B, C, T, T, T] fused token features -> [B, (G/T)^3, T, T, T] sub-cell logits."""
 
   def __init__(self, channels: int, wide: int, subcells: int):
@@ -261,7 +261,7 @@ class LearnedGenerator(nn.Module):
     self.to_latent = nn.Linear(channels, latent_channels)
     self.top_channels = top_channels
     self.fuse = nn.Linear(2 * channels, top_channels)
-    self.decoder = _Decoder(top_channels, decoder_channels, self.subcell ** 3)
+    self.decoder = Decoder(top_channels, decoder_channels, self.subcell ** 3)
     self.register_buffer("centers", token_centers(token_grid), persistent=False)
     self.ray_features = ray_features
     if ray_features:

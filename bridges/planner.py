@@ -50,7 +50,7 @@ import numpy as np
 import torch
 
 import matisse_jax as mj
-from matisse_jax import _checks
+from matisse_jax import checks
 from matisse_jax import planning
 from matisse_jax.attention_evidence import mass_relative_evidence_jax
 from bridges.dlpack import to_jax, to_torch
@@ -172,7 +172,7 @@ def _loose_config(config, budget, memory_depth, loose) -> mj.PlannerConfig:
   """The PlannerConfig of the call; the loose float arguments are deprecated."""
   given = {name: value for name, value in loose.items() if value is not None}
   if config is not None:
-    _checks.check_type("config", config, mj.PlannerConfig)
+    checks.check_type("config", config, mj.PlannerConfig)
     if given or budget is not None or memory_depth is not None:
       raise ValueError("pass either config or the deprecated loose arguments "
                        f"({', '.join(sorted(given))}), not both")
@@ -360,15 +360,15 @@ def _check_plan_inputs(generator, render_view, cameras, cube_center, cube_edge, 
     raise ValueError("render_view must be callable")
   if not isinstance(cameras, mj.Camera) or len(cameras.batch_shape) != 1:
     raise ValueError("cameras must be a matisse_jax.Camera with batch shape [N]")
-  _checks.check_choice("evidence_backend", evidence_backend, EVIDENCE_BACKENDS)
+  checks.check_choice("evidence_backend", evidence_backend, EVIDENCE_BACKENDS)
   num_candidates = cameras.batch_shape[0]
   token_grid, grid_size = int(generator.token_grid), int(generator.grid_size)
   if token_grid < 1 or grid_size % token_grid:
     raise ValueError(f"generator.grid_size ({grid_size}) must be a multiple of "
                      f"generator.token_grid ({token_grid})")
   config = _loose_config(config, budget, memory_depth, loose)
-  _checks.check_choice("metric", metric, mj.scoring.METRICS)
-  first = _checks.check_static_int("first", first, minimum=0)
+  checks.check_choice("metric", metric, mj.scoring.METRICS)
+  first = checks.check_static_int("first", first, minimum=0)
   if first >= num_candidates:
     raise ValueError(f"first must index the {num_candidates} candidates, got {first}")
   cube_edge = float(cube_edge)
@@ -378,8 +378,8 @@ def _check_plan_inputs(generator, render_view, cameras, cube_center, cube_edge, 
   if cube_center.shape != (3,):
     raise ValueError(f"cube_center must have shape (3,), got {cube_center.shape}")
   valid = jnp.ones((num_candidates,), bool) if valid is None else jnp.asarray(valid)
-  _checks.check_bool("valid", valid)
-  _checks.check_shape("valid", valid, (num_candidates,))
+  checks.check_bool("valid", valid)
+  checks.check_shape("valid", valid, (num_candidates,))
   device = _generator_device(generator) if device is None else torch.device(device)
   centers = world_token_centers(cube_center=cube_center, cube_edge=cube_edge,
                                 token_grid=token_grid)
@@ -436,7 +436,7 @@ def _generate(generator, selected, rendered, canonical: _CanonicalCameras, scene
 
 def _check_planner(planner, key, given_scene, built_scene, visibility):
   """The scene to score (the given one, checked against the built one) and the key."""
-  _checks.check_choice("planner", planner, tuple(mj.PLANNERS))
+  checks.check_choice("planner", planner, tuple(mj.PLANNERS))
   entry = mj.PLANNERS[planner]
   if visibility and entry.gains is not planning.evidential_gains:
     raise ValueError(f"visibility options apply to Matisse's gain only, not to {planner!r}")

@@ -34,7 +34,7 @@ from collections.abc import Callable
 import torch
 
 from bridges.evidence import evidence_from_statistics, token_patch_statistics
-from matisse_jax import _checks
+from matisse_jax import checks
 
 # Stream3D's settings for SAM3D's SS stage.
 DEFAULT_BLOCK = 9
@@ -63,7 +63,7 @@ def find_cross_attention(model: torch.nn.Module, *, block: int = DEFAULT_BLOCK,
   Raises:
     ValueError: when no such module exists, naming what is missing.
   """
-  _checks.check_type("model", model, torch.nn.Module)
+  checks.check_type("model", model, torch.nn.Module)
   if isinstance(block, bool) or not isinstance(block, int):
     raise ValueError(f"block must be a Python int, got {type(block).__name__}")
   backbone = None

@@ -115,21 +115,21 @@ def observe_precomputed(state: planning.PlannerState, arrays: SceneArrays, view,
                           freezable=freezable)
 
 
-def _result(state: planning.PlannerState) -> EpisodeResult:
+def episode_result(state: planning.PlannerState) -> EpisodeResult:
   return EpisodeResult(views=state.views, num_views=state.step, deltas=state.deltas,
                        active=state.active, updated=state.updated, acquired=state.acquired,
                        carved=state.occupancy, memory=state.memory,
                        max_occluders=state.max_occluders)
 
 
-def _initial_state(arrays: SceneArrays, config: PlannerConfig, initial_view):
+def initial_state(arrays: SceneArrays, config: PlannerConfig, initial_view):
   """The state after acquiring the initial view (step 1)."""
   state = planning.init_state(arrays, memory_depth=config.memory_depth, budget=config.budget)
   return observe_precomputed(state, arrays, initial_view, tau_occ=config.tau_occ)
 
 
-def _step(state, arrays: SceneArrays, config: PlannerConfig, key, *, planner, max_occupied,
-          method):
+def episode_step(state, arrays: SceneArrays, config: PlannerConfig, key, *, planner,
+                 max_occupied, method):
   choice = planning.select_view(state, arrays, config, key, planner=planner,
                                 max_occupied=max_occupied, method=method)
   return observe_precomputed(state, arrays, choice.view, tau_occ=config.tau_occ,
@@ -139,12 +139,12 @@ def _step(state, arrays: SceneArrays, config: PlannerConfig, key, *, planner, ma
 @functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))
 def _run_episode(arrays: SceneArrays, config: PlannerConfig, initial_view, key, *,
                  planner: str, max_occupied: int, method: str) -> EpisodeResult:
-  state = _initial_state(arrays, config, initial_view)
-  body = functools.partial(_step, arrays=arrays, config=config, key=key, planner=planner,
+  state = initial_state(arrays, config, initial_view)
+  body = functools.partial(episode_step, arrays=arrays, config=config, key=key, planner=planner,
                            max_occupied=max_occupied, method=method)
   state, _ = jax.lax.scan(lambda s, _: (body(s), None), state, None,
                           length=config.budget - 1)
-  return _result(state)
+  return episode_result(state)
 
 
 def default_max_occupied(arrays) -> int:

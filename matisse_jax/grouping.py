@@ -241,7 +241,7 @@ def _run_grouped_episode(arrays, config, object_groups, candidate_groups, initia
                  occluders=choice.occluders), None
 
   carry, _ = jax.lax.scan(step, carry, None, length=budget - 1)
-  return GroupedEpisodeResult(episode_lib._result(carry.state), carry.view_groups)
+  return GroupedEpisodeResult(episode_lib.episode_result(carry.state), carry.view_groups)
 
 
 def _check_groups(name: str, groups, size: int, num_objects: int) -> jax.Array:

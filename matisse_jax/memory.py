@@ -143,7 +143,7 @@ def memory_update(memory: EvidenceMemory, evidence, frames) -> EvidenceMemory:
     raise ValueError(f"frames must be >= 0, got {np.asarray(frames)}")
   evidence = jnp.asarray(evidence, memory.evidence.dtype)
   frames = jnp.asarray(frames, jnp.int32)
-  return _update(memory, evidence, frames)
+  return memory_update_unchecked(memory, evidence, frames)
 
 
 # Views inserted by one unrolled block of the update kernel. A batch with more
@@ -230,7 +230,8 @@ def _insert_views(score, frame, keys, frames):
 
 
 @jax.jit
-def _update(memory: EvidenceMemory, evidence: jax.Array, frames: jax.Array) -> EvidenceMemory:
+def memory_update_unchecked(memory: EvidenceMemory, evidence: jax.Array,
+                            frames: jax.Array) -> EvidenceMemory:
   """The update kernel: the V views are inserted into the slots one by one.
 
   Inserting the views one after the other, keeping the D best after each,
@@ -318,7 +319,7 @@ def memory_vote(memory: EvidenceMemory, k: int, *, num_frames: int | None = None
       frames = np.asarray(memory.frames)
       if np.any((frames != EvidenceMemory.EMPTY) & ((frames < 0) | (frames >= num_frames))):
         raise ValueError(f"memory frames must lie in [0, num_frames={num_frames})")
-  return _vote(memory, k, num_frames)
+  return memory_vote_unchecked(memory, k, num_frames)
 
 
 # Up to this many selected frames, pick them by k masked reductions rather than
@@ -327,7 +328,7 @@ _MAX_K_BY_SELECTION = 16
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
-def _vote(memory: EvidenceMemory, k: int, num_frames: int | None) -> jax.Array:
+def memory_vote_unchecked(memory: EvidenceMemory, k: int, num_frames: int | None) -> jax.Array:
   frames = memory.frames.reshape(-1).astype(jnp.int32)  # [n], n = Q * D
   scores = memory.evidence.reshape(-1)
   filled = frames != EvidenceMemory.EMPTY
@@ -418,11 +419,11 @@ def accumulated_evidence(memory: EvidenceMemory, frames=None) -> jax.Array:
     raise ValueError(f"frames must have shape [..., S], got {jnp.shape(frames)}")
   if _checks.is_concrete(frames) and np.any(np.asarray(frames) < EvidenceMemory.EMPTY):
     raise ValueError(f"frames must be >= 0 or EMPTY (-1), got {np.asarray(frames)}")
-  return _accumulated(memory, jnp.asarray(frames, jnp.int32))
+  return accumulated_evidence_unchecked(memory, jnp.asarray(frames, jnp.int32))
 
 
 @jax.jit
-def _accumulated(memory: EvidenceMemory, frames: jax.Array) -> jax.Array:
+def accumulated_evidence_unchecked(memory: EvidenceMemory, frames: jax.Array) -> jax.Array:
   selected = frames[..., None, None, :]  # [..., 1, 1, S]
   hit = jnp.any((memory.frames[..., None] == selected) & (selected != EvidenceMemory.EMPTY),
                 axis=-1)  # [..., Q, D]

@@ -80,10 +80,10 @@ def token_occupancy(cells, *, grid_size: int, token_grid: int) -> jax.Array:
     raise ValueError(f"grid_size ({grid_size}) must be a multiple of token_grid ({token_grid})")
   if cells.ndim < 1 or cells.shape[-1] != grid_size ** 3:
     raise ValueError(f"cells must have shape [..., {grid_size ** 3}], got {cells.shape}")
-  return _token_occupancy(cells, grid_size=grid_size, token_grid=token_grid)
+  return token_occupancy_unchecked(cells, grid_size=grid_size, token_grid=token_grid)
 
 
-def _token_occupancy(cells, *, grid_size: int, token_grid: int) -> jax.Array:
+def token_occupancy_unchecked(cells, *, grid_size: int, token_grid: int) -> jax.Array:
   """:func:`token_occupancy` without checks (for callers that checked once)."""
   pool = grid_size // token_grid
   batch = cells.shape[:-1]

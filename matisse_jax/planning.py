@@ -56,10 +56,10 @@ from matisse_jax import visibility as visibility_lib
 from matisse_jax.camera import Camera
 from matisse_jax.config import PlannerConfig
 from matisse_jax.memory import EvidenceMemory
-from matisse_jax.memory import _update as _memory_update
 from matisse_jax.memory import memory_init
-from matisse_jax.memory import _accumulated as accumulated_unchecked
-from matisse_jax.memory import _vote as memory_vote_unchecked
+from matisse_jax.memory import accumulated_evidence_unchecked
+from matisse_jax.memory import memory_update_unchecked
+from matisse_jax.memory import memory_vote_unchecked
 from matisse_jax.uncertainty import evidential_uncertainty
 from matisse_jax.visibility import exposed_tokens
 
@@ -238,7 +238,7 @@ def update_active(active, deltas, updated, *, tau_occ, has_previous) -> jax.Arra
   Returns:
     [O] bool objects still active.
   """
-  stable = termination._stable_change(deltas, tau_occ=tau_occ, has_previous=has_previous)
+  stable = termination.stable_change_unchecked(deltas, tau_occ=tau_occ, has_previous=has_previous)
   return active & ~(updated & stable)
 
 
@@ -273,8 +273,8 @@ def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
   """
   evidence = jnp.asarray(evidence, state.memory.evidence.dtype)
   index = jnp.reshape(jnp.maximum(jnp.asarray(view, jnp.int32), 0), (1,))
-  memory = jax.vmap(_memory_update, in_axes=(0, 0, None))(state.memory, evidence[:, None, :],
-                                                          index)
+  update = jax.vmap(memory_update_unchecked, in_axes=(0, 0, None))
+  memory = update(state.memory, evidence[:, None, :], index)
   return _take_view(state, view, memory, occupancy, pose=pose, tau_occ=tau_occ,
                     occluders=occluders, freezable=freezable)
 
@@ -311,7 +311,7 @@ def observe_views(state: PlannerState, view, evidence, occupancy, *, pose, tau_o
   frames = jnp.where(jnp.arange(state.budget) <= state.step, frames, -1)
   empty = memory_init(num_tokens, depth, state.memory.evidence.dtype)
   evidence = jnp.asarray(evidence, state.memory.evidence.dtype)
-  memory = jax.vmap(lambda rows: _memory_update(empty, rows, frames))(evidence)
+  memory = jax.vmap(lambda rows: memory_update_unchecked(empty, rows, frames))(evidence)
   return _take_view(state, view, memory, occupancy, pose=pose, tau_occ=tau_occ,
                     occluders=occluders, freezable=freezable)
 
@@ -329,8 +329,8 @@ def _take_view(state: PlannerState, view, new_memory: EvidenceMemory, occupancy,
       new_memory, state.memory)
   occupancy = jnp.where(update[:, None], occupancy, state.occupancy)
   has_previous = state.step > 0
-  delta = jnp.where(update & has_previous,
-                    termination._occupancy_change(state.occupancy, occupancy, batch_dims=1), 0.0)
+  change = termination.occupancy_change_unchecked(state.occupancy, occupancy, batch_dims=1)
+  delta = jnp.where(update & has_previous, change, 0.0)
   testable = update if freezable is None else update & jnp.asarray(freezable, bool)
   active = update_active(state.active, delta, testable, tau_occ=tau_occ,
                          has_previous=has_previous)
@@ -356,8 +356,8 @@ def _take_view(state: PlannerState, view, new_memory: EvidenceMemory, occupancy,
 
 def token_occupancy(state: PlannerState, scene: PlanningScene) -> jax.Array:
   """[O, Q] bool token occupancy of the state's reconstruction (max-pool of the cells)."""
-  return occupancy_lib._token_occupancy(state.occupancy, grid_size=scene.grid_size,
-                                        token_grid=scene.token_grid)
+  return occupancy_lib.token_occupancy_unchecked(state.occupancy, grid_size=scene.grid_size,
+                                                 token_grid=scene.token_grid)
 
 
 def voted_evidence(state: PlannerState, config: PlannerConfig) -> jax.Array:
@@ -371,7 +371,7 @@ def voted_evidence(state: PlannerState, config: PlannerConfig) -> jax.Array:
   num_frames = state.acquired.shape[0]
   votes = jax.vmap(lambda memory: memory_vote_unchecked(memory, config.num_selected,
                                                         num_frames))(state.memory)
-  return accumulated_unchecked(state.memory, votes)
+  return accumulated_evidence_unchecked(state.memory, votes)
 
 
 def evidential_token_uncertainty(state: PlannerState, config: PlannerConfig) -> jax.Array:
@@ -593,8 +593,9 @@ def _candidate_gains(state, scene, config, *, planner, max_occupied, visibility)
 @jax.jit
 def exploration(state: PlannerState, scene: PlanningScene, config: PlannerConfig) -> jax.Array:
   """[N] exploration factor ``w(c; S)`` of every candidate, given the poses taken."""
-  return scoring._exploration_factor(scene.positions, state.poses, state.taken, lam=config.lam,
-                                     ell=config.ell, metric=scene.metric, center=scene.target)
+  return scoring.exploration_factor_unchecked(scene.positions, state.poses, state.taken,
+                                              lam=config.lam, ell=config.ell, metric=scene.metric,
+                                              center=scene.target)
 
 
 @functools.partial(jax.jit, static_argnames=("planner", "max_occupied"))
@@ -686,5 +687,5 @@ def _select_view(state, scene, config, key, *, planner, max_occupied, method, vi
     scores = gains * factor
     return ViewChoice(view, scores[jnp.maximum(view, 0)], occluders, gains, factor, scores)
   scores = gains * factor if entry.explore else gains
-  view = scoring._greedy_select(scores, allowed)
+  view = scoring.greedy_select_unchecked(scores, allowed)
   return ViewChoice(view, scores[jnp.maximum(view, 0)], occluders, gains, factor, scores)

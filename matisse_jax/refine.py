@@ -437,7 +437,7 @@ def surrogate_gain(position, arrays: SceneArrays, occupied, uncertainty, active,
   Returns:
     [] the surrogate score (dtype of ``position``).
   """
-  visibility._warn_footprint_scale(footprint_scale)  # pylint: disable=protected-access
+  visibility.warn_footprint_scale(footprint_scale)
   position = jnp.asarray(position)
   _checks.check_floating("position", position)
   _checks.check_shape("position", position, (3,))

@@ -101,7 +101,7 @@ def _pose_distance_squared_and_angle(a, b, metric, center):
   return angle * angle
 
 
-def _check_metric(metric, center):
+def check_metric(metric, center):
   _checks.check_choice("metric", metric, METRICS)
   if metric == "angular":
     if center is None:
@@ -138,7 +138,7 @@ def pose_distance(a, b, *, metric: str, center=None) -> jax.Array:
   """
   a = _check_points("a", a)
   b = _check_points("b", b)
-  center = _check_metric(metric, center)
+  center = check_metric(metric, center)
   _leading_shapes(a=a.shape[:-1], b=b.shape[:-1])
   return _pose_distance(a, b, metric=metric, center=center)
 
@@ -190,17 +190,17 @@ def exploration_factor(candidates, acquired, acquired_mask, *, lam, ell,
     [N] factors in the dtype of ``candidates``.
   """
   candidates, acquired, acquired_mask = check_poses(candidates, acquired, acquired_mask)
-  center = _check_metric(metric, center)
+  center = check_metric(metric, center)
   lam = _checks.check_real_scalar("lam", lam)
   ell = _checks.check_real_scalar("ell", ell)
   _checks.check_lam(lam)
   _checks.check_positive("ell", ell)
-  return _exploration_factor(candidates, acquired, acquired_mask, lam=lam, ell=ell,
-                             metric=metric, center=center)
+  return exploration_factor_unchecked(candidates, acquired, acquired_mask, lam=lam, ell=ell,
+                                      metric=metric, center=center)
 
 
 @functools.partial(jax.jit, static_argnames=("metric",))
-def _exploration_factor(candidates, acquired, acquired_mask, *, lam, ell, metric, center):
+def exploration_factor_unchecked(candidates, acquired, acquired_mask, *, lam, ell, metric, center):
   """:func:`exploration_factor` without checks (for callers that checked once)."""
   lam, ell = jnp.asarray(lam), jnp.asarray(ell)
   dtype = jnp.promote_types(candidates.dtype, acquired.dtype)
@@ -243,11 +243,11 @@ def greedy_select(scores, valid) -> jax.Array:
   if scores.shape[-1] == 0:
     raise ValueError("scores must hold at least one candidate, got an empty candidate set")
   _leading_shapes(scores=scores.shape[:-1], valid=valid.shape[:-1])
-  return _greedy_select(scores, valid)
+  return greedy_select_unchecked(scores, valid)
 
 
 @jax.jit
-def _greedy_select(scores, valid) -> jax.Array:
+def greedy_select_unchecked(scores, valid) -> jax.Array:
   """:func:`greedy_select` without checks (for callers that checked once)."""
   scores, valid = jnp.broadcast_arrays(scores, valid)
   key = jnp.where(valid & ~jnp.isnan(scores), scores, -jnp.inf)
@@ -313,7 +313,7 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
   :func:`~matisse_jax.surrogate_gain` (soft depth and frustum tests) instead;
   :func:`~matisse_jax.refine_view` does it.
   """
-  visibility._warn_footprint_scale(footprint_scale)  # pylint: disable=protected-access
+  visibility.warn_footprint_scale(footprint_scale)
   # The default compaction reads the inputs as given (a NumPy array closed
   # over by a jitted function is concrete, its jnp conversion is not).
   raw = (token_centers, occupied, occluders, token_size)
@@ -348,7 +348,7 @@ def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_
     raw_buffer = np.asarray(raw_occupied, bool)
     if raw_occluders is not None:
       raw_buffer = raw_buffer & np.asarray(raw_occluders, bool)
-    compacted, bound = visibility._compaction(  # pylint: disable=protected-access
+    compacted, bound = visibility.default_compaction(
         np.asarray(raw_centers).reshape(-1, 3), raw_buffer.reshape(-1),
         np.broadcast_to(np.reshape(np.asarray(raw_size, np.float32), (-1, 1)),
                         (num_objects, num_tokens)).reshape(-1), None)

@@ -56,7 +56,7 @@ import numpy as np
 from jax import lax
 
 from matisse_jax import _checks
-from matisse_jax.scoring import _check_metric, check_poses, exploration_factor
+from matisse_jax.scoring import check_metric, check_poses, exploration_factor
 
 METHODS = ("auto", "exhaustive", "exact", "beam")
 # N^L up to which "auto" enumerates every branch (N = 38 at L = 4); beyond it
@@ -601,7 +601,7 @@ def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horiz
       raise ValueError("gains must be finite (no NaN or inf) on valid candidates")
     if np.any(chosen < 0):
       raise ValueError("gains must be >= 0 on valid candidates")
-  center = _check_metric(metric, center)
+  center = check_metric(metric, center)
   if metric == "euclidean":
     center = None
   gamma = _checks.check_real_scalar("gamma", gamma)

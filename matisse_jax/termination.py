@@ -45,10 +45,10 @@ def occupancy_change(previous, current, *, batch_dims: int = 0) -> jax.Array:
     [*batch] float32 change (a scalar by default).
   """
   previous, current, batch_dims = _check_grids(previous, current, batch_dims)
-  return _occupancy_change(previous, current, batch_dims=batch_dims)
+  return occupancy_change_unchecked(previous, current, batch_dims=batch_dims)
 
 
-def _occupancy_change(previous, current, *, batch_dims: int) -> jax.Array:
+def occupancy_change_unchecked(previous, current, *, batch_dims: int) -> jax.Array:
   """:func:`occupancy_change` without checks (for callers that checked once)."""
   axes = tuple(range(batch_dims, previous.ndim))
   changed = jnp.sum(previous ^ current, axis=axes, dtype=jnp.int32)
@@ -87,10 +87,10 @@ def is_stable(previous, current, *, tau_occ, has_previous, batch_dims: int = 0) 
     raise ValueError(f"has_previous must be a scalar or have shape {batch}, got "
                      f"{has_previous.shape}")
   change = occupancy_change(previous, current, batch_dims=batch_dims)
-  return _stable_change(change, tau_occ=tau_occ, has_previous=has_previous)
+  return stable_change_unchecked(change, tau_occ=tau_occ, has_previous=has_previous)
 
 
-def _stable_change(change, *, tau_occ, has_previous) -> jax.Array:
+def stable_change_unchecked(change, *, tau_occ, has_previous) -> jax.Array:
   """The stability rule on a measured change, unchecked: ``has_previous and change <
   tau_occ`` (also :func:`matisse_jax.update_active`'s, so the rule has one home)."""
   return has_previous & (change < jnp.asarray(tau_occ).astype(jnp.float32))

@@ -540,7 +540,7 @@ def occluding_boxes(boxes, positions, points, token_size) -> np.ndarray:
   return boxes[keep].astype(np.float32)
 
 
-def _compaction(points, occupied, token_size, max_occupied):
+def default_compaction(points, occupied, token_size, max_occupied):
   """The default compaction: ``(occupied, bound)`` for the depth buffer.
 
   With an explicit ``max_occupied`` nothing changes. Otherwise, on concrete
@@ -641,12 +641,12 @@ def _checked_inputs(points, occupied, token_size, occluder_boxes, max_occupied, 
   boxes = check_occluder_boxes(occluder_boxes)
   # The compaction reads the inputs as given: a NumPy array closed over by a
   # jitted function is concrete, its jnp conversion inside the trace is not.
-  in_buffer, bound = _compaction(points, occupied, token_size, max_occupied)
+  in_buffer, bound = default_compaction(points, occupied, token_size, max_occupied)
   splats = resolve_splats(splats, bound or checked_points.shape[0])
   return checked_points, in_buffer, boxes, bound, splats
 
 
-def _warn_footprint_scale(footprint_scale):
+def warn_footprint_scale(footprint_scale):
   if footprint_scale is not None:
     warnings.warn("footprint_scale is deprecated and ignored: the footprints are exact ray "
                   "tests now (it is removed in the next release)", DeprecationWarning,
@@ -699,7 +699,7 @@ def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
   Returns:
     [N, P] bool visibility (and ``overflow`` with ``return_overflow``).
   """
-  _warn_footprint_scale(footprint_scale)
+  warn_footprint_scale(footprint_scale)
   check_camera(cameras, 1)
   points, in_buffer, boxes, bound, splats = _checked_inputs(
       points, occupied, token_size, occluder_boxes, max_occupied, buffer_size, splats)
@@ -728,12 +728,12 @@ def visible_tokens(camera: Camera, points, occupied, *, token_size, occluder_box
     buffer sample.
   """
   if isinstance(camera, Camera) and len(camera.batch_shape) == 1:
-    _warn_footprint_scale(footprint_scale)
+    warn_footprint_scale(footprint_scale)
     return visible_tokens_batched(camera, points, occupied, token_size=token_size,
                                   occluder_boxes=occluder_boxes, object_ids=object_ids,
                                   max_occupied=max_occupied, buffer_size=buffer_size,
                                   splats=splats)
-  _warn_footprint_scale(footprint_scale)
+  warn_footprint_scale(footprint_scale)
   check_camera(camera, 0)
   points, in_buffer, boxes, bound, splats = _checked_inputs(
       points, occupied, token_size, occluder_boxes, max_occupied, buffer_size, splats)

@@ -88,7 +88,7 @@ def scene_config(arrays: SceneArrays, **overrides) -> PlannerConfig:
 
 
 @functools.lru_cache(maxsize=None)
-def _batched_episode(planner: str) -> Callable:
+def batched_episode(planner: str) -> Callable:
   """A jitted episode vmapped over (initial view, key), one per planner."""
   def episode(arrays, config, start, key):
     return run_episode(arrays, config, initial_view=start, planner=planner, key=key)
@@ -144,7 +144,7 @@ def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
     return [_refined_run(scene, arrays, config, seed) for seed in seeds]
   starts = jnp.asarray([initial_view(arrays, s) for s in seeds], jnp.int32)
   keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-  fn = _batched_episode(planner)
+  fn = batched_episode(planner)
   result, compile_s, steady = _timed_call(fn, arrays, config, starts, keys)
   steps = max(len(seeds) * (config.budget - 1), 1)
   runs = []

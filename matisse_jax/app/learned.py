@@ -36,7 +36,7 @@ from matisse_jax.memory import memory_init, memory_update
 from matisse_jax.sim.generator_views import view_renderer as sim_view_renderer
 from matisse_jax.sim.batch import stack_scenes
 from matisse_jax.sim.metrics import DEFAULT_CHUNK, DEFAULT_MAX_POINTS, METRIC_NAMES
-from matisse_jax.sim.metrics import _reconstruction_metrics, reconstruction_metrics
+from matisse_jax.sim.metrics import reconstruction_metrics_unchecked, reconstruction_metrics
 from matisse_jax.sim.precompute import precompute
 from matisse_jax.sim.scene import Scene
 from matisse_jax.sim.sweep import initial_view
@@ -276,7 +276,7 @@ def _metrics_program(max_points: int):
   """Metrics of one episode's views [B, O, G^3] on a stacked scene (one compile per shape)."""
   def one(stacked, scene_index, occupancy, acquired):
     arrays = jax.tree_util.tree_map(lambda x: x[scene_index], stacked)
-    metrics = _reconstruction_metrics(arrays, occupancy, acquired, max_points, DEFAULT_CHUNK)
+    metrics = reconstruction_metrics_unchecked(arrays, occupancy, acquired, max_points, DEFAULT_CHUNK)
     return {name: jnp.nanmean(getattr(metrics, name)) for name in METRIC_NAMES}
 
   return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))

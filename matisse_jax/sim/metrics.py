@@ -115,7 +115,7 @@ def chamfer_distance(a, b, *, a_mask=None, b_mask=None, chunk: int = DEFAULT_CHU
   return _chamfer(a, a_mask, b, b_mask, chunk)
 
 
-def _pairwise_nearest(a, a_mask, b, b_mask, chunk):
+def pairwise_nearest(a, a_mask, b, b_mask, chunk):
   """Both directed nearest distances from one pass over the [M, P] distances.
 
   Returns:
@@ -148,7 +148,7 @@ def _pairwise_nearest(a, a_mask, b, b_mask, chunk):
 def _chamfer(a, a_mask, b, b_mask, chunk):
   if a.shape[0] == 0 or b.shape[0] == 0:
     return jnp.float32(jnp.inf)
-  to_b, to_a = _pairwise_nearest(a, a_mask, b, b_mask, chunk)
+  to_b, to_a = pairwise_nearest(a, a_mask, b, b_mask, chunk)
 
   def directed(distance, mask):
     count = jnp.sum(mask)
@@ -313,11 +313,11 @@ def reconstruction_metrics(arrays, carved, acquired, *, max_points: int = DEFAUL
   _checks.check_shape("acquired", acquired, (arrays.num_candidates,))
   max_points = _checks.check_static_int("max_points", max_points, minimum=1)
   chunk = _checks.check_static_int("chunk", chunk, minimum=1)
-  return _reconstruction_metrics(arrays, carved, acquired, max_points, chunk)
+  return reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, chunk)
 
 
 @functools.partial(jax.jit, static_argnums=(3, 4))
-def _reconstruction_metrics(arrays, carved, acquired, max_points, chunk):
+def reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, chunk):
   grid = arrays.grid_size
   surface = surface_cells(carved.reshape(-1, grid, grid, grid)).reshape(carved.shape)
 

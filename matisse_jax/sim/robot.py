@@ -97,7 +97,7 @@ def _furniture(count, rng, tables, interior):
       extent = np.array([rng.uniform(0.4, 1.0), rng.uniform(0.4, 1.0)])
       center = rng.uniform(interior[0, :2] + extent / 2, interior[1, :2] - extent / 2)
       lo, hi = center - extent / 2, center + extent / 2
-      if all(scene_lib._footprints_clear(lo, hi, [p], gap) for p, gap in zip(placed, clearance)):
+      if all(scene_lib.footprints_clear(lo, hi, [p], gap) for p, gap in zip(placed, clearance)):
         placed.append(np.array([lo, hi]))
         clearance.append(0.4)
         boxes.append([[*lo, 0.0], [*hi, rng.uniform(0.4, 2.0)]])
@@ -169,8 +169,8 @@ def robot_scene(names=ROBOT_OBJECTS, *, seed: int = 0, tables: int = 3,
   Returns:
     A :class:`RobotScene`.
   """
-  seed = scene_lib._check_common(seed, min_distance, grid_size, token_grid)
-  names = scene_lib._names(names)
+  seed = scene_lib.check_scene_arguments(seed, min_distance, grid_size, token_grid)
+  names = scene_lib.check_names(names)
   tables = _checks.check_static_int("tables", tables, minimum=1)
   per_ring = _checks.check_static_int("per_ring", per_ring, minimum=1)
   _checks.check_static_int("furniture", furniture, minimum=0)
@@ -191,16 +191,16 @@ def robot_scene(names=ROBOT_OBJECTS, *, seed: int = 0, tables: int = 3,
   rng = np.random.default_rng(seed)
   size = np.array(scene_lib.ROOM_SIZE)
   interior = np.array([[-size[0] / 2, -size[1] / 2, 0.0], [size[0] / 2, size[1] / 2, size[2]]])
-  boxes = scene_lib._room_boxes(size, scene_lib.WALL_THICKNESS)
+  boxes = scene_lib.room_boxes(size, scene_lib.WALL_THICKNESS)
 
-  loaded = [scene_lib._as_mesh(name) for name in names]
+  loaded = [scene_lib.as_mesh(name) for name in names]
   runs = np.array_split(np.arange(len(loaded)), tables)
   table_centers = _table_centers(tables, rng, table_distance)
   meshes, table_of_object, table_boxes = [None] * len(loaded), np.zeros(len(loaded), np.int32), []
   for k, (run, center) in enumerate(zip(runs, table_centers)):
-    upright = [scene_lib._upright(loaded[i][0], rng.uniform(0.0, 2 * np.pi)) for i in run]
-    halves = [scene_lib._cube_edge(m) / 2 for m in upright]
-    layout = scene_lib._place_squares(halves, rng, 0.02)
+    upright = [scene_lib.stand_upright(loaded[i][0], rng.uniform(0.0, 2 * np.pi)) for i in run]
+    halves = [scene_lib.cube_edge(m) / 2 for m in upright]
+    layout = scene_lib.place_squares(halves, rng, 0.02)
     layout -= (layout.min(axis=0) + layout.max(axis=0)) / 2
     for i, mesh, offset, half in zip(run, upright, layout, halves):
       mesh.apply_translation([center[0] + offset[0], center[1] + offset[1], TABLE_HEIGHT])
@@ -210,8 +210,8 @@ def robot_scene(names=ROBOT_OBJECTS, *, seed: int = 0, tables: int = 3,
   furniture_boxes = _furniture(furniture, rng, table_boxes, interior)
   boxes += [t.tolist() for t in table_boxes] + furniture_boxes
   footprints = np.array([np.asarray(b)[:, :2] for b in [*table_boxes, *furniture_boxes]])
-  objects = tuple(scene_lib._resting_cube(m, TABLE_HEIGHT, grid_size=grid_size,
-                                          token_grid=token_grid) for m in meshes)
+  objects = tuple(scene_lib.resting_cube(m, TABLE_HEIGHT, grid_size=grid_size,
+                                         token_grid=token_grid) for m in meshes)
 
   cube_centers = np.stack([np.asarray(obj.center, np.float64) for obj in objects])
   object_groups = np.asarray(group_objects(jnp.asarray(cube_centers, jnp.float32),
@@ -232,10 +232,10 @@ def robot_scene(names=ROBOT_OBJECTS, *, seed: int = 0, tables: int = 3,
   positions = np.concatenate(positions).astype(np.float32)
   targets = np.concatenate(targets).astype(np.float32)
   static_boxes = np.array(boxes, np.float64)
-  valid = (scene_lib._validity(positions, objects, static_boxes, interior, min_distance)
+  valid = (scene_lib.candidate_validity(positions, objects, static_boxes, interior, min_distance)
            & base_clear(positions, footprints, base_radius))
-  cameras = scene_lib._cameras(positions, targets, width=width, height=height,
-                               fov_x_deg=fov_x_deg)
+  cameras = scene_lib.cameras_at(positions, targets, width=width, height=height,
+                                 fov_x_deg=fov_x_deg)
   scene = scene_lib.Scene(
       setting=SETTING, object_names=tuple(name for _, name in loaded), meshes=tuple(meshes),
       objects=objects, static_boxes=static_boxes, bounds=interior, positions=positions,

@@ -215,7 +215,7 @@ def _load_cached(name_or_path: str) -> trimesh.Trimesh:
   return load_mesh(name_or_path)
 
 
-def _as_mesh(mesh) -> tuple[trimesh.Trimesh, str]:
+def as_mesh(mesh) -> tuple[trimesh.Trimesh, str]:
   """A fresh cleaned copy of a YCB name, a path or a Trimesh, and its name."""
   if isinstance(mesh, trimesh.Trimesh):
     return clean_mesh(mesh, name="mesh"), "mesh"
@@ -227,7 +227,7 @@ def _as_mesh(mesh) -> tuple[trimesh.Trimesh, str]:
   return _load_cached(mesh).copy(), mesh
 
 
-def _names(names) -> list:
+def check_names(names) -> list:
   if isinstance(names, (str, os.PathLike, trimesh.Trimesh)) or not isinstance(names, Sequence):
     raise ValueError("names must be a sequence of YCB object names or mesh paths, "
                      f"got {type(names).__name__}")
@@ -236,7 +236,7 @@ def _names(names) -> list:
   return list(names)
 
 
-def _upright(mesh: trimesh.Trimesh, yaw: float) -> trimesh.Trimesh:
+def stand_upright(mesh: trimesh.Trimesh, yaw: float) -> trimesh.Trimesh:
   """``mesh`` turned by ``yaw`` about the vertical, xy-centred, resting on z = 0."""
   mesh = mesh.copy()
   mesh.apply_transform(trimesh.transformations.rotation_matrix(yaw, (0.0, 0.0, 1.0)))
@@ -245,16 +245,16 @@ def _upright(mesh: trimesh.Trimesh, yaw: float) -> trimesh.Trimesh:
   return mesh
 
 
-def _cube_edge(mesh: trimesh.Trimesh) -> float:
+def cube_edge(mesh: trimesh.Trimesh) -> float:
   return float(np.max(mesh.extents)) * (1.0 + CUBE_MARGIN)
 
 
-def _resting_cube(mesh: trimesh.Trimesh, support_z: float, *, grid_size: int,
-                  token_grid: int) -> VoxelizedObject:
+def resting_cube(mesh: trimesh.Trimesh, support_z: float, *, grid_size: int,
+                 token_grid: int) -> VoxelizedObject:
   """The canonical cube of a mesh resting on ``z = support_z``: its bottom face is that plane."""
   lo, hi = mesh.bounds
   center = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2,
-                     support_z + _cube_edge(mesh) / 2])
+                     support_z + cube_edge(mesh) / 2])
   return voxelize(mesh, grid_size=grid_size, token_grid=token_grid, margin=CUBE_MARGIN,
                   center=center, method="surface")
 
@@ -270,7 +270,7 @@ def _box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
   return np.linalg.norm(excess, axis=-1)
 
 
-def _validity(positions, objects, static_boxes, bounds, min_distance) -> np.ndarray:
+def candidate_validity(positions, objects, static_boxes, bounds, min_distance) -> np.ndarray:
   positions = np.asarray(positions, np.float64)
   ok = np.ones(len(positions), bool)
   if bounds is not None:
@@ -289,14 +289,14 @@ def _validity(positions, objects, static_boxes, bounds, min_distance) -> np.ndar
   return ok & np.asarray(clear)
 
 
-def _cameras(positions, target, *, width, height, fov_x_deg) -> Camera:
+def cameras_at(positions, target, *, width, height, fov_x_deg) -> Camera:
   intrinsics = pinhole_intrinsics(width, height, fov_x_deg=fov_x_deg)
   return cameras_looking_at(jnp.asarray(positions, jnp.float32),
                             jnp.asarray(target, jnp.float32), intrinsics=intrinsics,
                             width=width, height=height)
 
 
-def _check_common(seed, min_distance, grid_size, token_grid):
+def check_scene_arguments(seed, min_distance, grid_size, token_grid):
   seed = _checks.check_static_int("seed", seed, minimum=0)
   _checks.check_static_int("grid_size", grid_size, minimum=8)
   _checks.check_static_int("token_grid", token_grid, minimum=1)
@@ -333,22 +333,22 @@ def object_scene(mesh, *, width: int = 256, height: int = 256,
   Returns:
     A :class:`Scene` with ``setting == "object"``.
   """
-  seed = _check_common(seed, min_distance, grid_size, token_grid)
-  mesh, name = _as_mesh(mesh)
+  seed = check_scene_arguments(seed, min_distance, grid_size, token_grid)
+  mesh, name = as_mesh(mesh)
   obj = voxelize(mesh, grid_size=grid_size, token_grid=token_grid, margin=CUBE_MARGIN,
                  method="surface")
   target = np.asarray(obj.center, np.float32)
   positions = np.asarray(cube_grid_positions(center=target, size=cube_size, per_axis=per_axis))
   static_boxes = np.zeros((0, 2, 3))
-  valid = _validity(positions, [obj], static_boxes, None, min_distance)
-  cameras = _cameras(positions, target, width=width, height=height, fov_x_deg=fov_x_deg)
+  valid = candidate_validity(positions, [obj], static_boxes, None, min_distance)
+  cameras = cameras_at(positions, target, width=width, height=height, fov_x_deg=fov_x_deg)
   return Scene(setting="object", object_names=(name,), meshes=(mesh,), objects=(obj,),
                static_boxes=static_boxes, bounds=None, positions=positions, cameras=cameras,
                valid=valid, target=target, metric="euclidean", ell=float(ell),
                min_distance=float(min_distance), seed=seed)
 
 
-def _place_squares(halves: Sequence[float], rng: np.random.Generator, gap: float) -> np.ndarray:
+def place_squares(halves: Sequence[float], rng: np.random.Generator, gap: float) -> np.ndarray:
   """Seeded non-overlapping placement of axis-aligned squares (half sizes) in the plane.
 
   Each square is placed uniformly in a disc around the origin that grows
@@ -408,21 +408,21 @@ def tabletop_scene(names, *, seed: int, count: int = 30, half_angle_deg: float =
   Returns:
     A :class:`Scene` with ``setting == "tabletop"``.
   """
-  seed = _check_common(seed, min_distance, grid_size, token_grid)
-  names = _names(names)
+  seed = check_scene_arguments(seed, min_distance, grid_size, token_grid)
+  names = check_names(names)
   _checks.check_static_int("count", count, minimum=1)
   if not gap >= 0 or not table_margin > 0:
     raise ValueError(f"gap must be >= 0 and table_margin > 0, got {gap} and {table_margin}")
   rng = np.random.default_rng(seed)
-  loaded = [_as_mesh(name) for name in names]
-  upright = [_upright(mesh, rng.uniform(0.0, 2 * np.pi)) for mesh, _ in loaded]
-  halves = [_cube_edge(mesh) / 2 for mesh in upright]
-  centers = _place_squares(halves, rng, gap)
+  loaded = [as_mesh(name) for name in names]
+  upright = [stand_upright(mesh, rng.uniform(0.0, 2 * np.pi)) for mesh, _ in loaded]
+  halves = [cube_edge(mesh) / 2 for mesh in upright]
+  centers = place_squares(halves, rng, gap)
   meshes = []
   for mesh, center in zip(upright, centers):
     mesh.apply_translation([center[0], center[1], 0.0])
     meshes.append(mesh)
-  objects = tuple(_resting_cube(m, 0.0, grid_size=grid_size, token_grid=token_grid)
+  objects = tuple(resting_cube(m, 0.0, grid_size=grid_size, token_grid=token_grid)
                   for m in meshes)
   lo = np.min([m.bounds[0] for m in meshes], axis=0)
   hi = np.max([m.bounds[1] for m in meshes], axis=0)
@@ -437,8 +437,8 @@ def tabletop_scene(names, *, seed: int, count: int = 30, half_angle_deg: float =
   positions = np.asarray(spherical_cap_positions(center=target, radius=radius,
                                                  half_angle_deg=half_angle_deg, count=count))
   static_boxes = table[None]
-  valid = _validity(positions, objects, static_boxes, None, min_distance)
-  cameras = _cameras(positions, target, width=width, height=height, fov_x_deg=fov_x_deg)
+  valid = candidate_validity(positions, objects, static_boxes, None, min_distance)
+  cameras = cameras_at(positions, target, width=width, height=height, fov_x_deg=fov_x_deg)
   return Scene(setting="tabletop", object_names=tuple(name for _, name in loaded),
                meshes=tuple(meshes), objects=objects, static_boxes=static_boxes, bounds=None,
                positions=positions, cameras=cameras, valid=valid, target=target,
@@ -460,7 +460,7 @@ def tabletop_dev_scenes(**options) -> list[Scene]:
   return [tabletop_scene(names, seed=seed, **options) for names, seed in TABLETOP_DEV_SPECS]
 
 
-def _room_boxes(size, thickness):
+def room_boxes(size, thickness):
   """Floor, ceiling and four walls around the interior ``[-x/2, x/2] x [-y/2, y/2] x [0, z]``."""
   hx, hy, hz = size[0] / 2, size[1] / 2, size[2]
   t = thickness
@@ -474,7 +474,7 @@ def _room_boxes(size, thickness):
   ]
 
 
-def _footprints_clear(lo, hi, placed, gap):
+def footprints_clear(lo, hi, placed, gap):
   return all(np.any(lo >= other[1] + gap) or np.any(hi <= other[0] - gap) for other in placed)
 
 
@@ -509,13 +509,13 @@ def room_scene(name, *, seed: int, per_axis: int = 8, cube_size: float = 6.0,
   Returns:
     A :class:`Scene` with ``setting == "room"``.
   """
-  seed = _check_common(seed, min_distance, grid_size, token_grid)
+  seed = check_scene_arguments(seed, min_distance, grid_size, token_grid)
   _checks.check_static_int("furniture", furniture, minimum=0)
   rng = np.random.default_rng(seed)
-  mesh, object_name = _as_mesh(name)
+  mesh, object_name = as_mesh(name)
   size = np.array(ROOM_SIZE)
   interior = np.array([[-size[0] / 2, -size[1] / 2, 0.0], [size[0] / 2, size[1] / 2, size[2]]])
-  boxes = _room_boxes(size, WALL_THICKNESS)
+  boxes = room_boxes(size, WALL_THICKNESS)
 
   top = np.array([rng.uniform(0.8, 1.2), rng.uniform(0.6, 0.8)])
   if rng.uniform() < 0.5:
@@ -531,25 +531,25 @@ def room_scene(name, *, seed: int, per_axis: int = 8, cube_size: float = 6.0,
       extent = np.array([rng.uniform(0.4, 1.2), rng.uniform(0.4, 1.2)])
       center = rng.uniform(interior[0, :2] + extent / 2, interior[1, :2] - extent / 2)
       lo, hi = center - extent / 2, center + extent / 2
-      if _footprints_clear(lo, hi, placed, 0.4):
+      if footprints_clear(lo, hi, placed, 0.4):
         placed.append(np.array([lo, hi]))
         boxes.append([[*lo, 0.0], [*hi, rng.uniform(0.4, 2.0)]])
         break
 
-  obj_mesh = _upright(mesh, rng.uniform(0.0, 2 * np.pi))
-  half = _cube_edge(obj_mesh) / 2
+  obj_mesh = stand_upright(mesh, rng.uniform(0.0, 2 * np.pi))
+  half = cube_edge(obj_mesh) / 2
   free = np.maximum(top / 2 - half, 0.0)
   offset = rng.uniform(-free, free)
   obj_mesh.apply_translation([table_center[0] + offset[0], table_center[1] + offset[1],
                               table_height])
-  obj = _resting_cube(obj_mesh, table_height, grid_size=grid_size, token_grid=token_grid)
+  obj = resting_cube(obj_mesh, table_height, grid_size=grid_size, token_grid=token_grid)
   target = np.asarray(obj.center, np.float32)
   grid_center = np.array([0.0, 0.0, size[2] / 2], np.float32)
   positions = np.asarray(cube_grid_positions(center=grid_center, size=cube_size,
                                              per_axis=per_axis))
   static_boxes = np.array(boxes, np.float64)
-  valid = _validity(positions, [obj], static_boxes, interior, min_distance)
-  cameras = _cameras(positions, target, width=width, height=height, fov_x_deg=fov_x_deg)
+  valid = candidate_validity(positions, [obj], static_boxes, interior, min_distance)
+  cameras = cameras_at(positions, target, width=width, height=height, fov_x_deg=fov_x_deg)
   return Scene(setting="room", object_names=(object_name,), meshes=(obj_mesh,), objects=(obj,),
                static_boxes=static_boxes, bounds=interior, positions=positions,
                cameras=cameras, valid=valid, target=target, metric="euclidean",

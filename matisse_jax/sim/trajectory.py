@@ -85,8 +85,8 @@ def trajectory_scene(mesh, *, num_frames: int = DEFAULT_NUM_FRAMES,
                                elevation_deg=elevation_deg)
   intrinsics = base.cameras.intrinsics[0]
   fov_x_deg = float(np.rad2deg(2 * np.arctan(0.5 * base.width / float(intrinsics[0, 0]))))
-  cameras = scene_lib._cameras(positions, base.target, width=base.width, height=base.height,
-                               fov_x_deg=fov_x_deg)
-  valid = scene_lib._validity(positions, base.objects, base.static_boxes, base.bounds,
-                              base.min_distance)
+  cameras = scene_lib.cameras_at(positions, base.target, width=base.width, height=base.height,
+                                 fov_x_deg=fov_x_deg)
+  valid = scene_lib.candidate_validity(positions, base.objects, base.static_boxes, base.bounds,
+                                       base.min_distance)
   return dataclasses.replace(base, positions=positions, cameras=cameras, valid=valid)
