@@ -40,7 +40,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -51,6 +50,7 @@ import torch
 
 import matisse_jax as mj
 from matisse_jax import checks
+from matisse_jax import deprecation
 from matisse_jax import planning
 from matisse_jax.attention_evidence import mass_relative_evidence_jax
 from bridges.dlpack import to_jax, to_torch
@@ -178,8 +178,8 @@ def _loose_config(config, budget, memory_depth, loose) -> mj.PlannerConfig:
                        f"({', '.join(sorted(given))}), not both")
     return config
   if given:
-    warnings.warn(f"plan_with_generator({', '.join(sorted(given))}=...) is deprecated: pass "
-                  "config=matisse_jax.planner_config(...)", DeprecationWarning, stacklevel=3)
+    deprecation.warn(f"plan_with_generator({', '.join(sorted(given))}=...)",
+                     "pass config=matisse_jax.planner_config(...)", stacklevel=3)
   options = dict(budget=5 if budget is None else budget,
                  memory_depth=5 if memory_depth is None else memory_depth)
   return mj.planner_config(**given, **options)

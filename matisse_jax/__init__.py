@@ -18,6 +18,7 @@ Layers on top (each imports only the ones below it):
   DLPack.
 """
 
+from matisse_jax import deprecation
 from matisse_jax.camera import Camera
 from matisse_jax.camera import look_at
 from matisse_jax.camera import make_camera
@@ -104,15 +105,7 @@ _MOVED = {
 }
 
 
-def __getattr__(name):
-  if name in _MOVED:
-    import importlib  # pylint: disable=import-outside-toplevel
-    import warnings  # pylint: disable=import-outside-toplevel
-    warnings.warn(f"matisse_jax.{name} moved to {_MOVED[name]} (also exported from "
-                  f"matisse_jax.sim); the alias goes away in the next release",
-                  DeprecationWarning, stacklevel=2)
-    return getattr(importlib.import_module(_MOVED[name]), name)
-  raise AttributeError(f"module 'matisse_jax' has no attribute {name!r}")
+__getattr__ = deprecation.moved_names("matisse_jax", _MOVED)
 
 
 __all__ = (

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import warnings
 
 import jax
 import jax.numpy as jnp
 
 from matisse_jax import _checks
+from matisse_jax import deprecation
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -116,9 +116,8 @@ def _warn_scene_options(options: dict) -> None:
   if unknown:
     raise TypeError(f"planner_config() got unexpected keyword arguments {unknown}")
   if options:
-    warnings.warn(f"planner_config({', '.join(sorted(options))}=...) is deprecated and ignored: "
-                  "the grid sizes and the pose metric are the scene's", DeprecationWarning,
-                  stacklevel=3)
+    deprecation.warn(f"planner_config({', '.join(sorted(options))}=...)",
+                     "ignored, the grid sizes and the pose metric are the scene's", stacklevel=3)
 
 
 def check_scalar_config(config) -> None:

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
+from matisse_jax import deprecation
 
 
 @functools.partial(jax.tree_util.register_dataclass)
@@ -442,8 +442,8 @@ def total_evidence(memory: EvidenceMemory) -> jax.Array:
 
   Removed in the next release.
   """
-  warnings.warn("matisse_jax.total_evidence(memory) is deprecated: use "
-                "matisse_jax.accumulated_evidence(memory)", DeprecationWarning, stacklevel=2)
+  deprecation.warn("matisse_jax.total_evidence(memory)",
+                   "use matisse_jax.accumulated_evidence(memory)")
   return accumulated_evidence(memory)
 
 

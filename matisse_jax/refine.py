@@ -59,13 +59,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
+from matisse_jax import deprecation
 from matisse_jax import camera as camera_lib
 from matisse_jax import planning
 from matisse_jax import visibility
@@ -282,8 +282,7 @@ def _normalize(v):
 
 def look_at_pose(eye, target, up=(0.0, 0.0, 1.0)) -> jax.Array:
   """Deprecated alias of :func:`~matisse_jax.look_at` (removed in the next release)."""
-  warnings.warn("matisse_jax.refine.look_at_pose is deprecated: use matisse_jax.look_at",
-                DeprecationWarning, stacklevel=2)
+  deprecation.warn("matisse_jax.refine.look_at_pose", "use matisse_jax.look_at")
   return camera_lib.look_at(eye, target, up)
 
 
@@ -644,9 +643,8 @@ def refine_view(scene, *positional, start=None, state=None, occupied=None, uncer
     if len(positional) != 6 or state is not None:
       raise ValueError("refine_view takes the scene positionally and the rest by keyword "
                        "(state=... or occupied=..., uncertainty=..., ...), and start=...")
-    warnings.warn("refine_view(scene, occupied, uncertainty, active, acquired, acquired_mask, "
-                  "start) is deprecated: pass state= (or the arrays by keyword) and start=",
-                  DeprecationWarning, stacklevel=2)
+    deprecation.warn("refine_view(scene, occupied, uncertainty, active, acquired, "
+                     "acquired_mask, start)", "pass state= (or the arrays by keyword) and start=")
     occupied, uncertainty, active, acquired, acquired_mask, start = positional
   if state is not None:
     _checks.check_type("state", state, PlannerState)

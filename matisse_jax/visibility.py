@@ -66,13 +66,13 @@ from __future__ import annotations
 
 import functools
 import typing
-import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
+from matisse_jax import deprecation
 from matisse_jax.camera import Camera
 
 DEFAULT_BUFFER_SIZE = 64
@@ -648,9 +648,8 @@ def _checked_inputs(points, occupied, token_size, occluder_boxes, max_occupied, 
 
 def warn_footprint_scale(footprint_scale):
   if footprint_scale is not None:
-    warnings.warn("footprint_scale is deprecated and ignored: the footprints are exact ray "
-                  "tests now (it is removed in the next release)", DeprecationWarning,
-                  stacklevel=3)
+    deprecation.warn("footprint_scale", "ignored, the footprints are exact ray tests now",
+                     stacklevel=3)
 
 
 def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,

@@ -48,3 +48,43 @@ def test_the_version_is_written_in_one_place():
   pyproject = (pathlib.Path(matisse_jax.__file__).parents[1] / "pyproject.toml").read_text()
   assert 'dynamic = ["version"]' in pyproject and '\nversion = "' not in pyproject
   assert importlib.metadata.version("matisse_jax") == matisse_jax.__version__
+
+
+def test_every_deprecation_goes_through_the_one_helper():
+  import pathlib
+  root = pathlib.Path(matisse_jax.__file__).parents[1]
+  helper = root / "matisse_jax" / "deprecation.py"
+  files = [p for package in ("matisse_jax", "bridges") for p in (root / package).rglob("*.py")]
+  import ast
+  offenders = [str(p.relative_to(root)) for p in files if p != helper
+               for node in ast.walk(ast.parse(p.read_text()))
+               if isinstance(node, ast.Name) and node.id == "DeprecationWarning"]
+  assert not offenders
+
+
+def test_the_deprecation_helper_names_the_replacement_and_the_callers_line():
+  import warnings
+  from matisse_jax import deprecation
+
+  def old_function():
+    deprecation.warn("old_function()", "use new_function()")
+
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    old_function()
+    line = inspect.currentframe().f_lineno - 1
+  assert len(caught) == 1 and caught[0].category is DeprecationWarning
+  assert str(caught[0].message) == (
+      "old_function() is deprecated: use new_function() (removed in the next release)")
+  assert caught[0].filename == __file__ and caught[0].lineno == line
+  getattr_ = deprecation.moved_names("pkg", {"pi": "math"})
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    assert abs(getattr_("pi") - 3.14159) < 1e-5
+  assert "pkg.pi is deprecated: import it from math" in str(caught[0].message)
+  try:
+    getattr_("tau")
+  except AttributeError as error:
+    assert "'pkg' has no attribute 'tau'" in str(error)
+  else:
+    raise AssertionError("an unknown name must raise AttributeError")
