@@ -7,6 +7,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from matisse_jax import _checks
 
@@ -94,7 +95,8 @@ def pinhole_intrinsics(width: int, height: int, *, fov_x_deg: float) -> jax.Arra
       dtype=jnp.float32)
 
 
-def make_camera(intrinsics, world_from_camera, *, width: int, height: int) -> Camera:
+def make_camera(intrinsics: ArrayLike, world_from_camera: ArrayLike, *, width: int,
+                height: int) -> Camera:
   """Builds a (possibly batched) :class:`Camera`, checking its inputs.
 
   Args:
@@ -126,7 +128,7 @@ def make_camera(intrinsics, world_from_camera, *, width: int, height: int) -> Ca
                 width=width, height=height)
 
 
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> jax.Array:
+def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> jax.Array:
   """Camera-to-world pose [..., 4, 4] at ``eye`` looking at ``target``.
 
   OpenCV axes: z points from ``eye`` to ``target``, x to the right, y down

@@ -13,6 +13,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 import numpy as np
 
 from matisse_jax import _checks
@@ -41,7 +42,7 @@ def _scalar(name: str, value) -> jax.Array:
   return value
 
 
-def cube_grid_positions(*, center, size, per_axis: int) -> jax.Array:
+def cube_grid_positions(*, center: ArrayLike, size: ArrayLike, per_axis: int) -> jax.Array:
   """A Cartesian grid of positions filling an axis-aligned cube.
 
   The grid includes the cube's faces: along each axis the offsets from
@@ -77,8 +78,8 @@ def _cube_grid(center, size, per_axis):
   return center + size * offsets.reshape(-1, 3)
 
 
-def spherical_cap_positions(*, center, radius, half_angle_deg, count: int,
-                            axis=(0.0, 0.0, 1.0)) -> jax.Array:
+def spherical_cap_positions(*, center: ArrayLike, radius: ArrayLike, half_angle_deg: ArrayLike,
+                            count: int, axis: ArrayLike = (0.0, 0.0, 1.0)) -> jax.Array:
   """Equal-area points on a spherical cap around ``axis``.
 
   By Archimedes' theorem the area of a sphere zone is proportional to its
@@ -133,8 +134,8 @@ def _cap_positions(center, axis, radius, half_angle_deg, count):
   return center + radius * direction
 
 
-def cameras_looking_at(positions, target, *, intrinsics, width: int, height: int,
-                       up=(0.0, 0.0, 1.0)) -> Camera:
+def cameras_looking_at(positions: ArrayLike, target: ArrayLike, *, intrinsics: ArrayLike,
+                       width: int, height: int, up: ArrayLike = (0.0, 0.0, 1.0)) -> Camera:
   """A batch of cameras at ``positions``, each looking at ``target``.
 
   A position that coincides with its target has no defined viewing direction;
@@ -180,7 +181,8 @@ def _poses_looking_at(positions, target, up):
   return camera_lib.look_at_unchecked(*jnp.broadcast_arrays(positions, target, up))
 
 
-def valid_positions(positions, points, occupied, *, token_size, min_distance) -> jax.Array:
+def valid_positions(positions: ArrayLike, points: ArrayLike, occupied: ArrayLike, *,
+                    token_size: ArrayLike, min_distance: ArrayLike) -> jax.Array:
   """Which positions keep clear of every occupied token cube.
 
   Each occupied point ``p`` stands for the closed axis-aligned cube of edge

@@ -7,6 +7,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from matisse_jax import _checks
 from matisse_jax import deprecation
@@ -66,11 +67,11 @@ DEFAULT_TAU_OCC = 0.1
 
 def planner_config(
     *,
-    alpha=1.0,
-    lam=DEFAULT_LAM,
-    ell=0.5,
-    gamma=0.9,
-    tau_occ=DEFAULT_TAU_OCC,
+    alpha: ArrayLike = 1.0,
+    lam: ArrayLike = DEFAULT_LAM,
+    ell: ArrayLike = 0.5,
+    gamma: ArrayLike = 0.9,
+    tau_occ: ArrayLike = DEFAULT_TAU_OCC,
     memory_depth: int = 5,
     num_selected: int = 8,
     horizon: int = 4,

@@ -51,6 +51,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from matisse_jax import _checks
 from matisse_jax import planning
@@ -173,8 +174,8 @@ def check_view_index(name: str, view, arrays) -> jax.Array:
   return view.astype(jnp.int32)
 
 
-def run_episode(arrays: SceneArrays, config: PlannerConfig, *, initial_view, planner: str,
-                key=None, max_occupied: int | None = None,
+def run_episode(arrays: SceneArrays, config: PlannerConfig, *, initial_view: ArrayLike,
+                planner: str, key: jax.Array | None = None, max_occupied: int | None = None,
                 method: str = "auto") -> EpisodeResult:
   """Plays one active-reconstruction episode in one compiled call.
 

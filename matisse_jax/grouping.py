@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 import numpy as np
 
 from matisse_jax import _checks
@@ -48,7 +49,8 @@ UNGROUPED = -1
 """The group id of padded objects (and of candidates that belong to no group)."""
 
 
-def group_objects(centers, mask=None, *, radius=DEFAULT_GROUP_RADIUS) -> jax.Array:
+def group_objects(centers: ArrayLike, mask: ArrayLike | None = None, *,
+                  radius: ArrayLike = DEFAULT_GROUP_RADIUS) -> jax.Array:
   """The paper's greedy, order-dependent grouping of objects by their centres.
 
   The first pending object (in index order) starts group 0; every later
@@ -115,7 +117,7 @@ def group_sizes(object_groups) -> jax.Array:
   return jnp.sum(object_groups[None, :] == ids[:, None], axis=1).astype(jnp.int32)
 
 
-def group_deadlines(object_groups, budget: int) -> jax.Array:
+def group_deadlines(object_groups: ArrayLike, budget: int) -> jax.Array:
   """[O] int32 views acquired by the end of each group: the budget shared by group size.
 
   ``deadline_g = round(B (n_0 + ... + n_g) / n)`` (halves up), with ``n_g``
@@ -134,14 +136,17 @@ def group_deadlines(object_groups, budget: int) -> jax.Array:
   return ((2 * budget * cumulative + total) // (2 * total)).astype(jnp.int32)
 
 
-def group_center(scene, object_groups, group) -> jax.Array:
+def group_center(scene: planning.PlanningScene | SceneArrays, object_groups: ArrayLike,
+                 group: ArrayLike) -> jax.Array:
   """[3] the centre of group ``group``: the mean of its objects' token centres."""
   members = (jnp.asarray(object_groups) == group).astype(jnp.float32)
   centers = jnp.mean(scene.token_centers, axis=1)  # [O, 3], the canonical cubes' centres
   return members @ centers / jnp.maximum(jnp.sum(members), 1.0)
 
 
-def group_view(state: planning.PlannerState, scene, object_groups, candidate_groups, group):
+def group_view(state: planning.PlannerState, scene: planning.PlanningScene | SceneArrays,
+               object_groups: ArrayLike, candidate_groups: ArrayLike,
+               group: ArrayLike) -> tuple[planning.PlannerState, planning.PlanningScene]:
   """The state and scene one planning step of group ``group`` plays on.
 
   The state keeps only the group's active objects active, so the gains score
@@ -176,8 +181,9 @@ def finished_groups(state: planning.PlannerState, scene, object_groups, candidat
   return ~active | ~left | (state.step >= deadlines)
 
 
-def next_group(state: planning.PlannerState, scene, object_groups, candidate_groups, group, *,
-               deadlines) -> jax.Array:
+def next_group(state: planning.PlannerState, scene: planning.PlanningScene | SceneArrays,
+               object_groups: ArrayLike, candidate_groups: ArrayLike, group: ArrayLike, *,
+               deadlines: ArrayLike) -> jax.Array:
   """[] int32 the group the episode is on: the first unfinished group from ``group`` on.
 
   ``O`` (no group) when every group from ``group`` on is finished
@@ -256,9 +262,9 @@ def _check_groups(name: str, groups, size: int, num_objects: int) -> jax.Array:
   return groups.astype(jnp.int32)
 
 
-def run_grouped_episode(arrays: SceneArrays, config: PlannerConfig, *, object_groups,
-                        candidate_groups, initial_view, planner: str, key=None,
-                        max_occupied: int | None = None,
+def run_grouped_episode(arrays: SceneArrays, config: PlannerConfig, *, object_groups: ArrayLike,
+                        candidate_groups: ArrayLike, initial_view: ArrayLike, planner: str,
+                        key: jax.Array | None = None, max_occupied: int | None = None,
                         method: str = "auto") -> GroupedEpisodeResult:
   """Plays the groups of a scene in sequence, one compiled call (the real-robot procedure).
 

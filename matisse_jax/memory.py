@@ -19,6 +19,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike, DTypeLike
 import numpy as np
 
 from matisse_jax import _checks
@@ -65,7 +66,7 @@ class EvidenceMemory:
     return self.frames != self.EMPTY
 
 
-def memory_init(num_tokens: int, depth: int, dtype=jnp.float32) -> EvidenceMemory:
+def memory_init(num_tokens: int, depth: int, dtype: DTypeLike = jnp.float32) -> EvidenceMemory:
   """An empty memory.
 
   The memory keeps the float dtype it is made with: :func:`memory_update`
@@ -103,7 +104,7 @@ def _check_memory(memory: EvidenceMemory) -> None:
   _checks.check_integer("memory.frames", memory.frames)
 
 
-def memory_update(memory: EvidenceMemory, evidence, frames) -> EvidenceMemory:
+def memory_update(memory: EvidenceMemory, evidence: ArrayLike, frames: ArrayLike) -> EvidenceMemory:
   """Merges a batch of V new views into the memory (Stream3D's AEM update).
 
   Per token, the D old slots and the V new scores are merged; each frame keeps
@@ -393,7 +394,7 @@ def _select_by_passes(votes, total, group_frame, k):
   return chosen
 
 
-def accumulated_evidence(memory: EvidenceMemory, frames=None) -> jax.Array:
+def accumulated_evidence(memory: EvidenceMemory, frames: ArrayLike | None = None) -> jax.Array:
   """Accumulated evidence E[q] of a set of frames, from the retained slots (Eq. 3).
 
   Sums, per token, the retained scores of the slots whose frame is in
@@ -461,7 +462,7 @@ def _check_weights_features(weights, features) -> tuple[jax.Array, jax.Array]:
   return jnp.asarray(weights), jnp.asarray(features)
 
 
-def fuse_features(weights, features) -> jax.Array:
+def fuse_features(weights: ArrayLike, features: ArrayLike) -> jax.Array:
   """Stream3D's evidence-weighted feature fusion (paper Eq. 1).
 
   ``fused[q] = sum_v (M_v[q] / sum_u M_u[q]) V_v[q]``; a token with zero
@@ -487,7 +488,8 @@ def _fuse(weights: jax.Array, features: jax.Array) -> jax.Array:
   return weighted / safe[:, None]
 
 
-def posterior(weights, features, *, prior_mean, alpha, sigma=1.0) -> tuple[jax.Array, jax.Array]:
+def posterior(weights: ArrayLike, features: ArrayLike, *, prior_mean: ArrayLike, alpha: ArrayLike,
+              sigma: ArrayLike = 1.0) -> tuple[jax.Array, jax.Array]:
   """Gaussian token posterior given the selected views (paper Theorem 1).
 
   ``mean[q] = (alpha mu0 + sum_v M_v[q] V_v[q]) / (alpha + E[q])`` and the

@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from matisse_jax import _checks
 
 
-def pack_cells(cells) -> jax.Array:
+def pack_cells(cells: ArrayLike) -> jax.Array:
   """Packs boolean cells to bits along the last axis (8 cells per byte).
 
   Args:
@@ -35,7 +36,7 @@ def pack_cells(cells) -> jax.Array:
   return jnp.packbits(cells, axis=-1)
 
 
-def unpack_cells(bits) -> jax.Array:
+def unpack_cells(bits: ArrayLike) -> jax.Array:
   """Inverse of :func:`pack_cells`: [..., C / 8] uint8 -> [..., C] bool."""
   bits = jnp.asarray(bits)
   if bits.dtype != jnp.uint8:
@@ -43,7 +44,7 @@ def unpack_cells(bits) -> jax.Array:
   return jnp.unpackbits(bits, axis=-1).astype(bool)
 
 
-def carve(carved, free_bits) -> jax.Array:
+def carve(carved: ArrayLike, free_bits: ArrayLike) -> jax.Array:
   """Removes the cells a view proves free: ``carved & ~unpack_cells(free_bits)``.
 
   Args:
@@ -61,7 +62,7 @@ def carve(carved, free_bits) -> jax.Array:
   return carved & ~free
 
 
-def token_occupancy(cells, *, grid_size: int, token_grid: int) -> jax.Array:
+def token_occupancy(cells: ArrayLike, *, grid_size: int, token_grid: int) -> jax.Array:
   """Token occupancy: the ``(G / T)^3`` max-pool of a flattened cell grid.
 
   Args:

@@ -46,6 +46,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from matisse_jax import _checks
 from matisse_jax import occupancy as occupancy_lib
@@ -190,7 +191,7 @@ class PlannerState:
 
 @functools.partial(jax.jit, static_argnames=("memory_depth", "budget"))
 def init_state(scene: PlanningScene, *, memory_depth: int, budget: int,
-               occupancy=None) -> PlannerState:
+               occupancy: ArrayLike | None = None) -> PlannerState:
   """The state before any view: empty memories, every real object active.
 
   Args:
@@ -221,7 +222,8 @@ def init_state(scene: PlanningScene, *, memory_depth: int, budget: int,
 
 
 @jax.jit
-def update_active(active, deltas, updated, *, tau_occ, has_previous) -> jax.Array:
+def update_active(active: ArrayLike, deltas: ArrayLike, updated: ArrayLike, *, tau_occ: ArrayLike,
+                  has_previous: ArrayLike) -> jax.Array:
   """Occupancy-stability termination: freeze the objects that stopped changing.
 
   The stability test is :func:`~matisse_jax.is_stable`'s (``has_previous and
@@ -243,8 +245,9 @@ def update_active(active, deltas, updated, *, tau_occ, has_previous) -> jax.Arra
 
 
 @jax.jit
-def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
-            occluders=0, freezable=None) -> PlannerState:
+def observe(state: PlannerState, view: ArrayLike, evidence: ArrayLike, occupancy: ArrayLike, *,
+            pose: ArrayLike, tau_occ: ArrayLike, occluders: ArrayLike = 0,
+            freezable: ArrayLike | None = None) -> PlannerState:
   """The state after acquiring ``view``: memory, reconstruction, termination.
 
   The view updates the active objects only: their memories take the view's
@@ -280,8 +283,9 @@ def observe(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
 
 
 @jax.jit
-def observe_views(state: PlannerState, view, evidence, occupancy, *, pose, tau_occ,
-                  occluders=0, freezable=None) -> PlannerState:
+def observe_views(state: PlannerState, view: ArrayLike, evidence: ArrayLike, occupancy: ArrayLike,
+                  *, pose: ArrayLike, tau_occ: ArrayLike, occluders: ArrayLike = 0,
+                  freezable: ArrayLike | None = None) -> PlannerState:
   """:func:`observe` for a generator that re-reads every view taken so far.
 
   A multi-view generator (a torch generator in the loop, SAM 3D's
@@ -572,7 +576,7 @@ def _static_items(options) -> tuple | None:
 
 def candidate_gains(state: PlannerState, scene: PlanningScene, config: PlannerConfig, *,
                     planner: str, max_occupied: int | None = None,
-                    visibility=None) -> tuple[jax.Array, jax.Array]:
+                    visibility: Mapping[str, int] | None = None) -> tuple[jax.Array, jax.Array]:
   """[N] the planner's gain of every candidate, and [] the depth buffer's occluders.
 
   ``max_occupied``: static bound on the buffer's occluders; default ``O * Q``.
@@ -640,9 +644,9 @@ class ViewChoice(NamedTuple):
   scores: jax.Array
 
 
-def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig, key=None, *,
-                planner: str, max_occupied: int | None = None,
-                method: str = "auto", visibility=None) -> ViewChoice:
+def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig,
+                key: jax.Array | None = None, *, planner: str, max_occupied: int | None = None,
+                method: str = "auto", visibility: Mapping[str, int] | None = None) -> ViewChoice:
   """The next view of ``planner``: greedy, receding horizon or random, as registered.
 
   Args:

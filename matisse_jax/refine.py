@@ -62,6 +62,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 import numpy as np
 
 from matisse_jax import _checks
@@ -127,8 +128,10 @@ class ActionSpace:
     return self.radius
 
 
-def action_space(scene=None, *, positions=None, target=None, metric: str | None = None,
-                 bounds=None, static_boxes=None, min_distance=0.0) -> ActionSpace:
+def action_space(scene: planning.PlanningScene | None = None, *, positions: ArrayLike | None = None,
+                 target: ArrayLike | None = None, metric: str | None = None,
+                 bounds: ArrayLike | None = None, static_boxes: ArrayLike | None = None,
+                 min_distance: ArrayLike = 0.0) -> ActionSpace:
   """The action space spanned by candidate positions (host side).
 
   Euclidean pose distance (object and room settings): the axis-aligned box
@@ -190,8 +193,9 @@ def _boxes(static_boxes) -> np.ndarray:
   return np.asarray(boxes, np.float64).reshape(-1, 2, 3)
 
 
-def sphere_action_space(center, radius, *, axis=(0.0, 0.0, 1.0), max_polar_deg=180.0,
-                        static_boxes=None, min_distance=0.0) -> ActionSpace:
+def sphere_action_space(center: ArrayLike, radius: ArrayLike, *, axis: ArrayLike = (0.0, 0.0, 1.0),
+                        max_polar_deg: ArrayLike = 180.0, static_boxes: ArrayLike | None = None,
+                        min_distance: ArrayLike = 0.0) -> ActionSpace:
   """Camera centres on a sphere (or a cap of it) around ``center``, looking at it.
 
   Args:
@@ -223,8 +227,9 @@ def sphere_action_space(center, radius, *, axis=(0.0, 0.0, 1.0), max_polar_deg=1
       min_distance=jnp.float32(min_distance), kind="cap")
 
 
-def box_action_space(lower, upper, *, center, static_boxes=None,
-                     min_distance=0.0) -> ActionSpace:
+def box_action_space(lower: ArrayLike, upper: ArrayLike, *, center: ArrayLike,
+                     static_boxes: ArrayLike | None = None,
+                     min_distance: ArrayLike = 0.0) -> ActionSpace:
   """Camera centres in the axis-aligned box ``[lower, upper]``, looking at ``center``.
 
   Returns:
@@ -397,14 +402,15 @@ _STATIC = ("width", "height", "max_occupied", "buffer_size", "splats",
            "metric")
 
 
-def surrogate_gain(position, arrays: SceneArrays, occupied, uncertainty, active, *,
-                   acquired=None, acquired_mask=None, lam=0.0, ell=1.0,
-                   depth_temperature=DEFAULT_DEPTH_TEMPERATURE,
-                   depth_offset=DEFAULT_DEPTH_OFFSET,
-                   pixel_temperature=DEFAULT_PIXEL_TEMPERATURE,
+def surrogate_gain(position: ArrayLike, arrays: SceneArrays, occupied: ArrayLike,
+                   uncertainty: ArrayLike, active: ArrayLike, *, acquired: ArrayLike | None = None,
+                   acquired_mask: ArrayLike | None = None, lam: ArrayLike = 0.0,
+                   ell: ArrayLike = 1.0, depth_temperature: ArrayLike = DEFAULT_DEPTH_TEMPERATURE,
+                   depth_offset: ArrayLike = DEFAULT_DEPTH_OFFSET,
+                   pixel_temperature: ArrayLike = DEFAULT_PIXEL_TEMPERATURE,
                    max_occupied: int | None = None,
-                   buffer_size: int = visibility.DEFAULT_BUFFER_SIZE,
-                   splats: int | None = None, footprint_scale=None) -> jax.Array:
+                   buffer_size: int = visibility.DEFAULT_BUFFER_SIZE, splats: int | None = None,
+                   footprint_scale: float | None = None) -> jax.Array:
   """Smooth surrogate of ``IG_scene(c) * w(c; S)`` at a continuous camera centre.
 
   The camera at ``position`` looks at ``arrays.target`` with the candidates'
@@ -590,12 +596,16 @@ def _max_occupied(arrays, max_occupied):
   return _checks.check_static_int("max_occupied", max_occupied, minimum=1)
 
 
-def refine_view(scene, *positional, start=None, state=None, occupied=None, uncertainty=None,
-                active=None, acquired=None, acquired_mask=None, config: PlannerConfig,
-                space: ActionSpace, obstacles=None,
-                steps: int = DEFAULT_STEPS, learning_rate=DEFAULT_LEARNING_RATE,
-                depth_temperature=DEFAULT_DEPTH_TEMPERATURE, depth_offset=DEFAULT_DEPTH_OFFSET,
-                pixel_temperature=DEFAULT_PIXEL_TEMPERATURE,
+def refine_view(scene: planning.PlanningScene | SceneArrays, *positional,
+                start: ArrayLike | None = None, state: PlannerState | None = None,
+                occupied: ArrayLike | None = None, uncertainty: ArrayLike | None = None,
+                active: ArrayLike | None = None, acquired: ArrayLike | None = None,
+                acquired_mask: ArrayLike | None = None, config: PlannerConfig, space: ActionSpace,
+                obstacles: ArrayLike | None = None, steps: int = DEFAULT_STEPS,
+                learning_rate: ArrayLike = DEFAULT_LEARNING_RATE,
+                depth_temperature: ArrayLike = DEFAULT_DEPTH_TEMPERATURE,
+                depth_offset: ArrayLike = DEFAULT_DEPTH_OFFSET,
+                pixel_temperature: ArrayLike = DEFAULT_PIXEL_TEMPERATURE,
                 max_occupied: int | None = None) -> Refinement:
   """Refines a camera centre by projected Adam on the surrogate score (jit-compiled).
 

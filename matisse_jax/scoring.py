@@ -13,10 +13,12 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 import numpy as np
 
 from matisse_jax import _checks
 from matisse_jax import visibility
+from matisse_jax.camera import Camera
 
 METRICS = ("euclidean", "angular")
 """The pose distances of the exploration factor (see :func:`pose_distance`)."""
@@ -31,7 +33,8 @@ def _leading_shapes(**arrays) -> tuple[int, ...]:
                      + f" do not broadcast: {dict(arrays)}") from None
 
 
-def scene_information_gain(uncertainty, visible, occupied, active) -> jax.Array:
+def scene_information_gain(uncertainty: ArrayLike, visible: ArrayLike, occupied: ArrayLike,
+                           active: ArrayLike) -> jax.Array:
   """Object-balanced gain: per object ``U`` summed over its visible tokens / ``|Q_i|``, averaged.
 
   Per object ``i``, ``IG_i = sum_{q occupied and visible} U_i[q] / |Q_i|``
@@ -122,7 +125,8 @@ def _check_points(name, x):
   return x
 
 
-def pose_distance(a, b, *, metric: str, center=None) -> jax.Array:
+def pose_distance(a: ArrayLike, b: ArrayLike, *, metric: str,
+                  center: ArrayLike | None = None) -> jax.Array:
   """Distance between camera positions.
 
   Args:
@@ -166,8 +170,9 @@ def check_poses(candidates, acquired, acquired_mask, *, num_candidates: int | No
   return candidates, acquired, acquired_mask
 
 
-def exploration_factor(candidates, acquired, acquired_mask, *, lam, ell,
-                       metric: str = "euclidean", center=None) -> jax.Array:
+def exploration_factor(candidates: ArrayLike, acquired: ArrayLike, acquired_mask: ArrayLike, *,
+                       lam: ArrayLike, ell: ArrayLike, metric: str = "euclidean",
+                       center: ArrayLike | None = None) -> jax.Array:
   """Exploration factor ``w(c; S) = 1 - lam * exp(-rho(c, S)^2 / (2 ell^2))``.
 
   ``rho(c, S)`` is the :func:`pose_distance` from candidate ``c`` to the
@@ -215,7 +220,7 @@ def exploration_factor_unchecked(candidates, acquired, acquired_mask, *, lam, el
   return 1.0 - lam.astype(dtype) * jnp.exp(-exponent)
 
 
-def greedy_select(scores, valid) -> jax.Array:
+def greedy_select(scores: ArrayLike, valid: ArrayLike) -> jax.Array:
   """Index of the best valid candidate.
 
   NaN scores count as -inf (they never beat a number, but a valid candidate
@@ -258,11 +263,12 @@ def greedy_select_unchecked(scores, valid) -> jax.Array:
   return jnp.where(jnp.any(valid, axis=-1), index, jnp.int32(-1))
 
 
-def scene_gains(cameras, token_centers, occupied, uncertainty, active, *, token_size,
-                occluders=None, occluder_boxes=None, max_occupied: int | None = None,
-                buffer_size: int = visibility.DEFAULT_BUFFER_SIZE,
-                splats: int | None = None, footprint_scale=None,
-                return_overflow: bool = False):
+def scene_gains(cameras: Camera, token_centers: ArrayLike, occupied: ArrayLike,
+                uncertainty: ArrayLike, active: ArrayLike, *, token_size: ArrayLike,
+                occluders: ArrayLike | None = None, occluder_boxes: ArrayLike | None = None,
+                max_occupied: int | None = None, buffer_size: int = visibility.DEFAULT_BUFFER_SIZE,
+                splats: int | None = None, footprint_scale: float | None = None,
+                return_overflow: bool = False) -> jax.Array | tuple[jax.Array, jax.Array]:
   """:func:`scene_information_gain` of N candidate cameras, their visibility included.
 
   Equal to ``scene_information_gain(uncertainty, visible, occupied, active)``

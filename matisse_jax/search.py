@@ -52,6 +52,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 import numpy as np
 from jax import lax
 
@@ -513,10 +514,12 @@ def _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, 
                       certified=certified & in_range, upper_bound=upper_bound)
 
 
-def receding_horizon(gains, candidates, acquired, acquired_mask, valid, *, horizon: int,
-                     gamma, lam, ell, metric: str = "euclidean", center=None,
-                     allow_repeats: bool = False, method: str = "auto",
-                     width: int | None = None, capacity: int = DEFAULT_CAPACITY,
+def receding_horizon(gains: ArrayLike, candidates: ArrayLike, acquired: ArrayLike,
+                     acquired_mask: ArrayLike, valid: ArrayLike, *, horizon: int, gamma: ArrayLike,
+                     lam: ArrayLike, ell: ArrayLike, metric: str = "euclidean",
+                     center: ArrayLike | None = None, allow_repeats: bool = False,
+                     method: str = "auto", width: int | None = None,
+                     capacity: int = DEFAULT_CAPACITY,
                      max_steps: int = DEFAULT_MAX_STEPS) -> SearchResult:
   """The best branch of the discounted receding-horizon search (paper App. B).
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from matisse_jax import _checks
 
@@ -28,7 +29,7 @@ def _check_grids(previous, current, batch_dims: int):
   return previous, current, batch_dims
 
 
-def occupancy_change(previous, current, *, batch_dims: int = 0) -> jax.Array:
+def occupancy_change(previous: ArrayLike, current: ArrayLike, *, batch_dims: int = 0) -> jax.Array:
   """Relative change ``|P xor P'| / |P or P'|`` between two occupancy grids.
 
   The counts reduce every axis after the first ``batch_dims`` ones (by
@@ -56,7 +57,8 @@ def occupancy_change_unchecked(previous, current, *, batch_dims: int) -> jax.Arr
   return changed.astype(jnp.float32) / jnp.maximum(union, 1).astype(jnp.float32)
 
 
-def is_stable(previous, current, *, tau_occ, has_previous, batch_dims: int = 0) -> jax.Array:
+def is_stable(previous: ArrayLike, current: ArrayLike, *, tau_occ: ArrayLike,
+              has_previous: ArrayLike, batch_dims: int = 0) -> jax.Array:
   """Whether the occupancy has stabilized: ``has_previous and Delta < tau_occ``.
 
   Args:

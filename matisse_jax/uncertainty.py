@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 import numpy as np
 
 from matisse_jax import _checks
@@ -34,7 +35,7 @@ def _check_alpha_evidence(accumulated, alpha) -> None:
   _checks.check_positive("alpha", alpha)
 
 
-def evidential_uncertainty(accumulated, alpha) -> jax.Array:
+def evidential_uncertainty(accumulated: ArrayLike, alpha: ArrayLike) -> jax.Array:
   """Token uncertainty ``U = alpha / (alpha + E)``, in (0, 1].
 
   Args:
@@ -55,7 +56,8 @@ def _uncertainty(accumulated, alpha):
   return alpha / (alpha + jnp.asarray(accumulated))
 
 
-def token_information_gain(accumulated, candidate_evidence, alpha, dim) -> jax.Array:
+def token_information_gain(accumulated: ArrayLike, candidate_evidence: ArrayLike, alpha: ArrayLike,
+                           dim: ArrayLike) -> jax.Array:
   """Exact per-token information gain of a candidate view (Theorem 3).
 
   ``IG = dim / 2 * log(1 + M_c / (alpha + E))``, computed with ``log1p``.
@@ -91,7 +93,8 @@ def _token_information_gain(accumulated, candidate_evidence, alpha, dim):
   return 0.5 * dim * jnp.log1p(jnp.asarray(candidate_evidence) / (alpha + jnp.asarray(accumulated)))
 
 
-def view_information_gain(uncertainty, visible, occupied) -> jax.Array:
+def view_information_gain(uncertainty: ArrayLike, visible: ArrayLike,
+                          occupied: ArrayLike) -> jax.Array:
   """First-order view gain ``IG_hat = sum over occupied, visible tokens of U``.
 
   The binary-visibility approximation of Theorem 3 (docs/math.md); the

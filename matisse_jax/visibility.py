@@ -69,6 +69,7 @@ import typing
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 import numpy as np
 
 from matisse_jax import _checks
@@ -652,12 +653,12 @@ def warn_footprint_scale(footprint_scale):
                      stacklevel=3)
 
 
-def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
-                           occluder_boxes=None, object_ids=None,
-                           max_occupied: int | None = None,
-                           buffer_size: int = DEFAULT_BUFFER_SIZE,
-                           splats: int | None = None, footprint_scale=None,
-                           return_overflow: bool = False):
+def visible_tokens_batched(cameras: Camera, points: ArrayLike, occupied: ArrayLike, *,
+                           token_size: ArrayLike, occluder_boxes: ArrayLike | None = None,
+                           object_ids: ArrayLike | None = None, max_occupied: int | None = None,
+                           buffer_size: int = DEFAULT_BUFFER_SIZE, splats: int | None = None,
+                           footprint_scale: float | None = None, return_overflow: bool = False
+                           ) -> jax.Array | tuple[jax.Array, jax.Array]:
   """Visibility of the tokens from N cameras at once.
 
   The occupied tokens are compacted once and the one-camera kernel is vmapped
@@ -711,10 +712,10 @@ def visible_tokens_batched(cameras: Camera, points, occupied, *, token_size,
   return visible
 
 
-def visible_tokens(camera: Camera, points, occupied, *, token_size, occluder_boxes=None,
-                   object_ids=None, max_occupied: int | None = None,
-                   buffer_size: int = DEFAULT_BUFFER_SIZE,
-                   splats: int | None = None, footprint_scale=None) -> jax.Array:
+def visible_tokens(camera: Camera, points: ArrayLike, occupied: ArrayLike, *, token_size: ArrayLike,
+                   occluder_boxes: ArrayLike | None = None, object_ids: ArrayLike | None = None,
+                   max_occupied: int | None = None, buffer_size: int = DEFAULT_BUFFER_SIZE,
+                   splats: int | None = None, footprint_scale: float | None = None) -> jax.Array:
   """Visibility of the tokens from one camera, or from N cameras at once.
 
   See the module docstring for the algorithm. With a batched camera (batch

@@ -88,3 +88,20 @@ def test_the_deprecation_helper_names_the_replacement_and_the_callers_line():
     assert "'pkg' has no attribute 'tau'" in str(error)
   else:
     raise AssertionError("an unknown name must raise AttributeError")
+
+
+def test_every_public_function_is_annotated():
+  import typing
+  missing = []
+  for name in matisse_jax.__all__:
+    obj = getattr(matisse_jax, name)
+    if inspect.isclass(obj) or not callable(obj):
+      continue
+    function = inspect.unwrap(obj)
+    hints = typing.get_type_hints(function)  # every annotation resolves
+    parameters = [p.name for p in inspect.signature(function).parameters.values()
+                  if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+    missing += [f"{name}({p})" for p in parameters if p not in hints]
+    if "return" not in hints:
+      missing.append(f"{name} -> ?")
+  assert not missing
