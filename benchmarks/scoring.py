@@ -518,7 +518,7 @@ def _evidence_pool(view_set, count, rng):
   views = rng.choice(view_set.views, size=min(count, len(view_set.views)), replace=False)
   samples = surface_samples(scene, num_samples=64)
   geometry = live.cube_geometry(scene)
-  evidence = np.stack([np.asarray(live.observe(scene, scene.camera(int(v)), samples,
+  evidence = np.stack([np.asarray(live.render_observation(scene, scene.camera(int(v)), samples,
                                                geometry=geometry).evidence).reshape(-1)
                        for v in views])
   return views, evidence

@@ -17,6 +17,7 @@ from matisse_jax.episode import run_episode
 from matisse_jax.sim.metrics import episode_metrics
 from matisse_jax.sim import (carve_view, carving, initial_reconstruction, object_scene,
                              precompute, reconstruction_metrics)
+from matisse_jax import sim
 from matisse_jax.sim import live
 from tests._fixtures import object_case
 
@@ -37,7 +38,7 @@ def test_live_observation_of_a_candidate_equals_its_precomputed_row():
   scene, arrays = _scene()
   samples = np.asarray(arrays.samples)
   for view in np.flatnonzero(scene.valid):
-    row = live.observe(scene, scene.camera(int(view)), samples)
+    row = live.render_observation(scene, scene.camera(int(view)), samples)
     assert row.evidence.dtype == np.float32 and row.free_bits.dtype == np.uint8
     np.testing.assert_array_equal(row.evidence, np.asarray(arrays.evidence[view]))
     np.testing.assert_array_equal(row.free_bits, np.asarray(arrays.free_bits[view]))
@@ -56,7 +57,7 @@ def _camera_at(scene, direction, distance):
     lambda d: np.linalg.norm(d) > 0.2), distance=st.floats(0.3, 0.8))
 def test_an_off_grid_pose_carves_conservatively_and_sees_true_surface(direction, distance):
   scene, arrays = _solid()
-  row = live.observe(scene, _camera_at(scene, direction, distance), np.asarray(arrays.samples))
+  row = live.render_observation(scene, _camera_at(scene, direction, distance), np.asarray(arrays.samples))
   true = np.asarray(arrays.true_occupancy)[0]
   free = np.asarray(carving.unpack_cells(jnp.asarray(row.free_bits)))[0]
   interior = ndimage.binary_erosion(true.reshape(32, 32, 32)).reshape(-1)
@@ -73,15 +74,15 @@ def test_observe_rejects_bad_inputs():
   scene, arrays = _scene()
   samples = np.asarray(arrays.samples)
   with pytest.raises(ValueError, match="camera"):
-    live.observe(scene, arrays.cameras, samples)
+    live.render_observation(scene, arrays.cameras, samples)
   with pytest.raises(ValueError, match="samples"):
-    live.observe(scene, scene.camera(0), samples[0])
+    live.render_observation(scene, scene.camera(0), samples[0])
   with pytest.raises(ValueError, match="scene"):
-    live.observe(arrays, scene.camera(0), samples)
+    live.render_observation(arrays, scene.camera(0), samples)
   small = make_camera(scene.cameras.intrinsics[0], scene.cameras.world_from_camera[0],
                       width=32, height=32)
   with pytest.raises(ValueError, match="camera"):
-    live.observe(scene, small, samples)
+    live.render_observation(scene, small, samples)
 
 
 def _config(**overrides):
@@ -153,3 +154,12 @@ def test_run_refined_episode_rejects_bad_inputs():
     live.run_refined_episode(scene, arrays, _config(), initial_view=0, planner="random")
   with pytest.raises(ValueError, match="config"):
     live.run_refined_episode(scene, arrays, None, initial_view=0)
+
+
+def test_observe_is_a_deprecated_alias_of_render_observation():
+  scene, arrays = object_case()
+  samples = np.asarray(arrays.samples)
+  with pytest.warns(DeprecationWarning, match="render_observation"):
+    old = sim.observe(scene, scene.camera(0), samples)
+  new = sim.render_observation(scene, scene.camera(0), samples)
+  np.testing.assert_array_equal(old.evidence, new.evidence)

@@ -41,6 +41,7 @@ from matisse_jax.sim.keyframes import sequential_keyframes
 from matisse_jax.sim.live import RefinedEpisode
 from matisse_jax.sim.live import ViewObservation
 from matisse_jax.sim.live import observe
+from matisse_jax.sim.live import render_observation
 from matisse_jax.sim.live import run_refined_episode
 from matisse_jax.sim.metrics import ReconstructionMetrics
 from matisse_jax.sim.metrics import chamfer_distance
@@ -104,6 +105,7 @@ __all__ = (
     "precompute",
     "reconstruction_metrics",
     "reconstruction_tokens",
+    "render_observation",
     "room_scene",
     "run_refined_episode",
     "scene_at",

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
+from matisse_jax import deprecation
 from matisse_jax import refine as refine_lib
 from matisse_jax.camera import Camera
 from matisse_jax import planning
@@ -99,10 +100,10 @@ def default_static_margin(scene: Scene) -> float:
   return 2.0 * float(cube_geometry(scene).cell_size.max())
 
 
-def observe(scene: Scene, camera: Camera, samples, *,
-            reference_distance: float = evidence_lib.DEFAULT_REFERENCE_DISTANCE,
-            static_margin: float | None = None,
-            geometry: CubeGeometry | None = None) -> ViewObservation:
+def render_observation(scene: Scene, camera: Camera, samples, *,
+                       reference_distance: float = evidence_lib.DEFAULT_REFERENCE_DISTANCE,
+                       static_margin: float | None = None,
+                       geometry: CubeGeometry | None = None) -> ViewObservation:
   """Renders one camera of ``scene`` and reduces it to a :class:`ViewObservation`.
 
   Only the pixels where some object's canonical cube projects are cast; the
@@ -198,6 +199,12 @@ class RefinedEpisode:
   metrics: metrics_lib.ReconstructionMetrics
   metrics_per_view: metrics_lib.ReconstructionMetrics  # [B, O]
   plan_seconds: np.ndarray  # [B]
+
+
+def observe(*args, **kwargs) -> ViewObservation:
+  """Deprecated alias of :func:`render_observation` (the core's ``observe`` is the planning step)."""
+  deprecation.warn("matisse_jax.sim.observe", "use matisse_jax.sim.render_observation")
+  return render_observation(*args, **kwargs)
 
 
 @functools.partial(jax.jit, static_argnames=("planner", "max_occupied"))
@@ -323,7 +330,7 @@ def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig
   record = _Recorder(arrays, config.budget)
 
   def take(state, view: int, camera, position):
-    row = observe(scene, camera, samples, geometry=geometry)
+    row = render_observation(scene, camera, samples, geometry=geometry)
     state = _observe(state, jnp.int32(view), jnp.asarray(row.evidence),
                      jnp.asarray(row.free_bits), jnp.asarray(position, jnp.float32),
                      config.tau_occ)

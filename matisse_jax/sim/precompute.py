@@ -1,7 +1,7 @@
 """Per-scene precomputation: every candidate's observation, reduced to arrays.
 
 The candidate set is fixed, so each candidate view is rendered once
-(:func:`matisse_jax.sim.live.observe`, which also renders arbitrary poses)
+(:func:`matisse_jax.sim.render_observation`, which also renders arbitrary poses)
 and reduced to what an episode needs: its
 geometric evidence (:mod:`matisse_jax.sim.evidence`), the cells it proves
 empty (:mod:`matisse_jax.sim.carving`, packed to bits) and, for the Oracle
@@ -107,7 +107,7 @@ def precompute(scene: Scene, *, num_samples: int = DEFAULT_NUM_SAMPLES,
   views = np.flatnonzero(scene.valid)
   meter = _Progress(f"precompute {scene.setting}", len(views), progress)
   for done, view in enumerate(views):
-    row = live.observe(scene, scene.camera(int(view)), samples,
+    row = live.render_observation(scene, scene.camera(int(view)), samples,
                        reference_distance=reference_distance, static_margin=static_margin,
                        geometry=geometry)
     evidence[view], free_bits[view], observed[view] = row.evidence, row.free_bits, row.observed
