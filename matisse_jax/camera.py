@@ -156,7 +156,7 @@ def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) 
   if _checks.is_concrete(eye, target):
     if bool(jnp.any(jnp.linalg.norm(target - eye, axis=-1) <= 0)):
       raise ValueError("eye and target must differ")
-  return _look_at(*jnp.broadcast_arrays(eye, target, up))
+  return look_at_unchecked(*jnp.broadcast_arrays(eye, target, up))
 
 
 def look_at_unchecked(eye, target, up, normalize=None) -> jax.Array:
@@ -183,9 +183,6 @@ def look_at_unchecked(eye, target, up, normalize=None) -> jax.Array:
   top = jnp.concatenate([rotation, eye[..., None]], axis=-1)
   bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype), top.shape[:-2] + (1, 4))
   return jnp.concatenate([top, bottom], axis=-2)
-
-
-_look_at = jax.jit(look_at_unchecked, static_argnames=("normalize",))
 
 
 def project(camera: Camera, points: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -9,8 +9,6 @@ or too close to occupied geometry is not valid (:func:`valid_positions`).
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
@@ -68,7 +66,6 @@ def cube_grid_positions(*, center: ArrayLike, size: ArrayLike, per_axis: int) ->
   return _cube_grid(center, size, per_axis)
 
 
-@functools.partial(jax.jit, static_argnums=(2,))
 def _cube_grid(center, size, per_axis):
   if per_axis == 1:
     unit = jnp.zeros((1,), jnp.float32)
@@ -113,7 +110,6 @@ def spherical_cap_positions(*, center: ArrayLike, radius: ArrayLike, half_angle_
   return _cap_positions(center, axis, radius, half_angle_deg, count)
 
 
-@functools.partial(jax.jit, static_argnums=(4,))
 def _cap_positions(center, axis, radius, half_angle_deg, count):
   pole = axis / jnp.maximum(jnp.linalg.norm(axis), 1e-30)
   # A helper axis far from the pole gives a well-conditioned tangent frame.
@@ -172,7 +168,6 @@ def cameras_looking_at(positions: ArrayLike, target: ArrayLike, *, intrinsics: A
   return make_camera(intrinsics, poses, width=width, height=height)
 
 
-@jax.jit
 def _poses_looking_at(positions, target, up):
   positions = positions.astype(jnp.float32)
   target = jnp.broadcast_to(target.astype(jnp.float32), positions.shape)

@@ -147,7 +147,6 @@ def pose_distance(a: ArrayLike, b: ArrayLike, *, metric: str,
   return _pose_distance(a, b, metric=metric, center=center)
 
 
-@functools.partial(jax.jit, static_argnames=("metric",))
 def _pose_distance(a, b, *, metric, center):
   if metric == "euclidean":
     return jnp.linalg.norm(a - b, axis=-1)

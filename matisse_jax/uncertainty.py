@@ -88,7 +88,6 @@ def token_information_gain(accumulated: ArrayLike, candidate_evidence: ArrayLike
   return _token_information_gain(accumulated, candidate_evidence, alpha, dim)
 
 
-@jax.jit
 def _token_information_gain(accumulated, candidate_evidence, alpha, dim):
   return 0.5 * dim * jnp.log1p(jnp.asarray(candidate_evidence) / (alpha + jnp.asarray(accumulated)))
 
@@ -120,7 +119,6 @@ def view_information_gain(uncertainty: ArrayLike, visible: ArrayLike,
   return _view_information_gain(uncertainty, visible, occupied)
 
 
-@jax.jit
 def _view_information_gain(uncertainty, visible, occupied):
   mask = jnp.logical_and(visible, occupied)
   return jnp.sum(jnp.where(mask, jnp.asarray(uncertainty), 0), axis=-1)
