@@ -5,10 +5,12 @@ notebook) pays for every XLA program they dispatch. For each of the most
 used public core functions this prints, on one small scene (27 candidates,
 8^3 tokens, one object, 64 x 64 images):
 
-* ``compiles``: XLA compilations of the first call in a fresh process state
-  (every function before it has already run once, so shared programs are
-  not counted twice);
-* ``first_s``: seconds of that first call, compilation included;
+* ``setup``: seconds and XLA compilations of building the scene, the cameras,
+  the visibility and a first state with the public API (most of the
+  functions below run there once, so their own first calls below compile
+  only what setup did not: ``compiles_total`` is the figure to compare);
+* ``compiles``, ``first_s``: compilations and seconds of a function's first
+  measured call;
 * ``steady_us``: median microseconds per later call with the same shapes.
 
 Usage: ``python -m benchmarks.eager_calls`` (writes

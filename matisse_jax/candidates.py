@@ -15,8 +15,7 @@ from jax.typing import ArrayLike
 import numpy as np
 
 from matisse_jax import _checks
-from matisse_jax import camera as camera_lib
-from matisse_jax.camera import Camera, make_camera
+from matisse_jax.camera import Camera, look_at, make_camera
 
 # The golden angle pi * (3 - sqrt(5)) spreads successive azimuths evenly.
 _GOLDEN_ANGLE = float(np.pi * (3.0 - np.sqrt(5.0)))
@@ -63,10 +62,6 @@ def cube_grid_positions(*, center: ArrayLike, size: ArrayLike, per_axis: int) ->
   center = _vector3("center", center)
   size = _scalar("size", size)
   _checks.check_positive("size", size)
-  return _cube_grid(center, size, per_axis)
-
-
-def _cube_grid(center, size, per_axis):
   if per_axis == 1:
     unit = jnp.zeros((1,), jnp.float32)
   else:
@@ -107,10 +102,7 @@ def spherical_cap_positions(*, center: ArrayLike, radius: ArrayLike, half_angle_
     raise ValueError(f"half_angle_deg must lie in (0, 180], got {float(half_angle_deg)}")
   if _checks.is_concrete(axis) and not float(jnp.linalg.norm(axis)) > 0.0:
     raise ValueError("axis must be non-zero")
-  return _cap_positions(center, axis, radius, half_angle_deg, count)
 
-
-def _cap_positions(center, axis, radius, half_angle_deg, count):
   pole = axis / jnp.maximum(jnp.linalg.norm(axis), 1e-30)
   # A helper axis far from the pole gives a well-conditioned tangent frame.
   helper = jnp.where(jnp.abs(pole[0]) < 0.9, jnp.array([1.0, 0.0, 0.0]),
@@ -158,22 +150,12 @@ def cameras_looking_at(positions: ArrayLike, target: ArrayLike, *, intrinsics: A
   if jnp.shape(target) not in ((3,), jnp.shape(positions)):
     raise ValueError(f"target must have shape (3,) or {jnp.shape(positions)}, "
                      f"got {jnp.shape(target)}")
-  up = jnp.asarray(up, jnp.float32)
-  if jnp.ndim(up) < 1 or jnp.shape(up)[-1] != 3:
-    raise ValueError(f"up must have shape [..., 3], got {jnp.shape(up)}")
-  _checks.check_finite("positions", positions)
-  _checks.check_finite("target", target)
-  _checks.check_finite("up", up)
-  poses = _poses_looking_at(positions, target, up)
-  return make_camera(intrinsics, poses, width=width, height=height)
-
-
-def _poses_looking_at(positions, target, up):
   positions = positions.astype(jnp.float32)
   target = jnp.broadcast_to(target.astype(jnp.float32), positions.shape)
   coincident = jnp.all(positions == target, axis=-1, keepdims=True)
   target = jnp.where(coincident, positions + jnp.array([1.0, 0.0, 0.0]), target)
-  return camera_lib.look_at_unchecked(*jnp.broadcast_arrays(positions, target, up))
+  poses = look_at(positions, target, up)
+  return make_camera(intrinsics, poses, width=width, height=height)
 
 
 def valid_positions(positions: ArrayLike, points: ArrayLike, occupied: ArrayLike, *,

@@ -680,8 +680,8 @@ def _select_view(state, scene, config, key, *, planner, max_occupied, method, vi
     view = jnp.where(jnp.any(allowed), choice.astype(jnp.int32), jnp.int32(-1))
     unscored = jnp.full(scene.num_candidates, jnp.nan, jnp.float32)
     return ViewChoice(view, jnp.float32(jnp.nan), jnp.int32(0), unscored, factor, unscored)
-  gains, occluders = candidate_gains(state, scene, config, planner=planner,
-                                     max_occupied=max_occupied, visibility=visibility)
+  gains, occluders = _candidate_gains(state, scene, config, planner=planner,
+                                      max_occupied=max_occupied, visibility=visibility)
   if entry.search == "receding-horizon":
     result = search.receding_horizon(
         gains, scene.positions, state.poses, state.taken, allowed, horizon=config.horizon,

@@ -144,10 +144,6 @@ def pose_distance(a: ArrayLike, b: ArrayLike, *, metric: str,
   b = _check_points("b", b)
   center = check_metric(metric, center)
   _leading_shapes(a=a.shape[:-1], b=b.shape[:-1])
-  return _pose_distance(a, b, metric=metric, center=center)
-
-
-def _pose_distance(a, b, *, metric, center):
   if metric == "euclidean":
     return jnp.linalg.norm(a - b, axis=-1)
   return jnp.sqrt(_pose_distance_squared_and_angle(a, b, metric, center))

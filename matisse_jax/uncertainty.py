@@ -85,11 +85,9 @@ def token_information_gain(accumulated: ArrayLike, candidate_evidence: ArrayLike
     _checks.check_positive("dim", dim)
   _check_broadcast(accumulated=accumulated, candidate_evidence=candidate_evidence,
                    alpha=alpha, dim=dim)
-  return _token_information_gain(accumulated, candidate_evidence, alpha, dim)
-
-
-def _token_information_gain(accumulated, candidate_evidence, alpha, dim):
-  return 0.5 * dim * jnp.log1p(jnp.asarray(candidate_evidence) / (alpha + jnp.asarray(accumulated)))
+  accumulated = jnp.asarray(accumulated)
+  candidate_evidence = jnp.asarray(candidate_evidence)
+  return 0.5 * dim * jnp.log1p(candidate_evidence / (alpha + accumulated))
 
 
 def view_information_gain(uncertainty: ArrayLike, visible: ArrayLike,
@@ -116,9 +114,6 @@ def view_information_gain(uncertainty: ArrayLike, visible: ArrayLike,
     if jnp.ndim(value) < 1:
       raise ValueError(f"{name} must have shape [..., Q], got {jnp.shape(value)}")
   _check_broadcast(uncertainty=uncertainty, visible=visible, occupied=occupied)
-  return _view_information_gain(uncertainty, visible, occupied)
-
-
-def _view_information_gain(uncertainty, visible, occupied):
+  uncertainty = jnp.asarray(uncertainty)
   mask = jnp.logical_and(visible, occupied)
-  return jnp.sum(jnp.where(mask, jnp.asarray(uncertainty), 0), axis=-1)
+  return jnp.sum(jnp.where(mask, uncertainty, 0), axis=-1)

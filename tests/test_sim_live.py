@@ -57,7 +57,8 @@ def _camera_at(scene, direction, distance):
     lambda d: np.linalg.norm(d) > 0.2), distance=st.floats(0.3, 0.8))
 def test_an_off_grid_pose_carves_conservatively_and_sees_true_surface(direction, distance):
   scene, arrays = _solid()
-  row = live.render_observation(scene, _camera_at(scene, direction, distance), np.asarray(arrays.samples))
+  row = live.render_observation(scene, _camera_at(scene, direction, distance),
+                                np.asarray(arrays.samples))
   true = np.asarray(arrays.true_occupancy)[0]
   free = np.asarray(carving.unpack_cells(jnp.asarray(row.free_bits)))[0]
   interior = ndimage.binary_erosion(true.reshape(32, 32, 32)).reshape(-1)

@@ -276,7 +276,8 @@ def _metrics_program(max_points: int):
   """Metrics of one episode's views [B, O, G^3] on a stacked scene (one compile per shape)."""
   def one(stacked, scene_index, occupancy, acquired):
     arrays = jax.tree_util.tree_map(lambda x: x[scene_index], stacked)
-    metrics = reconstruction_metrics_unchecked(arrays, occupancy, acquired, max_points, DEFAULT_CHUNK)
+    metrics = reconstruction_metrics_unchecked(arrays, occupancy, acquired, max_points,
+                                               DEFAULT_CHUNK)
     return {name: jnp.nanmean(getattr(metrics, name)) for name in METRIC_NAMES}
 
   return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))

@@ -202,7 +202,7 @@ class RefinedEpisode:
 
 
 def observe(*args, **kwargs) -> ViewObservation:
-  """Deprecated alias of :func:`render_observation` (the core's ``observe`` is the planning step)."""
+  """Deprecated alias of :func:`render_observation` (the core's ``observe`` plans a step)."""
   deprecation.warn("matisse_jax.sim.observe", "use matisse_jax.sim.render_observation")
   return render_observation(*args, **kwargs)
 
