@@ -141,6 +141,60 @@ def token_subcell_targets(states: torch.Tensor, token_grid: int) -> torch.Tensor
   return surface.permute(0, 1, 3, 5, 2, 4, 6).reshape(views, t ** 3, s ** 3).float()
 
 
+def token_patch_counts(pixels: torch.Tensor, token_grid: int, patch_size: int) -> torch.Tensor:
+  """[V, Q, A] float: per view, how many of each patch's object pixels have their surface
+  point (the canonical pointmap) inside each token's cube.
+
+  ``pixels`` [V, 8, S, S] pixel channels (:func:`bridges.learned.pixel_channels`); tokens
+  in C order of the T^3 grid over the canonical cube [-1/2, 1/2]^3, patches in row-major
+  order of the (S / p)^2 patch grid. Surface points outside the cube count nowhere.
+  """
+  views, _, size, _ = pixels.shape
+  side = size // patch_size
+  points = pixels[:, :3].permute(0, 2, 3, 1).reshape(views, -1, 3)  # [V, S^2, 3]
+  on_object = pixels[:, 6].reshape(views, -1) > 0.5
+  cell = torch.floor((points + 0.5) * token_grid).long()
+  inside = on_object & ((cell >= 0) & (cell < token_grid)).all(dim=-1)
+  token = (cell[..., 0] * token_grid + cell[..., 1]) * token_grid + cell[..., 2]
+  rows = torch.arange(size, device=pixels.device) // patch_size
+  patch = (rows[:, None] * side + rows[None, :]).reshape(-1)  # [S^2]
+  num_tokens, num_patches = token_grid ** 3, side * side
+  flat = (torch.arange(views, device=pixels.device)[:, None] * num_tokens
+          + token.clamp(0, num_tokens - 1)) * num_patches + patch[None]
+  counts = torch.zeros(views * num_tokens * num_patches, dtype=torch.float32,
+                       device=pixels.device)
+  counts.index_add_(0, flat[inside], torch.ones_like(flat[inside], dtype=torch.float32))
+  return counts.reshape(views, num_tokens, num_patches)
+
+
+def grounding_loss(logits: torch.Tensor, counts: torch.Tensor, patch_start: int, *,
+                   flat_share: float = 0.2) -> torch.Tensor:
+  """Cross-entropy of the attention against self-supervised grounding targets (a scalar).
+
+  A token whose cube holds surface points a view saw should attend to the patches that
+  saw them (target: their pixel counts, normalized); any other token to the class and
+  register tokens, with ``flat_share`` of its mass spread evenly over the patches, so that
+  its renormalized patch attention is flat (entropy confidence 0). The two groups are
+  averaged apart (seen tokens are few), then over views and heads.
+
+  Args:
+    logits: [V, H, Q, L] attention logits.
+    counts: [V, Q, A] :func:`token_patch_counts`, A = L - ``patch_start``.
+    patch_start: the number of prefix (class and register) tokens.
+  """
+  log_p = torch.log_softmax(logits, dim=-1).mean(dim=1)  # [V, Q, L], head-averaged log p
+  total = counts.sum(dim=-1)
+  seen = total > 0
+  patch_target = counts / total.clamp_min(1.0)[..., None]
+  seen_ce = -(patch_target * log_p[..., patch_start:]).sum(dim=-1)
+  unseen_ce = -((1.0 - flat_share) * log_p[..., :patch_start].mean(dim=-1)
+                + flat_share * log_p[..., patch_start:].mean(dim=-1))
+  seen_f = seen.float()
+  per_view = ((seen_ce * seen_f).sum(dim=-1) / seen_f.sum(dim=-1).clamp_min(1.0)
+              + (unseen_ce * (1 - seen_f)).sum(dim=-1) / (1 - seen_f).sum(dim=-1).clamp_min(1.0))
+  return per_view.mean()
+
+
 class GroundedGenerator(nn.Module):
   """The grounded sparse-structure generator (see the module docstring).
 
@@ -413,13 +467,16 @@ class GroundedGenerator(nn.Module):
 
   # --- training -------------------------------------------------------------------
 
-  def training_outputs(self, views: ViewBatch) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(occupancy logits [G, G, G], auxiliary loss)`` with gradients.
+  def training_outputs(self, views: ViewBatch
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(occupancy logits [G, G, G], auxiliary loss, grounding loss)`` with gradients.
 
-    The auxiliary loss is self-supervised from the input views alone: the binary
-    cross-entropy of :attr:`observed_head` on each view's post-attention token
-    state against the sub-cells that view's depth observed
-    (:func:`token_subcell_targets`).
+    Both losses are self-supervised from the input views alone. The auxiliary
+    loss is the binary cross-entropy of :attr:`observed_head` on each view's
+    post-attention token state against the sub-cells that view's depth observed
+    (:func:`token_subcell_targets`); the grounding loss
+    (:func:`grounding_loss`) asks the attention of a token to go to the patches
+    whose depth put surface points in its cube (:func:`token_patch_counts`).
     """
     grounded, hidden, logits = self.attend(views)
     mass, confidence = self.attention_statistics(logits)
@@ -429,7 +486,9 @@ class GroundedGenerator(nn.Module):
     target = token_subcell_targets(states, self.token_grid)
     auxiliary = nn.functional.binary_cross_entropy_with_logits(
         self.observed_head(grounded), target)
-    return occupancy, auxiliary
+    counts = token_patch_counts(pixel_channels(views, self.crop_size), self.token_grid,
+                                self.patch_size)
+    return occupancy, auxiliary, grounding_loss(logits, counts, self.patch_start)
 
   def occupancy_logits(self, views: ViewBatch) -> torch.Tensor:
     """[G, G, G] occupancy logits with gradients."""

@@ -8,7 +8,10 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import bridges  # noqa: E402
-from bridges.grounded import GroundedGenerator, load_grounded, token_subcell_targets  # noqa: E402
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+from bridges.grounded import (GroundedGenerator, grounding_loss, load_grounded,  # noqa: E402
+                              token_patch_counts, token_subcell_targets)
 from bridges.learned import RAY_SURFACE, save_weights  # noqa: E402
 from bridges.scenes import ball_depth_views  # noqa: E402
 from benchmarks._evidence_metrics import auc, surface_tokens  # noqa: E402
@@ -126,12 +129,79 @@ def test_the_auxiliary_targets_are_the_sub_cells_each_view_observed():
   assert target.sum() == 1 and target[0, (2 * 4 + 1) * 4 + 3, (1 * 2 + 0) * 2 + 1] == 1
 
 
+def _brute_force_patch_counts(pixels, token_grid, patch_size):
+  views, _, size, _ = pixels.shape
+  side = size // patch_size
+  counts = np.zeros((views, token_grid ** 3, side * side))
+  for v in range(views):
+    for row in range(size):
+      for col in range(size):
+        if pixels[v, 6, row, col] <= 0.5:
+          continue
+        cell = [int(np.floor((pixels[v, axis, row, col] + 0.5) * token_grid))
+                for axis in range(3)]
+        if all(0 <= c < token_grid for c in cell):
+          token = (cell[0] * token_grid + cell[1]) * token_grid + cell[2]
+          counts[v, token, (row // patch_size) * side + col // patch_size] += 1
+  return counts
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2 ** 16))
+def test_the_grounding_targets_count_each_patchs_surface_points_per_token(seed):
+  rng = np.random.default_rng(seed)
+  pixels = np.zeros((2, 8, 8, 8), np.float32)
+  pixels[:, :3] = rng.uniform(-0.7, 0.7, size=(2, 3, 8, 8))
+  pixels[:, 6] = rng.random((2, 8, 8)) < 0.6
+  counts = token_patch_counts(torch.from_numpy(pixels), token_grid=3, patch_size=4)
+  np.testing.assert_array_equal(counts.numpy(), _brute_force_patch_counts(pixels, 3, 4))
+
+
+def _reference_grounding_loss(logits, counts, start, flat_share):
+  p = np.exp(logits - logits.max(-1, keepdims=True))
+  log_p = np.log(p / p.sum(-1, keepdims=True)).mean(axis=1)  # [V, Q, L]
+  per_view = []
+  for v in range(logits.shape[0]):
+    seen, unseen = [], []
+    for q in range(logits.shape[2]):
+      total = counts[v, q].sum()
+      if total > 0:
+        seen.append(-(counts[v, q] / total * log_p[v, q, start:]).sum())
+      else:
+        unseen.append(-((1 - flat_share) * log_p[v, q, :start].mean()
+                        + flat_share * log_p[v, q, start:].mean()))
+    per_view.append((np.mean(seen) if seen else 0.0) + (np.mean(unseen) if unseen else 0.0))
+  return np.mean(per_view)
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2 ** 16))
+def test_the_grounding_loss_matches_a_reference_and_is_least_at_its_target(seed):
+  rng = np.random.default_rng(seed)
+  views, heads, tokens, start, patches = 2, 3, 5, 2, 4
+  logits = rng.normal(size=(views, heads, tokens, start + patches)) * 2
+  counts = rng.integers(0, 3, size=(views, tokens, patches)) * (rng.random((views, tokens, 1)) < 0.5)
+  loss = grounding_loss(torch.from_numpy(logits), torch.from_numpy(counts).double(), start)
+  np.testing.assert_allclose(float(loss), _reference_grounding_loss(logits, counts, start, 0.2),
+                             rtol=1e-10)
+  # Gibbs: logits whose softmax is the target give a smaller cross-entropy.
+  total = counts.sum(-1, keepdims=True)
+  unseen = np.concatenate([np.full((views, tokens, start), 0.8 / start),
+                           np.full((views, tokens, patches), 0.2 / patches)], axis=-1)
+  seen = np.concatenate([np.full((views, tokens, start), 1e-9),
+                         counts / np.maximum(total, 1) + 1e-9], axis=-1)
+  target = np.where(total > 0, seen, unseen)
+  best = np.repeat(np.log(target)[:, None], heads, axis=1)
+  assert float(grounding_loss(torch.from_numpy(best), torch.from_numpy(counts).double(),
+                              start)) <= float(loss) + 1e-9
+
+
 def test_the_training_command_trains_it_and_records_the_architecture(tmp_path):
   out = tmp_path / "tiny-grounded.pt"
   assert training.main(["--architecture", "learned-grounded", "--tiny", "--shapes", "2",
                         "--ycb-poses", "0", "--views", "2", "--steps", "2", "--batch", "1",
                         "--validation", "0", "--cache", "", "--workers", "1",
-                        "--attention-lr-scale", "0.1",
+                        "--attention-lr-scale", "0.1", "--grounding-weight", "1",
                         "--work", str(tmp_path / "work"), "--out", str(out),
                         "--no-progress"]) == 0
   manifest = json.loads(out.with_suffix(".json").read_text())
@@ -139,6 +209,8 @@ def test_the_training_command_trains_it_and_records_the_architecture(tmp_path):
   assert manifest["training"]["attention_lr_scale"] == 0.1
   assert manifest["training"]["architecture"] == "learned-grounded"
   assert manifest["auxiliary_loss"]["weight"] == 0.5
+  assert manifest["grounding_loss"]["weight"] == 1.0
+  assert manifest["training"]["grounding_weight"] == 1.0
   assert isinstance(bridges.load_generator(out), GroundedGenerator)
   # Resuming its checkpoint as the other architecture is refused.
   with pytest.raises(ValueError, match="a checkpoint of 'learned-grounded'"):

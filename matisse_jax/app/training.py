@@ -274,10 +274,14 @@ class TrainRecipe:
   architecture: str = "learned-small"
   auxiliary_weight: float = 0.0
   attention_lr_scale: float = 1.0
+  grounding_weight: float = 0.0
   """Learning-rate factor of the parameters that form the attention logits (the network's
   ``logit_parameter_names``; ``learned-grounded`` only)."""
   """Weight of the network's self-supervised auxiliary loss (``learned-grounded`` only:
   per view, the sub-cells that view's depth observed, from the input views alone)."""
+  """Weight of the grounding loss (``learned-grounded`` only): the cross-entropy of each
+  view's attention against the patches whose depth put surface points in the token's cube
+  (:func:`bridges.grounded.grounding_loss`, from the input views alone)."""
 
 
 ARCHITECTURES = ("learned-small", "learned-grounded")
@@ -299,12 +303,15 @@ def new_model(recipe: TrainRecipe):
 
 
 def step_loss(model, recipe: TrainRecipe, views, target):
-  """``(loss, auxiliary loss or None)`` of one entry: occupancy BCE + Dice, plus the
-  weighted auxiliary loss where the recipe asks for it."""
-  if recipe.auxiliary_weight <= 0 or not hasattr(model, "training_outputs"):
-    return occupancy_loss(model.occupancy_logits(views), target), None
-  logits, auxiliary = model.training_outputs(views)
-  return occupancy_loss(logits, target) + recipe.auxiliary_weight * auxiliary, auxiliary
+  """``(loss, auxiliary loss or None, grounding loss or None)`` of one entry: occupancy
+  BCE + Dice, plus the weighted self-supervised losses where the recipe asks for them."""
+  if ((recipe.auxiliary_weight <= 0 and recipe.grounding_weight <= 0)
+      or not hasattr(model, "training_outputs")):
+    return occupancy_loss(model.occupancy_logits(views), target), None, None
+  logits, auxiliary, grounding = model.training_outputs(views)
+  loss = (occupancy_loss(logits, target) + recipe.auxiliary_weight * auxiliary
+          + recipe.grounding_weight * grounding)
+  return loss, auxiliary, grounding
 
 
 def evaluate_set(model, data: dict, *, views_per_entry=(1, 2, 3, 5, 8)) -> dict:
@@ -384,17 +391,19 @@ def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = Tr
     end = recipe.steps if stop_after is None else min(stop_after, recipe.steps)
     for step in range(start, end):
       optimizer.zero_grad(set_to_none=True)
-      total, auxiliary_total = 0.0, 0.0
+      total, auxiliary_total, grounding_total = 0.0, 0.0, 0.0
       for index in rng.choice(count, size=recipe.batch, replace=False):
         k = int(rng.integers(1, min(MAX_VIEWS, num_views) + 1))
         views = rng.choice(num_views, size=k, replace=False)
-        loss, auxiliary = step_loss(model, recipe, view_batch(data, index, views),
-                                    target_occupancy(data, index))
+        loss, auxiliary, grounding = step_loss(model, recipe, view_batch(data, index, views),
+                                               target_occupancy(data, index))
         loss = loss / recipe.batch
         loss.backward()
         total += float(loss.detach())
         if auxiliary is not None:
           auxiliary_total += float(auxiliary.detach()) / recipe.batch
+        if grounding is not None:
+          grounding_total += float(grounding.detach()) / recipe.batch
       torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
       optimizer.step()
       scheduler.step()
@@ -404,7 +413,8 @@ def train(data: dict, recipe: TrainRecipe, *, directory: Path, resume: bool = Tr
       bar.update(1)
       if log is not None and (step + 1) % 50 == 0:
         print(f"step {step + 1} loss {total:.4f} ema {average:.4f} auxiliary "
-              f"{auxiliary_total:.4f} {time.strftime('%H:%M:%S')}", file=log, flush=True)
+              f"{auxiliary_total:.4f} grounding {grounding_total:.4f} "
+              f"{time.strftime('%H:%M:%S')}", file=log, flush=True)
       if (step + 1) % checkpoint_every == 0 or step + 1 == end:
         path.parent.mkdir(parents=True, exist_ok=True)
         temporary = path.with_name(path.name + ".partial")
@@ -449,6 +459,9 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument("--auxiliary-weight", type=float, default=None,
                       help="weight of the self-supervised auxiliary loss (learned-grounded: "
                            "default 0.5; learned-small has none)")
+  parser.add_argument("--grounding-weight", type=float, default=0.0,
+                      help="weight of the grounding loss on the attention (learned-grounded "
+                           "only; 0: off)")
   parser.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
                       help="a constructor argument of the network (JSON value), e.g. "
                            "fusion='\"mean-max\"' (ablations); repeatable")
@@ -472,8 +485,16 @@ GENERATOR_DESCRIPTION = {
 AUXILIARY_DESCRIPTION = (
     "self-supervised from the input views alone: per view, binary cross-entropy of a head on "
     "each token's post-attention state against which of its 4^3 sub-cells that view's depth "
-    "observed (bridges.grounded.token_subcell_targets); the attention map is not supervised "
-    "and no visibility enters the evidence")
+    "observed (bridges.grounded.token_subcell_targets); this loss does not supervise the "
+    "attention map, and no visibility enters the evidence")
+
+GROUNDING_DESCRIPTION = (
+    "self-supervised from the input views alone: per view, cross-entropy of the head-averaged "
+    "attention of each token against the patches whose depth put surface points in the "
+    "token's cube (their pixel counts, normalized); tokens with none attend to the class and "
+    "register tokens with 0.2 of the mass spread evenly over the patches "
+    "(bridges.grounded.grounding_loss). At inference the evidence is read from the attention "
+    "alone, by the same hook and formula as every generator")
 
 
 def _model_options(pairs) -> dict:
@@ -499,8 +520,10 @@ def main(argv=None) -> int:
                   else f"matisse-out/training-{architecture}")
   auxiliary_weight = (DEFAULT_AUXILIARY_WEIGHT[architecture] if args.auxiliary_weight is None
                       else args.auxiliary_weight)
-  if auxiliary_weight and architecture == "learned-small":
-    raise SystemExit("training: learned-small has no auxiliary loss")
+  if (auxiliary_weight or args.grounding_weight) and architecture == "learned-small":
+    raise SystemExit("training: learned-small has no auxiliary or grounding loss")
+  if args.grounding_weight < 0:
+    raise SystemExit("training: --grounding-weight must be >= 0")
   for name in ("shapes", "views", "steps", "batch"):
     if getattr(args, name) < 1:
       raise SystemExit(f"training: --{name} must be >= 1")
@@ -529,10 +552,12 @@ def main(argv=None) -> int:
   recipe = TrainRecipe(steps=args.steps, batch=args.batch, learning_rate=args.learning_rate,
                        warmup=args.warmup, seed=args.seed, model=model_options,
                        architecture=architecture, attention_lr_scale=args.attention_lr_scale,
-                       auxiliary_weight=auxiliary_weight)
+                       auxiliary_weight=auxiliary_weight,
+                       grounding_weight=args.grounding_weight)
   if architecture == "learned-small":  # its manifest as before
     recipe_fields = {k: v for k, v in dataclasses.asdict(recipe).items()
-                     if k not in ("architecture", "auxiliary_weight", "attention_lr_scale")}
+                     if k not in ("architecture", "auxiliary_weight", "attention_lr_scale",
+                                  "grounding_weight")}
   else:
     recipe_fields = dataclasses.asdict(recipe)
   with open(work / "train.log", "a", encoding="utf-8") as log:
@@ -564,6 +589,9 @@ def main(argv=None) -> int:
       torch=torch.__version__)
   if auxiliary_weight:
     manifest["auxiliary_loss"] = dict(weight=auxiliary_weight, what=AUXILIARY_DESCRIPTION)
+  if args.grounding_weight:
+    manifest["grounding_loss"] = dict(weight=args.grounding_weight,
+                                      what=GROUNDING_DESCRIPTION)
   manifest = save_weights(model, out, manifest)
   print(f"training: wrote {out} ({manifest['parameters']} parameters, checksum "
         f"{manifest['checksum'][:12]}); final loss (EMA) {history[-1]:.4f}; data {data_s:.0f} s, "
