@@ -105,16 +105,18 @@ def frozen_part(sets) -> list[dict]:
   if KEEP_FROZEN not in mj.PLANNERS:
     mj.register_planner(KEEP_FROZEN, mj.Planner(_keep_frozen_gains, True, "greedy",
                                                 "Matisse-G, frozen objects kept in the average"))
-  shipped, kept = [], []
+  shipped, kept, scenes = [], [], []
   for scene, arrays in sets:
     config = evaluation.scene_config(arrays)
     shipped += _final_metrics(arrays, "matisse-g", config)
     kept += _final_metrics(arrays, KEEP_FROZEN, config)
+    scenes += [scene.object_names] * len(SEEDS)
     print(f"  {scene.object_names}: CD {np.mean([r['chamfer_mm'] for r in shipped[-3:]]):.2f} "
           f"(shipped) {np.mean([r['chamfer_mm'] for r in kept[-3:]]):.2f} (kept)")
   records = []
   for name in ("chamfer_mm", "iou"):
-    diff = paired_difference([r[name] for r in kept], [r[name] for r in shipped])
+    diff = paired_difference([r[name] for r in kept], [r[name] for r in shipped],
+                             groups=scenes)  # resampled by scene
     records.append(report(f"fidelity.frozen.{name}", diff["mean"], "difference",
                           low=diff["low"], high=diff["high"], pairs=diff["pairs"],
                           shipped=float(np.mean([r[name] for r in shipped])),

@@ -19,6 +19,7 @@ def _runs(values: dict, scenes=("a", "b"), seeds=(0, 1)):
       for seed in seeds:
         v = value(i, seed)
         runs.append(dict(planner=planner, scene=scene, seed=seed, plan_time_s=0.01,
+                         views=list(range(3 + seed)),
                          metrics=dict(chamfer_mm=v, iou=1.0 - v / 10, coverage=0.5)))
   return runs
 
@@ -59,6 +60,46 @@ def test_the_paired_difference_matches_a_plain_bootstrap_loop(values, seed):
   assert result["low"] - 1e-12 <= result["mean"] <= result["high"] + 1e-12
 
 
+def _cluster_bootstrap_loop(difference, groups, resamples, seed):
+  """The reference: scenes drawn with replacement, each with all its pairs."""
+  names = list(dict.fromkeys(groups))
+  rng = np.random.default_rng(seed)
+  draws = rng.integers(0, len(names), (resamples, len(names)))
+  means = []
+  for row in draws:
+    values = [d for j in row for d, g in zip(difference, groups) if g == names[j]]
+    means.append(np.mean(values))
+  return np.percentile(means, [2.5, 97.5])
+
+
+@hypothesis.given(st.lists(st.tuples(st.floats(-5, 5), st.integers(0, 3)), min_size=1,
+                           max_size=12), st.integers(0, 3))
+@hypothesis.settings(max_examples=25, deadline=None)
+def test_the_scene_bootstrap_matches_a_plain_loop_over_scenes(pairs, seed):
+  difference = np.asarray([d for d, _ in pairs])
+  groups = [("scene", g) for _, g in pairs]
+  result = report.paired_difference(difference, np.zeros_like(difference), groups=groups,
+                                    resamples=200, seed=seed)
+  low, high = _cluster_bootstrap_loop(difference, groups, 200, seed)
+  assert result["pairs"] == len(pairs) and result["groups"] == len(set(groups))
+  np.testing.assert_allclose(result["mean"], difference.mean(), atol=1e-12)
+  np.testing.assert_allclose([result["low"], result["high"]], [low, high], atol=1e-9)
+
+
+def test_seeds_of_one_scene_are_resampled_together():
+  # Two scenes whose seeds agree: by scene the interval spans both scenes' values; pair by
+  # pair (as if the six runs were independent) it is much narrower.
+  difference = np.array([1.0, 1.0, 1.0, -1.0, -1.0, -1.0])
+  scenes = ["a", "a", "a", "b", "b", "b"]
+  by_scene = report.paired_difference(difference, np.zeros(6), groups=scenes)
+  by_pair = report.paired_difference(difference, np.zeros(6))
+  assert by_scene["low"] == pytest.approx(-1.0) and by_scene["high"] == pytest.approx(1.0)
+  assert by_pair["high"] - by_pair["low"] < 0.8 * (by_scene["high"] - by_scene["low"])
+  # One scene: nothing to resample, and the table says so instead of an interval.
+  one = report.paired_difference([2.0, 3.0], [0.0, 0.0], groups=["a", "a"])
+  assert one["groups"] == 1 and report._interval(one, 1) == "+2.5 (1 scene)"
+
+
 def test_pairs_are_matched_by_scene_and_seed_and_a_constant_shift_is_exact():
   runs = _runs({"matisse-g": lambda i, s: 2.0 + i + 0.1 * s,
                 "random": lambda i, s: 2.5 + i + 0.1 * s})
@@ -97,7 +138,7 @@ def test_regenerate_rewrites_only_the_blocks_and_check_writes_nothing(tmp_path, 
   assert "stale" in docs.read_text()
   assert cli.main(["report", str(results), "--docs", str(docs)]) == 0
   text = docs.read_text()
-  assert "stale" not in text and "| random | 3.00 |" in text
+  assert "stale" not in text and "| random | 3.50 | 3.00 |" in text
   assert text.startswith("# Title\n\nhand text\n") and text.endswith("more hand text\n")
   assert cli.main(["report", str(results), "--docs", str(docs), "--check"]) == 0
   capsys.readouterr()

@@ -14,9 +14,11 @@ The table gives, per planner, the means over scenes x seeds (x objects) of
 Chamfer distance, IoU, coverage and the time per planning step, and the
 paired difference to the reference planner (Matisse-G): the mean over the
 (scene, seed) pairs both planners ran of ``metric(planner) -
-metric(reference)``, with a 95% percentile-bootstrap interval over those
-pairs (:func:`paired_difference`). An interval that excludes 0 is what
-"better" or "worse" means in the docs.
+metric(reference)``, with a 95% percentile-bootstrap interval that resamples
+scenes, each with all its seeds (:func:`paired_difference`): the seeds of one
+scene are not independent. An interval that excludes 0 is what "better" or
+"worse" means in the docs. Every table gives the mean number of views each
+planner took.
 """
 
 from __future__ import annotations
@@ -37,28 +39,48 @@ BLOCK = re.compile(r"(<!-- report: (?P<name>[^ ]+(\.json|/)) -->\n)(?P<body>.*?)
                    re.DOTALL)
 
 
-def paired_difference(values, reference, *, resamples: int = RESAMPLES,
+def paired_difference(values, reference, *, groups=None, resamples: int = RESAMPLES,
                       seed: int = 0) -> dict:
   """Mean of ``values - reference`` over pairs with a 95% percentile-bootstrap interval.
 
+  With ``groups`` (e.g. the scene of every (scene, seed) pair) the bootstrap
+  resamples groups, each with all its pairs (a cluster bootstrap): the seeds of
+  one scene share the scene, so they are not independent draws. Without it,
+  pairs are resampled one by one.
+
   Args:
-    values: [n] a planner's metric on n (scene, seed) pairs.
+    values: [n] a planner's metric on n pairs.
     reference: [n] the reference planner's metric on the same pairs.
-    resamples: bootstrap resamples of the n pairs (with replacement).
+    groups: optional [n] hashable group label of every pair.
+    resamples: bootstrap resamples (with replacement) of the groups, or pairs.
     seed: the resampling seed (the interval is reproducible).
 
   Returns:
-    ``{"mean", "low", "high", "pairs"}``.
+    ``{"mean", "low", "high", "pairs", "groups"}``: the mean over the pairs, the
+    interval, and how many pairs and groups (= pairs without ``groups``) there
+    were. With one group the interval is the mean itself: there is nothing to
+    resample.
   """
   difference = np.asarray(values, np.float64) - np.asarray(reference, np.float64)
   if difference.ndim != 1 or difference.size == 0:
     raise ValueError(f"need one value per pair and at least one pair, got shape "
                      f"{difference.shape}")
+  if groups is None:
+    sums, counts = difference, np.ones_like(difference)
+  else:
+    if len(groups) != difference.size:
+      raise ValueError(f"groups must have one label per pair ({difference.size}), got "
+                       f"{len(groups)}")
+    labels = {}
+    index = np.asarray([labels.setdefault(repr(g), len(labels)) for g in groups], np.int64)
+    sums = np.bincount(index, weights=difference)
+    counts = np.bincount(index).astype(np.float64)
   rng = np.random.default_rng(seed)
-  means = difference[rng.integers(0, difference.size, (resamples, difference.size))].mean(1)
+  draws = rng.integers(0, sums.size, (resamples, sums.size))
+  means = sums[draws].sum(1) / counts[draws].sum(1)
   low, high = np.percentile(means, [2.5, 97.5])
   return dict(mean=float(difference.mean()), low=float(low), high=float(high),
-              pairs=int(difference.size))
+              pairs=int(difference.size), groups=int(sums.size))
 
 
 def paired_differences(runs: Sequence[dict], *, reference: str = REFERENCE_PLANNER,
@@ -66,8 +88,9 @@ def paired_differences(runs: Sequence[dict], *, reference: str = REFERENCE_PLANN
                        resamples: int = RESAMPLES) -> dict[str, dict[str, dict]]:
   """Per planner and metric, :func:`paired_difference` against ``reference``.
 
-  Runs pair by ``(scene, seed)``; planners without a common pair, and the
-  reference itself, are left out.
+  Runs pair by ``(scene, seed)`` and the bootstrap resamples scenes (each with
+  its seeds); planners without a common pair, and the reference itself, are
+  left out.
   """
   by_planner: dict[str, dict[tuple, dict]] = {}
   # A run whose reconstruction is empty (its views never saw the object) has an infinite
@@ -89,6 +112,7 @@ def paired_differences(runs: Sequence[dict], *, reference: str = REFERENCE_PLANN
       if finite:
         result[planner][metric] = paired_difference([pairs[k][metric] for k in finite],
                                                     [base[k][metric] for k in finite],
+                                                    groups=[k[0] for k in finite],
                                                     resamples=resamples)
   return result
 
@@ -98,9 +122,18 @@ def _milliseconds(seconds: float) -> str:
   return f"{ms:.0f}" if ms >= 10 else f"{ms:.1f}"
 
 
-def _interval(d: dict, digits: int) -> str:
+def _interval(d: dict, digits: int, unit: str = "scene") -> str:
+  if d.get("groups", d["pairs"]) == 1:  # nothing to resample
+    return f"{d['mean']:+.{digits}f} (1 {unit})"
   text = f"{d['mean']:+.{digits}f} [{d['low']:+.{digits}f}, {d['high']:+.{digits}f}]"
   return f"**{text}**" if d["low"] > 0 or d["high"] < 0 else text
+
+
+def mean_views(runs: Sequence[dict], planner: str, **match) -> float:
+  """Mean number of views the ``planner``'s runs took (those matching ``match``)."""
+  counts = [len(run["views"]) for run in runs if run["planner"] == planner and "views" in run
+            and all(run.get(key) == value for key, value in match.items())]
+  return float(np.mean(counts)) if counts else float("nan")
 
 
 def evaluation_table(payload: dict, *, reference: str = REFERENCE_PLANNER) -> str:
@@ -118,13 +151,14 @@ def evaluation_table(payload: dict, *, reference: str = REFERENCE_PLANNER) -> st
       f"*{payload.get('setting', '?')}: {scenes} scenes x {seeds} seeds, budget "
       f"{payload.get('budget', '?')}, {protocol}; generator: {payload['generator']}. "
       f"Differences are planner minus {reference} over the paired (scene, seed) runs, "
-      f"with 95% bootstrap intervals (CD above 0 or IoU below 0: worse than {reference}); "
-      "bold: the interval excludes 0." + (f" {payload['timing_note']}" if "timing_note" in payload
-                                           else "") + "*",
+      f"with 95% bootstrap intervals that resample scenes, each with its seeds (CD above 0 "
+      f"or IoU below 0: worse than {reference}); bold: the interval excludes 0. views: the "
+      "mean number of views taken." + (f" {payload['timing_note']}" if "timing_note" in payload
+                                       else "") + "*",
       "",
-      f"| planner | CD (mm) | IoU | coverage | ms/step | CD - {reference} (mm) | "
+      f"| planner | views | CD (mm) | IoU | coverage | ms/step | CD - {reference} (mm) | "
       f"IoU - {reference} |",
-      "| --- | --- | --- | --- | --- | --- | --- |",
+      "| --- | --- | --- | --- | --- | --- | --- | --- |",
   ]
   empty_note = False
   for planner, row in payload["summary"].items():
@@ -139,7 +173,8 @@ def evaluation_table(payload: dict, *, reference: str = REFERENCE_PLANNER) -> st
     if empty:
       empty_note = True
       mean_cd = f"{np.mean([c for c in chamfer if np.isfinite(c)]):.2f} ({empty} empty)"
-    lines.append(f"| {planner} | {mean_cd} | {row['iou']:.3f} | "
+    views = mean_views(payload["runs"], planner)
+    lines.append(f"| {planner} | {'-' if np.isnan(views) else f'{views:.2f}'} | {mean_cd} | {row['iou']:.3f} | "
                  f"{row['coverage']:.3f} | {_milliseconds(row['plan_time_s'])} | {cd} | {iou} |")
   if empty_note:
     lines.append("")
@@ -285,7 +320,8 @@ def robot_table(payload: dict) -> str:
       f"Grouping on: groups of {', '.join(map(str, sizes))} objects. Means over layouts x "
       "seeds x objects; frames per group: mean views taken for each group. Differences are "
       f"the arm minus grouping {ROBOT_REFERENCE_ARM} (same planner) over the paired "
-      "(layout, seed) runs, 95% bootstrap intervals; bold: the interval excludes 0.*",
+      "(layout, seed) runs, 95% bootstrap intervals that resample layouts, each with its "
+      "seeds (one layout: the mean alone); bold: the interval excludes 0.*",
       "",
       "| planner | grouping | CD (mm) | IoU | coverage | views | frames per group | "
       f"CD - {ROBOT_REFERENCE_ARM} (mm) | IoU - {ROBOT_REFERENCE_ARM} |",
@@ -307,10 +343,9 @@ def robot_table(payload: dict) -> str:
           continue
         d = paired_difference([by_key[(arm, planner, *k)][metric] for k in sorted(pairs)],
                               [by_key[(ROBOT_REFERENCE_ARM, planner, *k)][metric]
-                               for k in sorted(pairs)])
-        # One pair has no spread to resample: its difference, without an interval.
-        differences.append(_interval(d, digits) if len(pairs) > 1 else
-                           f"{d['mean']:+.{digits}f} (1 pair)")
+                               for k in sorted(pairs)],
+                              groups=[k[0] for k in sorted(pairs)])
+        differences.append(_interval(d, digits, unit="layout"))
       frames = " / ".join(f"{v:.1f}" for v in row["frames_per_group"])
       lines.append(f"| {planner} | {arm} | {_finite_chamfer(runs, arm, planner)} | "
                    f"{row['iou']:.3f} | "
