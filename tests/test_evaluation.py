@@ -112,6 +112,15 @@ def test_scene_specs_per_setting():
   assert [s.label for s in specs] == [s.label for s in again]
   assert [s.label for s in evaluation.scene_specs("room", ["025_mug"], scenes=2)] == [
       "room0:025_mug", "room1:025_mug"]
+  # Without meshes, --scenes takes the first S development scenes (it was ignored).
+  first = evaluation.scene_specs("tabletop", scenes=2)
+  assert [s.label for s in first] == [s.label for s in evaluation.scene_specs("tabletop")[:2]]
+  assert len(evaluation.scene_specs("object", scenes=4)) == 4
+  assert len(evaluation.scene_specs("room", scenes=1)) == 1
+  with pytest.raises(ValueError, match="exceeds the 12 tabletop development scenes"):
+    evaluation.scene_specs("tabletop", scenes=13)
+  with pytest.raises(ValueError, match="does not apply to --setting object with --mesh"):
+    evaluation.scene_specs("object", ["025_mug"], scenes=2)
   with pytest.raises(ValueError, match="objects-per-scene"):
     evaluation.scene_specs("tabletop", meshes[:2], objects_per_scene=3)
   with pytest.raises(ValueError, match="no_such"):

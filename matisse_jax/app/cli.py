@@ -73,9 +73,10 @@ def _add_evaluate(commands) -> None:
                              "development set)")
   evaluate.add_argument("--objects-per-scene", type=int, default=None, metavar="K",
                         help="tabletop: meshes drawn per scene (default 3)")
-  evaluate.add_argument("--scenes", type=int, default=1, metavar="S",
-                        help="tabletop, room and robot: scenes (layout seeds 0..S-1) drawn "
-                             "from --mesh")
+  evaluate.add_argument("--scenes", type=int, default=None, metavar="S",
+                        help="without --mesh: the first S development scenes of the "
+                             "setting; tabletop, room and robot with --mesh: S scenes "
+                             "(layout seeds 0..S-1) drawn from the meshes (default 1)")
   evaluate.add_argument("--planners", default="all", help="comma-separated planners, or all")
   evaluate.add_argument("--seeds", default="0", help="comma-separated seeds (initial view, "
                                                      "random draws)")

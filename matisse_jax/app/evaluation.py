@@ -266,43 +266,58 @@ def _stem(name) -> str:
 
 
 def scene_specs(setting: str, meshes: Sequence[str] | None = None, *,
-                objects_per_scene: int | None = None, scenes: int = 1) -> list[SceneSpec]:
+                objects_per_scene: int | None = None,
+                scenes: int | None = None) -> list[SceneSpec]:
   """The scenes of ``matisse evaluate`` (meshes are loaded and checked here).
 
   * ``object``: one scene per mesh (default: the 30 single-object
-    development meshes).
-  * ``tabletop``: without meshes, the 12 development scenes; with meshes,
-    ``scenes`` scenes, scene ``s`` drawing ``objects_per_scene`` distinct
-    meshes with ``numpy.random.default_rng(s)`` and layout seed ``s``.
-  * ``room``: without meshes, :data:`ROOM_DEV_SCENES`; with meshes, each mesh
-    in ``scenes`` rooms (layout seeds ``0 .. scenes - 1``).
+    development meshes; ``scenes``: the first that many of them).
+  * ``tabletop``: without meshes, the 12 development scenes (``scenes``: the
+    first that many); with meshes, ``scenes`` (default 1) scenes, scene ``s``
+    drawing ``objects_per_scene`` distinct meshes with
+    ``numpy.random.default_rng(s)`` and layout seed ``s``.
+  * ``room``: without meshes, :data:`ROOM_DEV_SCENES` (``scenes``: the first
+    that many); with meshes, each mesh in ``scenes`` (default 1) rooms (layout
+    seeds ``0 .. scenes - 1``).
 
   Raises:
-    ValueError: for an unknown setting, a bad count, or a mesh that cannot
-      be read or is degenerate.
+    ValueError: for an unknown setting, a bad count (``scenes`` above the
+      development scenes there are, or with ``object`` meshes, which are one
+      scene each), or a mesh that cannot be read or is degenerate.
   """
   _checks.check_choice("--setting", setting, SETTINGS)
-  scenes = _checks.check_static_int("scenes", scenes, minimum=1)
+  if scenes is not None:
+    scenes = _checks.check_static_int("--scenes", scenes, minimum=1)
   meshes = list(meshes) if meshes else None
   for mesh in meshes or ():
     load_mesh(mesh)  # fails early, before any work, on a bad mesh
+  if meshes is None:
+    dev = {"object": SINGLE_OBJECT_DEV_SET, "room": ROOM_DEV_SCENES,
+           "tabletop": TABLETOP_DEV_SPECS}[setting]
+    if scenes is not None and scenes > len(dev):
+      raise ValueError(f"--scenes ({scenes}) exceeds the {len(dev)} {setting} development "
+                       "scenes")
+    dev = list(dev)[:scenes]
+  elif setting == "object" and scenes is not None:
+    raise ValueError("--scenes does not apply to --setting object with --mesh (one scene "
+                     "per mesh)")
   if setting == "object":
-    return [SceneSpec(_stem(m), functools.partial(object_scene, m))
-            for m in (meshes or SINGLE_OBJECT_DEV_SET)]
+    return [SceneSpec(_stem(m), functools.partial(object_scene, m)) for m in (meshes or dev)]
+  count_of_scenes = 1 if scenes is None else scenes
   if setting == "room":
-    pairs = ROOM_DEV_SCENES if meshes is None else [(m, s) for m in meshes for s in range(scenes)]
+    pairs = dev if meshes is None else [(m, s) for m in meshes for s in range(count_of_scenes)]
     return [SceneSpec(f"room{s}:{_stem(m)}", functools.partial(room_scene, m, seed=s))
             for m, s in pairs]
   if meshes is None:
     return [SceneSpec(f"tabletop{s}:" + "+".join(names),
                       functools.partial(tabletop_scene, names, seed=s))
-            for names, s in TABLETOP_DEV_SPECS]
+            for names, s in dev]
   count = min(3, len(meshes)) if objects_per_scene is None else objects_per_scene
   count = _checks.check_static_int("objects_per_scene", count, minimum=1)
   if count > len(meshes):
     raise ValueError(f"--objects-per-scene ({count}) exceeds the {len(meshes)} meshes given")
   specs = []
-  for s in range(scenes):
+  for s in range(count_of_scenes):
     chosen = sorted(np.random.default_rng(s).choice(len(meshes), count, replace=False))
     names = tuple(meshes[i] for i in chosen)
     specs.append(SceneSpec(f"tabletop{s}:" + "+".join(_stem(n) for n in names),

@@ -291,8 +291,9 @@ def run(args) -> int:
   budget = ROBOT_BUDGET if args.budget is None else args.budget
   if budget < 1:
     raise ValueError(f"--budget must be >= 1, got {budget}")
-  if args.scenes < 1:
-    raise ValueError(f"--scenes must be >= 1, got {args.scenes}")
+  layouts = 1 if args.scenes is None else args.scenes
+  if layouts < 1:
+    raise ValueError(f"--scenes must be >= 1, got {layouts}")
   overrides = evaluation.config_overrides(tau_occ=args.tau_occ, alpha=args.alpha, lam=args.lam)
   for mesh in args.mesh or ():
     evaluation.load_mesh(mesh)  # fails early, before any work, on a bad mesh
@@ -300,14 +301,14 @@ def run(args) -> int:
   if args.generator == "trained":
     from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
     generator = learned.load_trained_generator(args.weights)
-  payload = evaluate(planners, seeds, budget=budget, meshes=args.mesh, layouts=args.scenes,
+  payload = evaluate(planners, seeds, budget=budget, meshes=args.mesh, layouts=layouts,
                      overrides=overrides, progress=not args.no_progress, generator=generator)
   tau_occ = overrides.get("tau_occ", evaluation.DEFAULT_TAU_OCC)
   payload = dict(setting=SETTING, planners=planners, seeds=seeds, budget=budget,
                  tau_occ=tau_occ, config=overrides, **payload)
   path = evaluation.write_json(args.json, payload)
   print(format_table(payload["summary"], title=(
-      f"robot: {args.scenes} layouts x {len(seeds)} seeds, budget {budget}, tau_occ {tau_occ:g}; "
+      f"robot: {layouts} layouts x {len(seeds)} seeds, budget {budget}, tau_occ {tau_occ:g}; "
       f"{payload['generator']}")))
   for metric in METRIC_NAMES:
     print(format_object_table(payload["summary"], payload["scenes"][0]["objects"], metric))
