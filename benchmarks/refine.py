@@ -36,13 +36,13 @@ import time
 import numpy as np
 
 from benchmarks._common import report, write_results
-from matisse_jax import planner_config, refine, sim
+from matisse_jax import action_spaces, planner_config, refine, sim
 from matisse_jax.sim import live
 
 
 def _episodes(setting, name, scene, seeds, args, taus):
   arrays = sim.precompute(scene, progress=False)
-  space = refine.action_space(scene)
+  space = action_spaces.action_space(scene)
   rows = []
   valid = np.flatnonzero(scene.valid)
   for tau, seed in ((tau, seed) for tau in taus for seed in seeds):

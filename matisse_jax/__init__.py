@@ -66,11 +66,11 @@ from matisse_jax.planning import observed_tokens
 from matisse_jax.planning import register_planner
 from matisse_jax.planning import select_view
 from matisse_jax.planning import update_active
-from matisse_jax.refine import ActionSpace
+from matisse_jax.action_spaces import ActionSpace
+from matisse_jax.action_spaces import action_space
+from matisse_jax.action_spaces import box_action_space
+from matisse_jax.action_spaces import sphere_action_space
 from matisse_jax.refine import Refinement
-from matisse_jax.refine import action_space
-from matisse_jax.refine import box_action_space
-from matisse_jax.refine import sphere_action_space
 from matisse_jax.refine import refine_view
 from matisse_jax.refine import surrogate_gain
 from matisse_jax.scoring import exploration_factor

@@ -12,7 +12,7 @@ from hypothesis import assume, example, given, settings, strategies as st
 
 
 import matisse_jax as mj
-from matisse_jax import refine, visibility
+from matisse_jax import action_spaces, refine, visibility
 from matisse_jax.sim import (carve_view, initial_reconstruction, object_scene, precompute,
                              reconstruction_tokens, tabletop_scene)
 from tests._fixtures import object_case, tabletop_case
@@ -209,7 +209,7 @@ def _feasible_numpy(space, position, arrays, obstacles):
 
 
 def _random_start(scene, rng):
-  space = refine.action_space(scene)
+  space = action_spaces.action_space(scene)
   for _ in range(1000):
     if space.kind == "cube":
       start = rng.uniform(np.asarray(space.lower), np.asarray(space.upper))
@@ -229,7 +229,7 @@ def _random_start(scene, rng):
 def test_refinement_keeps_the_constraints_and_never_lowers_the_true_score(case, seed, lam):
   scene, arrays = _object() if case == "object" else _tabletop()
   rng = np.random.default_rng(seed)
-  space = refine.action_space(scene)
+  space = action_spaces.action_space(scene)
   valid = _valid(arrays)
   first = int(rng.choice(valid))
   occupied, uncertainty = _state(arrays, first, uncertainty_seed=seed)
@@ -282,7 +282,7 @@ def test_refinement_improves_some_views_of_a_simple_scene():
   kept = [bool(refine.refine_view(arrays, occupied=occupied, uncertainty=uncertainty,
                                   active=jnp.ones(1, bool), acquired=acquired,
                                   acquired_mask=mask, start=arrays.positions[v],
-                                  config=_config(arrays), space=refine.action_space(scene),
+                                  config=_config(arrays), space=action_spaces.action_space(scene),
                                   steps=STEPS).kept)
           for v in valid[1:6]]
   assert any(kept)
@@ -293,7 +293,7 @@ def test_vmap_over_starts_equals_a_loop():
   valid = _valid(arrays)
   occupied, uncertainty = _state(arrays, int(valid[0]))
   acquired, mask = _acquired(arrays, int(valid[0]))
-  space, config = refine.action_space(scene), _config(arrays)
+  space, config = action_spaces.action_space(scene), _config(arrays)
   starts = arrays.positions[valid[1:3]]
   def run(start):
     return refine.refine_view(arrays, occupied=occupied, uncertainty=uncertainty,
@@ -320,17 +320,17 @@ def test_vmap_over_starts_equals_a_loop():
 
 def test_action_spaces_of_the_settings():
   scene, arrays = _object()
-  space = refine.action_space(scene)
+  space = action_spaces.action_space(scene)
   assert space.kind == "cube"
   np.testing.assert_allclose(np.asarray(space.upper) - np.asarray(space.lower), 1.0, atol=1e-6)
   scene, arrays = _tabletop()
-  space = refine.action_space(scene)
+  space = action_spaces.action_space(scene)
   assert space.kind == "cap" and space.static_lower.shape == (1, 3)
   offsets = np.asarray(arrays.positions) - np.asarray(arrays.target)
   np.testing.assert_allclose(np.linalg.norm(offsets, axis=1), float(space.radius), rtol=1e-5)
   # Projection onto the cap lands on the sphere inside the cap.
   far = np.asarray(space.center) + np.array([3.0, 0.0, -1.0])
-  projected = np.asarray(refine.project_to_space(space, jnp.asarray(far, jnp.float32)))
+  projected = np.asarray(action_spaces.project_to_space(space, jnp.asarray(far, jnp.float32)))
   offset = projected - np.asarray(space.center)
   np.testing.assert_allclose(np.linalg.norm(offset), float(space.radius), rtol=1e-5)
   np.testing.assert_allclose(offset[2] / np.linalg.norm(offset), float(space.cos_max), atol=1e-5)
@@ -341,7 +341,7 @@ def test_bad_arguments_raise():
   valid = _valid(arrays)
   occupied, uncertainty = _state(arrays, int(valid[0]))
   active = jnp.ones(1, bool)
-  space, config = refine.action_space(scene), _config(arrays)
+  space, config = action_spaces.action_space(scene), _config(arrays)
   kwargs = dict(occupied=occupied, uncertainty=uncertainty, active=active,
                 acquired=jnp.zeros((1, 3)), acquired_mask=jnp.zeros(1, bool), config=config)
   with pytest.raises(ValueError, match="start"):
@@ -372,10 +372,10 @@ def test_a_sphere_action_space_keeps_the_radius():
   space = mj.sphere_action_space(jnp.zeros(3), 1.2)
   rng = np.random.default_rng(0)
   for point in rng.normal(size=(20, 3)) * 2:
-    projected = np.asarray(refine.project_to_space(space, jnp.asarray(point, jnp.float32)))
+    projected = np.asarray(action_spaces.project_to_space(space, jnp.asarray(point, jnp.float32)))
     assert abs(np.linalg.norm(projected) - 1.2) < 1e-5
   box = mj.box_action_space(-np.ones(3), np.ones(3), center=np.zeros(3))
-  np.testing.assert_allclose(refine.project_to_space(box, jnp.array([2.0, 0.5, -3.0])),
+  np.testing.assert_allclose(action_spaces.project_to_space(box, jnp.array([2.0, 0.5, -3.0])),
                              [1.0, 0.5, -1.0])
   with pytest.raises(ValueError, match="radius"):
     mj.sphere_action_space(jnp.zeros(3), 0.0)

@@ -311,8 +311,8 @@ def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig
     initial_view: index of a valid candidate.
     refine: refine each chosen view (False: the discrete planner, rendered live).
     planner: ``"matisse-g"`` (greedy) or ``"matisse-rh"`` (receding horizon).
-    space: the :class:`~matisse_jax.refine.ActionSpace`; defaults to
-      :func:`~matisse_jax.refine.action_space` of ``scene``.
+    space: the :class:`~matisse_jax.ActionSpace`; defaults to
+      :func:`~matisse_jax.action_space` of ``scene``.
     key: ignored (both planners are deterministic); accepted so that the
       call matches :func:`~matisse_jax.run_episode`'s.
     steps: Adam steps of the refinement.
