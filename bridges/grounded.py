@@ -35,9 +35,16 @@ showed):
 * **a self-supervised auxiliary head** (training only, from the input views
   alone): from each view's token state right after the attention (position
   and what it attended, nothing else), predict which of the token's 4^3
-  sub-cells that view's depth observed (:data:`bridges.learned.RAY_SURFACE`).
-  The attention map itself is never supervised, no visibility enters the
-  evidence, and no geometric bias enters the logits.
+  sub-cells that view's depth observed (:data:`bridges.learned.RAY_SURFACE`);
+* **a self-supervised grounding loss on the attention** (training only,
+  ``--grounding-weight``; :func:`grounding_loss`): a token whose cube holds
+  surface points that a view's depth put there attends to the patches that
+  saw them, any other token to the class and register tokens with a flat
+  share over the patches (:func:`token_patch_counts`, from the input views
+  alone). Training without it left the attention a uniform pooling of the
+  view (docs/generator.md). At inference nothing of it remains: the evidence
+  is read from the attention by the SAM 3D hook and Stream3D's formula, no
+  visibility enters it, and no geometric bias enters the logits.
 
 Per-view work (:meth:`GroundedGenerator.encode_views`) and cross-view fusion
 (:meth:`GroundedGenerator.decode_views`) are separate, so the batched loop
