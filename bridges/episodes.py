@@ -179,7 +179,10 @@ def _observe(state, scenes, configs, scene_index, config_index, view, evidence, 
              occluders, group, object_groups, grouped):
   scene = _index(scenes, scene_index)
   config = _index(configs, config_index)
-  freezable = object_groups[scene_index] == group if grouped else None
+  # Only objects some view has seen may freeze (in a grouped episode, of the group).
+  freezable = planning.seen_objects(state, scene, view)
+  if grouped:
+    freezable = freezable & (object_groups[scene_index] == group)
   return planning.observe_views(state, view, evidence, occupancy,
                                 pose=scene.positions[jnp.maximum(view, 0)],
                                 tau_occ=config.tau_occ, occluders=occluders,

@@ -63,6 +63,7 @@ from matisse_jax.planning import init_state
 from matisse_jax.planning import observe
 from matisse_jax.planning import observe_views
 from matisse_jax.planning import observed_tokens
+from matisse_jax.planning import seen_objects
 from matisse_jax.planning import register_planner
 from matisse_jax.planning import select_view
 from matisse_jax.planning import update_active
@@ -166,6 +167,7 @@ __all__ = (
     "run_grouped_episode",
     "scene_gains",
     "scene_information_gain",
+    "seen_objects",
     "select_view",
     "sphere_action_space",
     "spherical_cap_positions",

@@ -6,7 +6,9 @@ is acquired, then a ``lax.scan`` over the remaining ``budget - 1`` steps
 plans, "observes" (memory update with the view's evidence, space carving
 with its free cells) and tests occupancy stability per object. Objects whose
 carved grid changes by less than ``tau_occ`` are frozen (they drop out of
-the scene gain and their reconstruction and memory stay as they are); the
+the scene gain and their reconstruction and memory stay as they are), once
+some view taken has seen them (:func:`~matisse_jax.seen_objects`: an unseen
+object does not change, so it would otherwise freeze unseen); the
 episode stops when every object is frozen, when the budget is spent or when
 no valid unacquired candidate is left. Steps after the stop are no-ops.
 
@@ -133,8 +135,10 @@ def episode_step(state, arrays: SceneArrays, config: PlannerConfig, key, *, plan
                  max_occupied, method):
   choice = planning.select_view(state, arrays, config, key, planner=planner,
                                 max_occupied=max_occupied, method=method)
+  # Only objects some view has seen may freeze: an unseen one does not change.
+  seen = planning.seen_objects(state, arrays, choice.view, max_occupied=max_occupied)
   return observe_precomputed(state, arrays, choice.view, tau_occ=config.tau_occ,
-                             occluders=choice.occluders)
+                             occluders=choice.occluders, freezable=seen)
 
 
 @functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))

@@ -15,7 +15,8 @@ objects, and the groups are reconstructed one after the other
   group's objects (only they are scored, with the object-balanced scene gain)
   and the scene to the group's own candidates; :func:`next_group` is the
   group the episode is on; :func:`~matisse_jax.observe` with ``freezable``
-  tests termination on the group's objects only.
+  tests termination on the group's objects only, and of them on those some
+  taken view has seen (:func:`~matisse_jax.seen_objects`).
 * the episode: :func:`run_grouped_episode` plays all groups in sequence in
   one compiled ``lax.scan``, on the public planning step.
 
@@ -215,12 +216,16 @@ class _Carry(NamedTuple):
   view_groups: jax.Array  # [B]
 
 
-def _take(carry: _Carry, arrays, view, group, object_groups, *, tau_occ, occluders=0) -> _Carry:
+def _take(carry: _Carry, arrays, view, group, object_groups, *, tau_occ, max_occupied,
+          occluders=0) -> _Carry:
   """Observe ``view`` for ``group`` (only its objects may freeze) and log the group."""
   row = jnp.minimum(carry.state.step, carry.state.budget - 1)
   taken = ~carry.state.done & (view >= 0)
+  # Only the group's objects that some view has seen may freeze.
+  seen = planning.seen_objects(carry.state, arrays, view, max_occupied=max_occupied)
   state = episode_lib.observe_precomputed(carry.state, arrays, view, tau_occ=tau_occ,
-                                          occluders=occluders, freezable=object_groups == group)
+                                          occluders=occluders,
+                                          freezable=(object_groups == group) & seen)
   view_groups = carry.view_groups.at[row].set(jnp.where(taken, group, carry.view_groups[row]))
   return _Carry(state, group, view_groups)
 
@@ -233,7 +238,8 @@ def _run_grouped_episode(arrays, config, object_groups, candidate_groups, initia
   state = planning.init_state(arrays, memory_depth=config.memory_depth, budget=budget)
   first = next_group(state, arrays, object_groups, candidate_groups, 0, deadlines=deadlines)
   carry = _Carry(state, first, jnp.full(budget, -1, jnp.int32))
-  carry = _take(carry, arrays, initial_view, first, object_groups, tau_occ=config.tau_occ)
+  carry = _take(carry, arrays, initial_view, first, object_groups, tau_occ=config.tau_occ,
+                max_occupied=max_occupied)
 
   def step(carry: _Carry, _):
     group = next_group(carry.state, arrays, object_groups, candidate_groups, carry.group,
@@ -244,7 +250,7 @@ def _run_grouped_episode(arrays, config, object_groups, candidate_groups, initia
                                   max_occupied=max_occupied, method=method)
     view = jnp.where(group < object_groups.shape[0], choice.view, -1)
     return _take(carry, arrays, view, group, object_groups, tau_occ=config.tau_occ,
-                 occluders=choice.occluders), None
+                 max_occupied=max_occupied, occluders=choice.occluders), None
 
   carry, _ = jax.lax.scan(step, carry, None, length=budget - 1)
   return GroupedEpisodeResult(episode_lib.episode_result(carry.state), carry.view_groups)

@@ -402,12 +402,18 @@ def observed_tokens(state: PlannerState, scene: PlanningScene, *,
     max_occupied: static bound on the depth buffer's occluders (default
       ``O * Q``, which drops none).
   """
+  return _seen_tokens(state, scene, state.views, max_occupied=max_occupied)
+
+
+def _seen_tokens(state: PlannerState, scene: PlanningScene, views: jax.Array, *,
+                 max_occupied: int | None) -> jax.Array:
+  """[O, Q] bool tokens of the state's reconstruction that one of ``views`` [B] (-1: none) sees."""
   occupied = token_occupancy(state, scene)
   grid = scene.token_grid
   occluders = exposed_tokens(occupied.reshape(-1, grid, grid, grid)).reshape(-1)
   num_points = occluders.shape[0]
   sizes = jnp.broadcast_to(jnp.reshape(scene.token_size, (-1, 1)), occupied.shape).reshape(-1)
-  cameras = scene.cameras[jnp.maximum(state.views, 0)]  # [B]
+  cameras = scene.cameras[jnp.maximum(views, 0)]  # [B]
   num_objects = occupied.shape[0]
   index, visible = visibility_lib.compact_visibility(
       cameras, scene.token_centers.reshape(-1, 3), occluders, sizes, scene.occluder_boxes,
@@ -415,10 +421,35 @@ def observed_tokens(state: PlannerState, scene: PlanningScene, *,
       buffer_size=visibility_lib.DEFAULT_BUFFER_SIZE,
       splats=visibility_lib.resolve_splats(None, max_occupied or num_points),
       num_objects=num_objects)
-  seen = jnp.any(visible & state.taken[:, None], axis=0)  # [M]
+  seen = jnp.any(visible & (views >= 0)[:, None], axis=0)  # [M]
   # Unused compact slots carry index P and land in the dropped last entry.
   observed = jnp.zeros(num_points + 1, bool).at[index].max(seen)[:num_points]
   return observed.reshape(occupied.shape)
+
+
+@functools.partial(jax.jit, static_argnames=("max_occupied",))
+def seen_objects(state: PlannerState, scene: PlanningScene, view: ArrayLike, *,
+                 max_occupied: int | None = None) -> jax.Array:
+  """[O] bool objects of which a view taken so far, or ``view``, sees an occupied token.
+
+  What the termination test may freeze: an object that no view has seen does
+  not change, so it would pass the stability test and freeze unseen. Pass
+  ``freezable=seen_objects(state, scene, view)`` (and any other condition)
+  to :func:`observe`. Seen is judged by the planner's visibility on the
+  reconstruction as it stands before ``view`` (every object and the static
+  boxes occlude), the notion of :func:`observed_tokens`.
+
+  Args:
+    state: the :class:`PlannerState` before the view.
+    scene: the :class:`PlanningScene`.
+    view: [] int the candidate about to be taken (-1: none).
+    max_occupied: static bound on the depth buffer's occluders (default
+      ``O * Q``, which drops none).
+  """
+  row = jnp.minimum(state.step, state.budget - 1)
+  views = state.views.at[row].set(jnp.where(state.done, state.views[row],
+                                            jnp.asarray(view, jnp.int32)))
+  return jnp.any(_seen_tokens(state, scene, views, max_occupied=max_occupied), axis=1)
 
 
 def unobserved_tokens(state: PlannerState, scene: PlanningScene, *,

@@ -266,3 +266,36 @@ def test_max_occluders_is_the_largest_buffer_of_the_planning_steps(planner):
     counts.append(int(mj.exposed_tokens(occupied.reshape(-1, t, t, t)).sum()))
   expected = max(counts) if planner == "matisse-g" else 0  # random builds no buffer
   assert int(result.max_occluders) == expected
+
+
+def test_seen_objects_is_the_visibility_of_the_taken_views():
+  arrays = _tabletop()
+  valid = np.flatnonzero(np.asarray(arrays.valid))
+  state = mj.init_state(arrays, memory_depth=4, budget=4)
+  state = episode_lib.observe_precomputed(state, arrays, jnp.int32(valid[0]), tau_occ=0.0)
+  occupied = np.asarray(mj.planning.token_occupancy(state, arrays))
+  ids = np.repeat(np.arange(arrays.num_objects), occupied.shape[1])
+  sizes = np.repeat(np.asarray(arrays.token_size), occupied.shape[1])
+  for view in valid[1:4]:
+    seen = np.asarray(mj.seen_objects(state, arrays, jnp.int32(view)))
+    cameras = arrays.cameras[jnp.asarray([valid[0], view])]
+    visible = np.asarray(mj.visible_tokens_batched(
+        cameras, arrays.token_centers.reshape(-1, 3), occupied.reshape(-1), token_size=sizes,
+        occluder_boxes=arrays.occluder_boxes, object_ids=ids)).any(axis=0)
+    np.testing.assert_array_equal(seen, [visible[ids == o].any()
+                                         for o in range(arrays.num_objects)])
+
+
+def test_an_object_no_view_sees_never_freezes():
+  arrays = _tabletop()
+  # Object 1 moved far below the table: no camera sees it, and no view carves it.
+  hidden = dict(token_centers=arrays.token_centers.at[1].add(jnp.array([0.0, 0.0, -50.0])),
+                free_bits=arrays.free_bits.at[:, 1].set(0),
+                evidence=arrays.evidence.at[:, 1].set(0.0))
+  arrays = dataclasses.replace(arrays, **hidden)
+  first = int(np.flatnonzero(np.asarray(arrays.valid))[0])
+  result = run_episode(arrays, _config(tau_occ=0.05, ell=float(arrays.ell), budget=4),
+                       initial_view=first, planner="matisse-g")
+  deltas = np.asarray(result.deltas)
+  assert (deltas[1:, 1] == 0).all()  # it never changes, so Delta < tau_occ at every step
+  assert bool(result.active[1]) and int(result.num_views) == 4
