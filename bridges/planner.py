@@ -448,7 +448,7 @@ def _check_planner(planner, key, given_scene, built_scene, visibility):
     if entry.gains is planning.coverage_gains:
       raise ValueError(f"planner {planner!r} reads ground truth: pass scene=SceneArrays")
     return built_scene, key
-  if not hasattr(given_scene, "planning_scene"):
+  if not isinstance(given_scene, mj.PlanningScene):
     raise ValueError("scene must be a matisse_jax.PlanningScene or a SceneArrays")
   if (given_scene.num_candidates != built_scene.num_candidates
       or given_scene.num_objects != 1 or given_scene.token_grid != built_scene.token_grid
@@ -457,7 +457,7 @@ def _check_planner(planner, key, given_scene, built_scene, visibility):
                      f"grid sizes; got {given_scene.num_candidates} candidates, "
                      f"{given_scene.num_objects} objects, T={given_scene.token_grid}, "
                      f"G={given_scene.grid_size}")
-  if entry.gains is planning.coverage_gains and not hasattr(given_scene, "observed"):
+  if entry.gains is planning.coverage_gains and not isinstance(given_scene, mj.SceneArrays):
     raise ValueError(f"planner {planner!r} reads ground truth: pass scene=SceneArrays")
   return given_scene, key
 

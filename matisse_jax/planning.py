@@ -65,43 +65,16 @@ from matisse_jax.uncertainty import evidential_uncertainty
 from matisse_jax.visibility import exposed_tokens
 
 
-class SceneSizes:
-  """The sizes a scene type derives from its fields (``positions``, ``token_centers``,
-  ``token_grid``, ``grid_size``, ``object_mask``)."""
-
-  @property
-  def num_candidates(self) -> int:
-    return self.positions.shape[0]
-
-  @property
-  def num_objects(self) -> int:
-    return self.token_centers.shape[0]
-
-  @property
-  def num_tokens(self) -> int:
-    return self.token_grid ** 3
-
-  @property
-  def num_cells(self) -> int:
-    return self.grid_size ** 3
-
-  @property
-  def real_objects(self) -> jax.Array:
-    """[O] bool, the real (not padded) objects."""
-    if self.object_mask is None:
-      return jnp.ones(self.num_objects, bool)
-    return jnp.asarray(self.object_mask)
-
-
 @functools.partial(jax.tree_util.register_dataclass)
 @dataclasses.dataclass(frozen=True)
-class PlanningScene(SceneSizes):
+class PlanningScene:
   """What a planner knows of a scene: candidate views and token layout (a pytree).
 
   N candidates, O objects, Q = T^3 tokens per object, G^3 reconstruction
   cells per object. Build it from your own geometry (no simulator needed);
-  the simulator's :class:`~matisse_jax.SceneArrays` has these fields too
-  (``arrays.planning_scene`` selects them).
+  the simulator's :class:`~matisse_jax.SceneArrays` is a subclass that adds
+  the precomputed observations and the ground truth (``arrays.planning_scene``
+  drops them).
 
   Attributes:
     positions: [N, 3] float32 candidate camera centres.
@@ -131,6 +104,29 @@ class PlanningScene(SceneSizes):
   token_grid: int = dataclasses.field(metadata=dict(static=True))
   object_mask: jax.Array | None = None  # [O]
   occluder_boxes: jax.Array | None = None  # [K, 2, 3]
+
+  @property
+  def num_candidates(self) -> int:
+    return self.positions.shape[0]
+
+  @property
+  def num_objects(self) -> int:
+    return self.token_centers.shape[0]
+
+  @property
+  def num_tokens(self) -> int:
+    return self.token_grid ** 3
+
+  @property
+  def num_cells(self) -> int:
+    return self.grid_size ** 3
+
+  @property
+  def real_objects(self) -> jax.Array:
+    """[O] bool, the real (not padded) objects."""
+    if self.object_mask is None:
+      return jnp.ones(self.num_objects, bool)
+    return jnp.asarray(self.object_mask)
 
   @property
   def planning_scene(self) -> "PlanningScene":

@@ -324,7 +324,7 @@ def _surrogate_score(position, arrays, occupied, uncertainty, active, acquired, 
 
 
 def _check_state(arrays, occupied, uncertainty, active):
-  _checks.check_type("scene", arrays, (PlanningScene, SceneArrays))
+  _checks.check_type("scene", arrays, PlanningScene)
   occupied = jnp.asarray(occupied)
   uncertainty = jnp.asarray(uncertainty)
   active = jnp.asarray(active)

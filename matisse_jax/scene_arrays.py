@@ -30,28 +30,31 @@ import numpy as np
 from matisse_jax import _checks
 from matisse_jax.camera import Camera
 from matisse_jax.planning import PlanningScene
-from matisse_jax.planning import SceneSizes
 from matisse_jax import occupancy
 
 
 @functools.partial(jax.tree_util.register_dataclass)
-@dataclasses.dataclass(frozen=True)
-class SceneArrays(SceneSizes):
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SceneArrays(PlanningScene):
   """Precomputed candidate observations of one scene (a pytree of jnp arrays).
 
-  N candidates, O objects, Q = T^3 tokens per object, G^3 cells per object,
-  S true surface samples per object.
+  A :class:`~matisse_jax.PlanningScene` (every field a planner reads, with the
+  same names) plus the observations and the ground truth; every function that
+  takes a planning scene takes it. N candidates, O objects, Q = T^3 tokens per
+  object, G^3 cells per object, S true surface samples per object. The fields
+  beyond the planning scene's are keyword-only.
 
   Attributes:
-    positions: [N, 3] float32 candidate camera centres.
-    cameras: :class:`~matisse_jax.Camera` of batch shape [N].
+    positions, cameras, token_centers, token_size, target, metric,
+      grid_size, token_grid, object_mask, occluder_boxes: as in
+      :class:`~matisse_jax.PlanningScene` (``object_mask`` None when every
+      object is real, what :func:`~matisse_jax.sim.precompute` returns;
+      ``occluder_boxes`` the scene's static boxes, K may be 0).
     valid: [N] bool, candidates clear of all geometry.
     evidence: [N, O, Q] float32 geometric evidence ``M_c[q]`` of each
       candidate view (0 for invalid candidates).
     free_bits: [N, O, G^3 / 8] uint8 packed cells each view proves empty
       (:func:`~matisse_jax.occupancy.pack_cells`; 0 for invalid ones).
-    token_centers: [O, Q, 3] float32 token centres (world coordinates).
-    token_size: [O] float32 token edge lengths.
     cube_origin: [O, 3] float32 minimum corner of each canonical cube.
     cell_size: [O] float32 cell edge length of the G^3 grid.
     samples: [O, S, 3] float32 seeded true surface samples (ground truth).
@@ -59,50 +62,28 @@ class SceneArrays(SceneSizes):
       observes on that object (ground truth; Oracle and coverage).
     true_occupancy: [O, G^3] bool true voxelization (metrics only).
     object_centers: [O, 3] float32 centres of the canonical cubes.
-    target: [3] float32 the point the cameras look at (the centre of the
-      angular pose distance).
     ell: [] float32 the setting's paper length scale (metres or radians), a
       default for ``PlannerConfig.ell`` (``app.evaluation.scene_config``); the
       planner itself reads ``config.ell`` only.
-    metric: static pose distance, ``"euclidean"`` or ``"angular"``.
-    grid_size: static G.
-    token_grid: static T.
-    object_mask: [O] bool real (not padded) objects, or None when every
-      object is real (what :func:`~matisse_jax.sim.precompute` returns).
-    occluder_boxes: [K, 2, 3] float32 (min, max) corners of the scene's
-      static boxes (table top, walls, furniture; K may be 0), which occlude
-      in every gain; None: nothing static.
   """
 
-  positions: jax.Array  # [N, 3]
-  cameras: Camera  # [N]
-  valid: jax.Array  # [N]
   evidence: jax.Array  # [N, O, Q]
   free_bits: jax.Array  # [N, O, G^3 / 8]
-  token_centers: jax.Array  # [O, Q, 3]
-  token_size: jax.Array  # [O]
   cube_origin: jax.Array  # [O, 3]
   cell_size: jax.Array  # [O]
   samples: jax.Array  # [O, S, 3]
   observed: jax.Array  # [N, O, S]
   true_occupancy: jax.Array  # [O, G^3]
   object_centers: jax.Array  # [O, 3]
-  target: jax.Array  # [3]
   ell: jax.Array  # []
-  metric: str = dataclasses.field(metadata=dict(static=True))
-  grid_size: int = dataclasses.field(metadata=dict(static=True))
-  token_grid: int = dataclasses.field(metadata=dict(static=True))
-  object_mask: jax.Array | None = None  # [O]
-  occluder_boxes: jax.Array | None = None  # [K, 2, 3]
 
   @property
   def planning_scene(self) -> PlanningScene:
-    """The fields a planner reads, as a :class:`~matisse_jax.PlanningScene` (no copy)."""
-    return PlanningScene(positions=self.positions, cameras=self.cameras, valid=self.valid,
-                         token_centers=self.token_centers, token_size=self.token_size,
-                         target=self.target, metric=self.metric, grid_size=self.grid_size,
-                         token_grid=self.token_grid, object_mask=self.object_mask,
-                         occluder_boxes=self.occluder_boxes)
+    """The planning scene's fields alone, as a :class:`~matisse_jax.PlanningScene` (the
+    arrays are shared, not copied): what a program that must not see the ground truth
+    takes."""
+    return PlanningScene(**{field.name: getattr(self, field.name)
+                            for field in dataclasses.fields(PlanningScene)})
 
   @property
   def num_samples(self) -> int:
