@@ -22,7 +22,7 @@ Per call on V views of one object:
   several views: SAM 3D itself takes one image).
 
 What was run here: all of it, on Meta's classes at small sizes with random
-weights on a CPU (``tests/test_bridges_sam3d_code.py``). Not run: the
+weights on a CPU (``tests/bridges/test_sam3d_code.py``). Not run: the
 released weights, CUDA, flash-attn, and the alignment of SAM 3D's
 normalized object frame with the planner's canonical cube (SAM 3D predicts
 the object's pose with its pose decoder, which is not wired here: the

@@ -5,7 +5,7 @@ that says what replaces it. :func:`warn` issues it; :func:`moved_names` gives
 a module the ``__getattr__`` of names that moved elsewhere (loaded from
 their new home on first use, so the old import stays light), in the style of
 optax's ``deprecation_getattr``. The library and its extensions (``bridges``)
-use these and nothing else for deprecations (``tests/test_api.py``).
+use these and nothing else for deprecations (``tests/core/test_api.py``).
 """
 
 from __future__ import annotations

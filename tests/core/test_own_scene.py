@@ -5,7 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 _RUN = """
 import runpy, sys
 sys.argv = ["own_scene.py", "--token-grid", "8", "--budget", "4"]

@@ -18,16 +18,16 @@ import pytest
 
 from matisse_jax.sim import sweep as sweep_lib
 from matisse_jax.sim.checkpoint import SweepCheckpoint, array_digest
-from tests import test_sweep as t
+from tests.sim import test_sweep as t
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CHUNK = 2  # 16 episodes in 8 chunks
 PLANNERS = t.PLANNERS[:1]
 
 _WORKER = textwrap.dedent("""
     import pickle, sys, time
     from matisse_jax.sim import sweep as sweep_lib
-    from tests import test_sweep as t
+    from tests.sim import test_sweep as t
     sweep_lib.enable_compilation_cache(sys.argv[2])
     configs, _ = sweep_lib.config_grid(t._base(), **t.GRID)
     def progress(count):

@@ -5,7 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TEXT_FILES = [p for p in ROOT.rglob("*") if p.is_file() and p.suffix in (".py", ".md", ".toml")
               and not any(part.startswith(".") or part in ("build", "dist") or
                           part.endswith(".egg-info") for part in p.relative_to(ROOT).parts)]

@@ -32,7 +32,7 @@ def test_the_issue_contract_is_exported():
 
 def test_no_torch_import_in_the_core_or_the_simulator():
   # The app may use torch for the trained generator (--generator trained, training), and
-  # only inside functions: tests/test_layers.py checks that importing the package loads
+  # only inside functions: tests/repo/test_layers.py checks that importing the package loads
   # no torch.
   import pathlib
   root = pathlib.Path(matisse_jax.__file__).parent

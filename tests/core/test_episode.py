@@ -211,7 +211,7 @@ def _tabletop():
 
 def test_frozen_objects_keep_their_reconstruction():
   arrays = _tabletop()
-  # budget 4, horizon 2: the program of test_sim_batch's tabletop episodes (compiled once).
+  # budget 4, horizon 2: the program of sim/test_batch's tabletop episodes (compiled once).
   options = dict(ell=float(arrays.ell), budget=4)
   first = int(np.flatnonzero(np.asarray(arrays.valid))[0])
   # tau_occ between the two objects' first Deltas: one object freezes, one goes on.

@@ -29,7 +29,7 @@ def _tabletop():
 
 
 def _config(arrays, lam=0.5):
-  # horizon 2, budget 4: the static sizes of test_sim_live's episodes (the config's static
+  # horizon 2, budget 4: the static sizes of sim/test_live's episodes (the config's static
   # fields key the compiled refinement program, so both modules share it).
   return mj.planner_config(ell=float(arrays.ell), lam=lam, horizon=2, budget=4)
 

@@ -1,7 +1,7 @@
 """The JAX attention evidence is core code: it imports and runs where torch cannot be imported.
 
 Its numbers are checked against torch and a NumPy loop in
-tests/test_bridges_evidence.py (which needs torch).
+tests/bridges/test_evidence.py (which needs torch).
 """
 
 import pathlib
@@ -10,7 +10,7 @@ import sys
 
 from matisse_jax import attention_evidence
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 _WITHOUT_TORCH = """
 import sys

@@ -39,7 +39,7 @@ from matisse_jax.app import sweep_command
 from matisse_jax.sim import processes
 from matisse_jax.sim import sweep as sweep_lib
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PLANNERS = ("matisse-g", "random")
 SWEEP = ["--mesh", "030_fork", "--mesh", "013_apple", "--grid", "alpha=0.1,1", "--seeds", "0,1",
          "--chunk-size", "1", "--resolution", "64", "--grid-size", "32", "--token-grid", "8",

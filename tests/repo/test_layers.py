@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGE = ROOT / "matisse_jax"
 STDLIB = set(sys.stdlib_module_names)
 CORE_THIRD_PARTY = {"jax", "jaxlib", "numpy", "chex"}

@@ -25,7 +25,7 @@ from matisse_jax.sim.metrics import episode_metrics
 from matisse_jax.sim import object_scene, precompute
 from tests._fixtures import object_case
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 OBJECTS = ("030_fork", "013_apple")
 TINY = dict(grid_size=32, token_grid=8)
 GRID = dict(alpha=(0.1, 1.0), lam=(0.0, 0.5))
@@ -108,7 +108,7 @@ def test_the_chunk_size_does_not_change_the_results_and_memory_is_kept():
 
 def test_padded_tabletop_scenes_report_their_real_objects():
   from matisse_jax.sim.batch import stack_scenes
-  from tests.test_sim_batch import _config, _tabletop  # shares scenes and compiled programs
+  from tests.sim.test_batch import _config, _tabletop  # shares scenes and compiled programs
 
   arrays = _tabletop()
   base = _config(arrays)
@@ -137,7 +137,7 @@ _SHARDED = textwrap.dedent("""
         counts["hits"] += 1
     jax.monitoring.register_event_listener(listen)
     from matisse_jax.sim import sweep as sweep_lib
-    from tests import test_sweep as t
+    from tests.sim import test_sweep as t
     sweep_lib.enable_compilation_cache(sys.argv[1])
     configs, _ = sweep_lib.config_grid(t._base(), **t.GRID)
     with open(sys.argv[3], "rb") as stream:

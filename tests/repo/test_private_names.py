@@ -11,7 +11,7 @@ and attribute chains on imported modules, aliases included.
 import ast
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("matisse_jax", "bridges", "benchmarks", "examples")
 FILES = sorted(p for package in PACKAGES for p in (ROOT / package).rglob("*.py"))
 

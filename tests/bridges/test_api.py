@@ -39,7 +39,7 @@ def test_the_issue_contract_is_exported():
 
 
 # That matisse_jax imports without torch is checked in a fresh interpreter by
-# tests/test_plots.py::test_importing_the_package_does_not_import_matplotlib (which imports
+# tests/app/test_plots.py::test_importing_the_package_does_not_import_matplotlib (which imports
 # matisse_jax, matisse_jax.app.plots and matisse_jax.sim.export and asserts that neither torch
 # nor matplotlib was imported): one interpreter start for both boundaries.
 
@@ -53,7 +53,7 @@ def test_the_gpu_check_script_dry_runs_on_the_cpu(capsys):
 
 
 def test_shipped_code_never_imports_the_tests():
-  root = pathlib.Path(__file__).resolve().parents[1]
+  root = pathlib.Path(__file__).resolve().parents[2]
   shipped = [*root.joinpath("bridges").rglob("*.py"), *root.joinpath("matisse_jax").rglob("*.py")]
   offenders = [str(path.relative_to(root)) for path in shipped
                if "from tests" in path.read_text() or "import tests" in path.read_text()]

@@ -13,7 +13,7 @@ import trimesh
 from matisse_jax.app import cli, evaluation
 from matisse_jax.sim import object_scene, precompute
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _matisse(*args, timeout=300):

@@ -175,7 +175,7 @@ def test_unknown_suffix_is_refused(tmp_path):
 
 def test_importing_the_package_does_not_import_matplotlib():
   # The one fresh interpreter for both import boundaries: no matplotlib until a plot
-  # is drawn, and no torch at all (test_bridges_api's boundary, checked here too).
+  # is drawn, and no torch at all (bridges/test_api's boundary, checked here too).
   code = ("import sys, matisse_jax, matisse_jax.app.plots, matisse_jax.sim.export; "
           "assert 'matplotlib' not in sys.modules, 'matplotlib imported'; "
           "assert 'torch' not in sys.modules, 'torch was imported'")

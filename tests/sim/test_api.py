@@ -21,4 +21,4 @@ def test_importing_the_simulator_loads_neither_the_sweep_nor_orbax():
   code = ("import sys, matisse_jax.sim; "
           "loaded = [m for m in ('matisse_jax.sim.sweep', 'matisse_jax.sim.checkpoint', 'orbax') "
           "if m in sys.modules]; assert not loaded, loaded")
-  subprocess.run([sys.executable, "-c", code], check=True, cwd=pathlib.Path(__file__).parents[1])
+  subprocess.run([sys.executable, "-c", code], check=True, cwd=pathlib.Path(__file__).parents[2])

@@ -26,7 +26,7 @@ def _arrays():
 
 def _config():
   # horizon 2, budget 4: the static sizes of the other modules' fork episodes, so that
-  # the compiled episode and refinement programs are shared (test_episode, test_sim_live).
+  # the compiled episode and refinement programs are shared (core/test_episode, sim/test_live).
   return evaluation.scene_config(_arrays(), budget=4, horizon=2, tau_occ=0.0)
 
 
@@ -164,7 +164,7 @@ def _tabletop():
 def test_metrics_per_view_leave_frozen_objects_uncarved():
   arrays = _tabletop()
   first = evaluation.initial_view(arrays, 0)
-  # budget 4, horizon 2: the program of test_sim_batch's tabletop episodes (compiled once).
+  # budget 4, horizon 2: the program of sim/test_batch's tabletop episodes (compiled once).
   config = evaluation.scene_config(arrays, budget=4, horizon=2, tau_occ=0.0)
   probe = mj.run_episode(arrays, config, initial_view=first, planner="matisse-g")
   # tau_occ between the two objects' first Deltas: one object freezes after view 2.

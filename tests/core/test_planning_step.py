@@ -13,7 +13,7 @@ from matisse_jax import visibility
 from tests.reference.visibility import sampled_visible_numpy
 from matisse_jax.sim.voxelize import load_mesh, voxelize
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _setup():
@@ -68,5 +68,5 @@ def test_planning_step_matches_a_numpy_pipeline_and_does_not_retrace():
 
 
 # The greedy demo script (``python -m examples.greedy_demo --object 030_fork
-# --budget 3``) runs once, in tests/test_cli.py::test_greedy_demo_example_prints_each_step,
+# --budget 3``) runs once, in tests/app/test_cli.py::test_greedy_demo_example_prints_each_step,
 # which checks this module's former assertions too (the stand-in note, three distinct views).

@@ -158,7 +158,7 @@ def test_a_missing_result_file_leaves_the_docs_untouched(tmp_path, capsys):
   assert docs.read_text() == original
 
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("docs", cli.REPORT_DOCS)
