@@ -56,6 +56,7 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from matisse_jax import _checks
+from matisse_jax import deprecation
 from matisse_jax import planning
 from matisse_jax.config import PlannerConfig
 from matisse_jax.config import check_scalar_config
@@ -88,7 +89,8 @@ class EpisodeResult:
       updated (the objects still active when it was taken); False after
       the stop.
     acquired: [N] bool the acquired candidates.
-    carved: [O, G^3] bool final carved reconstruction.
+    occupancy: [O, G^3] bool final reconstruction (the carved grid; the
+      state's name; ``carved`` is its deprecated alias).
     memory: :class:`~matisse_jax.EvidenceMemory` with fields [O, Q, D], the
       final evidence memory of every object.
     max_occluders: [] int32 the most occluding tokens (exposed occupied
@@ -103,9 +105,15 @@ class EpisodeResult:
   active: jax.Array  # [O]
   updated: jax.Array  # [B, O]
   acquired: jax.Array  # [N]
-  carved: jax.Array  # [O, G^3]
+  occupancy: jax.Array  # [O, G^3]
   memory: EvidenceMemory  # [O, Q, D]
   max_occluders: jax.Array  # []
+
+  @property
+  def carved(self) -> jax.Array:
+    """Deprecated alias of :attr:`occupancy` (removed in the next release)."""
+    deprecation.warn("EpisodeResult.carved", "use EpisodeResult.occupancy")
+    return self.occupancy
 
 
 def observe_precomputed(state: planning.PlannerState, arrays: SceneArrays, view, *, tau_occ,
@@ -121,7 +129,7 @@ def observe_precomputed(state: planning.PlannerState, arrays: SceneArrays, view,
 def episode_result(state: planning.PlannerState) -> EpisodeResult:
   return EpisodeResult(views=state.views, num_views=state.step, deltas=state.deltas,
                        active=state.active, updated=state.updated, acquired=state.acquired,
-                       carved=state.occupancy, memory=state.memory,
+                       occupancy=state.occupancy, memory=state.memory,
                        max_occluders=state.max_occluders)
 
 

@@ -103,7 +103,7 @@ def run_arm(robot, arrays, planner: str, seeds: Sequence[int], config, *,
         robot, arrays, planner=planner, seed=seed,
         views=np.asarray(result.episode.views[i])[:count],
         view_groups=np.asarray(result.view_groups[i])[:count],
-        occupancy=result.episode.carved[i]))
+        occupancy=result.episode.occupancy[i]))
   runs[0]["batch_s"] = episode_s
   return runs
 

@@ -351,7 +351,7 @@ def episode_metrics(arrays, result: EpisodeResult, **options) -> ReconstructionM
     A :class:`~matisse_jax.sim.ReconstructionMetrics` of [O] arrays.
   """
   _checks.check_type("result", result, EpisodeResult)
-  return reconstruction_metrics(arrays, result.carved, result.acquired, **options)
+  return reconstruction_metrics(arrays, result.occupancy, result.acquired, **options)
 
 
 def frames_metrics(arrays: SceneArrays, frames, *, carves=None,

@@ -227,7 +227,7 @@ def _compiled_plan(mesh: Mesh, planner: str, max_occupied: int, method: str,
     config = jax.tree_util.tree_map(lambda leaf: leaf[config_index], configs)
     result = run_episode(arrays, config, initial_view=view, planner=planner, key=key,
                          max_occupied=max_occupied, method=method)
-    out = dict(views=result.views, num_views=result.num_views, carved=result.carved,
+    out = dict(views=result.views, num_views=result.num_views, carved=result.occupancy,
                acquired=result.acquired, max_occluders=result.max_occluders)
     if keep_memory:
       out.update(memory_evidence=result.memory.evidence, memory_frames=result.memory.frames)

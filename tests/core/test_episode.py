@@ -93,7 +93,7 @@ def test_carving_follows_the_views():
     new = carve_view(carved, arrays, int(view))
     deltas.append(mj.occupancy_change(carved, new, batch_dims=1))
     carved = new
-  np.testing.assert_array_equal(result.carved, carved)
+  np.testing.assert_array_equal(result.occupancy, carved)
   np.testing.assert_allclose(result.deltas[1:], jnp.stack(deltas[1:]), rtol=1e-6)
   np.testing.assert_array_equal(result.deltas[0], 0.0)
 
@@ -189,7 +189,7 @@ def test_vmap_over_configurations_equals_a_loop():
     single = run_episode(arrays, _config(lam=lam, alpha=alpha), initial_view=_initial(),
                          planner="matisse-g")
     np.testing.assert_array_equal(batched.views[i], single.views)
-    np.testing.assert_array_equal(batched.carved[i], single.carved)
+    np.testing.assert_array_equal(batched.occupancy[i], single.occupancy)
     np.testing.assert_allclose(batched.deltas[i], single.deltas, rtol=1e-6)
 
 
@@ -236,7 +236,7 @@ def test_frozen_objects_keep_their_reconstruction():
     np.testing.assert_allclose(deltas[step], np.where(active, delta, 0.0), rtol=1e-6)
     active &= ~(delta < tau)
     carved = new
-  np.testing.assert_array_equal(result.carved, carved)
+  np.testing.assert_array_equal(result.occupancy, carved)
   np.testing.assert_array_equal(result.active, active)
   assert count == config.budget or not active.any()
 
@@ -299,3 +299,9 @@ def test_an_object_no_view_sees_never_freezes():
   deltas = np.asarray(result.deltas)
   assert (deltas[1:, 1] == 0).all()  # it never changes, so Delta < tau_occ at every step
   assert bool(result.active[1]) and int(result.num_views) == 4
+
+
+def test_the_result_names_the_reconstruction_like_the_state():
+  result = _episode("matisse-g")
+  with pytest.warns(DeprecationWarning, match="EpisodeResult.carved"):
+    np.testing.assert_array_equal(result.carved, result.occupancy)

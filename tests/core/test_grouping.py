@@ -173,7 +173,7 @@ def test_the_grouped_episode_equals_a_replay_of_the_public_step(tau_occ):
   episode = result.episode
   np.testing.assert_array_equal(episode.views, state.views)
   np.testing.assert_array_equal(episode.active, state.active)
-  np.testing.assert_array_equal(episode.carved, state.occupancy)
+  np.testing.assert_array_equal(episode.occupancy, state.occupancy)
   np.testing.assert_array_equal(episode.memory.evidence, state.memory.evidence)
   np.testing.assert_allclose(episode.deltas, state.deltas, atol=1e-6)
   count = int(episode.num_views)
@@ -234,7 +234,7 @@ def test_without_a_travel_penalty_the_base_takes_the_grouped_episodes_views():
   _, state, _ = _base_loop(0.0)
   np.testing.assert_array_equal(state.planner.views, result.episode.views)
   np.testing.assert_array_equal(state.view_groups, result.view_groups)
-  np.testing.assert_array_equal(state.planner.occupancy, result.episode.carved)
+  np.testing.assert_array_equal(state.planner.occupancy, result.episode.occupancy)
 
 
 # --- The robot setting -----------------------------------------------------------------

@@ -52,7 +52,7 @@ def test_a_users_own_loop_equals_run_episode(planner):
   state = _own_loop(arrays, config, planner)
   result = mj.run_episode(arrays, config, initial_view=_first(arrays), planner=planner)
   np.testing.assert_array_equal(state.views, result.views)
-  np.testing.assert_array_equal(state.occupancy, result.carved)
+  np.testing.assert_array_equal(state.occupancy, result.occupancy)
   np.testing.assert_array_equal(state.memory.evidence, result.memory.evidence)
 
 
@@ -65,7 +65,7 @@ def test_observed_tokens_are_what_the_acquired_views_see_of_the_current_reconstr
   evidence = jnp.ones((arrays.num_objects, arrays.num_tokens))
   views = [int(v) for v in result.views if v >= 0][:2]
   for view in views:
-    state = mj.observe(state, jnp.int32(view), evidence, result.carved, pose=arrays.positions[view],
+    state = mj.observe(state, jnp.int32(view), evidence, result.occupancy, pose=arrays.positions[view],
                        tau_occ=0.0)
   bound = arrays.num_objects * arrays.num_tokens
   observed = np.asarray(mj.observed_tokens(state, arrays, max_occupied=bound))

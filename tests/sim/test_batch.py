@@ -49,7 +49,7 @@ def test_a_padded_scene_plays_the_same_episode(planner):
   np.testing.assert_array_equal(pad.views, plain.views)
   np.testing.assert_array_equal(pad.num_views, plain.num_views)
   np.testing.assert_array_equal(pad.acquired, plain.acquired)
-  np.testing.assert_array_equal(pad.carved[:real], plain.carved)
+  np.testing.assert_array_equal(pad.occupancy[:real], plain.occupancy)
   np.testing.assert_array_equal(pad.memory.evidence[:real], plain.memory.evidence)
   np.testing.assert_array_equal(pad.memory.frames[:real], plain.memory.frames)
   np.testing.assert_array_equal(pad.deltas[:, :real], plain.deltas)
@@ -57,7 +57,7 @@ def test_a_padded_scene_plays_the_same_episode(planner):
   # Padded objects: inactive, never observed, never carved, no Delta.
   assert not np.any(np.asarray(pad.active[real:]))
   assert np.all(np.asarray(pad.memory.frames[real:]) == mj.EvidenceMemory.EMPTY)
-  assert not np.any(np.asarray(pad.carved[real:]))
+  assert not np.any(np.asarray(pad.occupancy[real:]))
   assert np.all(np.asarray(pad.deltas[:, real:]) == 0.0)
   plain_metrics, pad_metrics = episode_metrics(arrays, plain), episode_metrics(padded, pad)
   for name in ("chamfer_mm", "iou", "coverage"):

@@ -102,7 +102,7 @@ def test_without_refinement_the_live_episode_replays_run_episode():
     result = live.run_refined_episode(scene, arrays, config, initial_view=first, refine=False)
     np.testing.assert_array_equal(result.views, np.asarray(reference.views))
     assert result.num_views == int(reference.num_views)
-    np.testing.assert_array_equal(result.carved, np.asarray(reference.carved))
+    np.testing.assert_array_equal(result.carved, np.asarray(reference.occupancy))
     np.testing.assert_array_equal(result.active, np.asarray(reference.active))
     np.testing.assert_allclose(result.deltas, np.asarray(reference.deltas), rtol=1e-6)
     for name in ("chamfer_mm", "iou", "coverage"):
