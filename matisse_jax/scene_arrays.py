@@ -28,7 +28,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from matisse_jax import _checks
-from matisse_jax.camera import Camera
 from matisse_jax.planning import PlanningScene
 from matisse_jax import occupancy
 
