@@ -129,10 +129,9 @@ def _interval(d: dict, digits: int, unit: str = "scene") -> str:
   return f"**{text}**" if d["low"] > 0 or d["high"] < 0 else text
 
 
-def mean_views(runs: Sequence[dict], planner: str, **match) -> float:
-  """Mean number of views the ``planner``'s runs took (those matching ``match``)."""
-  counts = [len(run["views"]) for run in runs if run["planner"] == planner and "views" in run
-            and all(run.get(key) == value for key, value in match.items())]
+def mean_views(runs: Sequence[dict], planner: str) -> float:
+  """Mean number of views the ``planner``'s runs took (NaN when no run records them)."""
+  counts = [len(run["views"]) for run in runs if run["planner"] == planner and "views" in run]
   return float(np.mean(counts)) if counts else float("nan")
 
 
