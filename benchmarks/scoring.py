@@ -58,7 +58,9 @@ FOV_DEG = 60.0
 TIMING_OBJECT = "006_mustard_bottle"
 TARGET_US = {27: 100.0, 512: 50.0}  # the issue's targets, us per candidate
 TARGET_TORCH_RATIO = 2.0
-TRADE_OFF = ((64, 2), (64, 3), (64, 4), (96, 4), (128, 6))
+# (buffer_size, splats, slivers) of the single-object trade-off.
+TRADE_OFF = ((64, 2, False), (64, 3, False), (64, 4, False), (96, 4, False), (128, 6, False),
+             (64, 3, True), (64, 4, True))
 F1_MEAN_FLAG, F1_MIN_FLAG = 0.97, 0.90
 
 
@@ -234,7 +236,7 @@ def _timing(per_axis: int, *, rounds: int, repeats: int) -> list[dict]:
 
 
 def _tradeoff_timing(per_axis: int, settings, *, rounds: int, repeats: int) -> dict:
-  """Seconds per candidate of the default visibility call for each (buffer_size, splats)."""
+  """Seconds per candidate of the default visibility call per (buffer_size, splats, slivers)."""
   obj = voxelize(load_mesh(TIMING_OBJECT))
   intrinsics = pinhole_intrinsics(WIDTH, HEIGHT, fov_x_deg=FOV_DEG)
   positions = cube_grid_positions(center=obj.center, size=1.0, per_axis=per_axis)
@@ -242,26 +244,26 @@ def _tradeoff_timing(per_axis: int, settings, *, rounds: int, repeats: int) -> d
                                height=HEIGHT)
   centers, occupied, token_size = obj.token_centers, obj.occupied_tokens, obj.token_size
   functions = {}
-  for buffer_size, splats in settings:
-    fn = jax.jit(jax.vmap(lambda cam, b=buffer_size, s=splats: visible_tokens(
-        cam, centers, occupied, token_size=token_size, buffer_size=b, splats=s)))
+  for buffer_size, splats, slivers in settings:
+    fn = jax.jit(jax.vmap(lambda cam, b=buffer_size, s=splats, f=slivers: visible_tokens(
+        cam, centers, occupied, token_size=token_size, buffer_size=b, splats=s, slivers=f)))
     fn(cameras).block_until_ready()
-    functions[(buffer_size, splats)] = lambda fn=fn: fn(cameras)
+    functions[(buffer_size, splats, slivers)] = lambda fn=fn: fn(cameras)
   seconds = _interleaved(functions, rounds, repeats)
   return {key: value / per_axis ** 3 for key, value in seconds.items()}
 
 
 def _scene_timing(view_set, settings, *, rounds: int, repeats: int) -> dict:
-  """Per (buffer_size, splats, per_object): (seconds per candidate, compile seconds) of the
-  jitted default call on one scene with all its candidates (arrays closed over)."""
+  """Per (buffer_size, splats, per_object, slivers): (seconds per candidate, compile seconds)
+  of the jitted default call on one scene with all its candidates (arrays closed over)."""
   functions, compile_s = {}, {}
   cameras = view_set.cameras
-  for buffer_size, splats, per_object in settings:
+  for buffer_size, splats, per_object, slivers in settings:
     ids = view_set.object_ids if per_object else None
-    fn = jax.jit(lambda cams, b=buffer_size, s=splats, ids=ids: visible_tokens_batched(
+    fn = jax.jit(lambda cams, b=buffer_size, s=splats, ids=ids, f=slivers: visible_tokens_batched(
         cams, view_set.points, view_set.occupied, token_size=view_set.token_size,
-        occluder_boxes=view_set.boxes, object_ids=ids, buffer_size=b, splats=s))
-    key = (buffer_size, splats, per_object)
+        occluder_boxes=view_set.boxes, object_ids=ids, buffer_size=b, splats=s, slivers=f))
+    key = (buffer_size, splats, per_object, slivers)
     compile_s[key] = time_compile(fn, cameras)
     functions[key] = lambda fn=fn: fn(cameras)
   seconds = _interleaved(functions, rounds, repeats)
@@ -269,8 +271,10 @@ def _scene_timing(view_set, settings, *, rounds: int, repeats: int) -> dict:
   return {key: (value / count, compile_s[key]) for key, value in seconds.items()}
 
 
-# The per-object kernel's trade-off on the tabletops: (buffer_size, splats, per_object).
-SCENE_TRADE_OFF = ((64, 3, False), (64, 3, True), (64, 4, True), (64, 5, True), (64, 6, True))
+# The trade-off on the tabletops: (buffer_size, splats, per_object, slivers).
+SCENE_TRADE_OFF = ((64, 3, False, False), (64, 3, True, False), (64, 4, True, False),
+                   (64, 5, True, False), (64, 6, True, False), (64, 3, True, True),
+                   (64, 4, True, True))
 
 
 # --------------------------------------------------------------------------- F1 sets
@@ -308,12 +312,13 @@ class ViewSet:
                            for i in self.views]) if len(self.views) else np.zeros(
                                (0, self.points.shape[0]), bool)
 
-  def predict(self, buffer_size=None, splats=None, per_object=True) -> np.ndarray:
+  def predict(self, buffer_size=None, splats=None, per_object=True, slivers=False) -> np.ndarray:
     """[len(views), P] the library's batched call (default options unless given).
 
     ``per_object``: one buffer per object (``object_ids``, what
     :func:`~matisse_jax.scene_gains` and the planner use); ``False``: all
     objects in one buffer (the kernel before, the flat call's default).
+    ``slivers``: the face-centre rays of the kernel's sliver pass.
     It runs on all the scene's candidates and the valid rows are kept (each
     row depends on its own camera only), so that scenes of one shape share
     one compiled kernel.
@@ -324,7 +329,7 @@ class ViewSet:
     ids = self.object_ids if per_object and self.object_ids.max() > 0 else None
     visible = visible_tokens_batched(self.cameras, self.points, self.occupied,
                                      token_size=self.token_size, occluder_boxes=self.boxes,
-                                     object_ids=ids, **options)
+                                     object_ids=ids, slivers=slivers, **options)
     return np.asarray(visible)[self.views]
 
 
@@ -593,7 +598,7 @@ def _f1_benchmark(args) -> list[dict]:
                         1.0 - check["differing"] / max(check["visible_tokens"], 1), "fraction",
                         **check))
 
-  summaries, before_summaries, regrets = {}, {}, {}
+  summaries, before_summaries, sliver_summaries, regrets = {}, {}, {}, {}
   rng = np.random.default_rng(0)
   for name, view_sets in sets.items():
     start = time.perf_counter()
@@ -610,11 +615,17 @@ def _f1_benchmark(args) -> list[dict]:
                             "F1", **_fmt(before_summaries[name])))
     else:
       before = predictions
+    # The sliver pass (slivers=True, not the default), in the same run.
+    with_slivers = [s.predict(slivers=True) for s in view_sets]
+    sliver_summaries[name] = _f1_summary(_f1_rows(view_sets, with_slivers))
+    records.append(report(f"scoring.f1.{name}.slivers", sliver_summaries[name]["mean"], "F1",
+                          **_fmt(sliver_summaries[name])))
     if name != "primitives":
       start = time.perf_counter()
-      regret_rows = _regret_rows(view_sets, dict(per_object=predictions, one_buffer=before), rng)
+      regret_rows = _regret_rows(view_sets, dict(per_object=predictions, one_buffer=before,
+                                                 slivers=with_slivers), rng)
       regret_s = time.perf_counter() - start
-      for kernel in ("per_object", "one_buffer"):
+      for kernel in ("per_object", "one_buffer", "slivers"):
         for kind in sorted({r["kind"] for r in regret_rows}):
           chosen = [r for r in regret_rows if r["kernel"] == kernel and r["kind"] == kind]
           regret = _regret_summary(chosen)
@@ -659,32 +670,36 @@ def _f1_benchmark(args) -> list[dict]:
   start = time.perf_counter()
   times = _tradeoff_timing(8, TRADE_OFF, rounds=2 if quick else 3, repeats=3 if quick else 10)
   print(f"(trade-off timing took {time.perf_counter() - start:.0f} s)")
-  for buffer_size, splats in TRADE_OFF:
+  for buffer_size, splats, slivers in TRADE_OFF:
     extra = {}
-    for name in ("object", "tabletop"):
-      summary = _f1_summary(_f1_rows(sets[name], [s.predict(buffer_size, splats)
+    for name in ("object", "tabletop", "primitives"):
+      summary = _f1_summary(_f1_rows(sets[name], [s.predict(buffer_size, splats, slivers=slivers)
                                                   for s in sets[name]]))
       extra[f"{name}_mean"] = round(summary["mean"], 4)
       extra[f"{name}_min"] = round(summary["min"], 4)
-    records.append(report(f"scoring.tradeoff.b{buffer_size}_s{splats}",
-                          times[(buffer_size, splats)] * 1e6, "us", buffer_size=buffer_size,
-                          splats=splats, N=512, object=TIMING_OBJECT, **extra))
+    suffix = "_slivers" if slivers else ""
+    records.append(report(f"scoring.tradeoff.b{buffer_size}_s{splats}{suffix}",
+                          times[(buffer_size, splats, slivers)] * 1e6, "us",
+                          buffer_size=buffer_size, splats=splats, slivers=slivers, N=512,
+                          object=TIMING_OBJECT, **extra))
 
   # Trade-off on the tabletops: F1 and regret against us per tabletop candidate (jitted).
   start = time.perf_counter()
   table_times = _scene_timing(sets["tabletop"][0], SCENE_TRADE_OFF, rounds=2 if quick else 3,
                               repeats=3 if quick else 5)
   print(f"(tabletop timing took {time.perf_counter() - start:.0f} s)")
-  for buffer_size, splats, per_object in SCENE_TRADE_OFF:
-    predictions = [s.predict(buffer_size, splats, per_object) for s in sets["tabletop"]]
+  for buffer_size, splats, per_object, slivers in SCENE_TRADE_OFF:
+    predictions = [s.predict(buffer_size, splats, per_object, slivers) for s in sets["tabletop"]]
     summary = _f1_summary(_f1_rows(sets["tabletop"], predictions))
     regret = _regret_summary(_regret_rows(sets["tabletop"], dict(k=predictions),
                                           np.random.default_rng(1)))
-    per_candidate, compile_s = table_times[(buffer_size, splats, per_object)]
+    per_candidate, compile_s = table_times[(buffer_size, splats, per_object, slivers)]
     kind = "per_object" if per_object else "one_buffer"
+    suffix = "_slivers" if slivers else ""
     records.append(report(
-        f"scoring.tradeoff.tabletop.{kind}.b{buffer_size}_s{splats}", per_candidate * 1e6, "us",
-        buffer_size=buffer_size, splats=splats, per_object=per_object,
+        f"scoring.tradeoff.tabletop.{kind}.b{buffer_size}_s{splats}{suffix}",
+        per_candidate * 1e6, "us", buffer_size=buffer_size, splats=splats,
+        per_object=per_object, slivers=slivers,
         scene=sets["tabletop"][0].label, N=int(sets["tabletop"][0].cameras.world_from_camera
                                                  .shape[0]),
         compile_s=round(compile_s, 2), f1_mean=round(summary["mean"], 4),
@@ -702,23 +717,28 @@ def _f1_benchmark(args) -> list[dict]:
   for name, s in before_summaries.items():
     print(f"{name:<11}{s['mean']:>8.4f}{s['min']:>8.4f}{s['p5']:>8.4f}{s['p50']:>8.4f}"
           f"{s['pooled']:>8.4f}{s['views']:>7}{s['empty_views']:>7}")
+  print("\nwith the sliver pass (slivers=True), same run")
+  for name, s in sliver_summaries.items():
+    print(f"{name:<11}{s['mean']:>8.4f}{s['min']:>8.4f}{s['p5']:>8.4f}{s['p50']:>8.4f}"
+          f"{s['pooled']:>8.4f}{s['views']:>7}{s['empty_views']:>7}")
   print("\nregret of the kernel's best candidate (mean / worst / share within 1%)")
   for (name, kernel, kind), r in regrets.items():
     print(f"{name:<10}{kernel:<12}{kind:<14}{r['mean']:>8.4f}{r['worst']:>8.4f}"
           f"{r['within_1pct']:>8.3f}{r['trials']:>6}")
   print("\ntrade-off (F1 mean/min; us per candidate, mustard N=512)")
-  print(f"{'(R, S)':<10}{'object':>16}{'tabletop':>16}{'us/cand':>10}")
+  print(f"{'(R, S, slivers)':<22}{'object':>16}{'tabletop':>16}{'primitives':>16}{'us/cand':>10}")
   for record in records:
     if record["name"].startswith("scoring.tradeoff.b"):
-      print(f"{str((record['buffer_size'], record['splats'])):<10}"
+      print(f"{str((record['buffer_size'], record['splats'], record['slivers'])):<22}"
             f"{record['object_mean']:>8.4f}/{record['object_min']:<7.4f}"
             f"{record['tabletop_mean']:>8.4f}/{record['tabletop_min']:<7.4f}"
+            f"{record['primitives_mean']:>8.4f}/{record['primitives_min']:<7.4f}"
             f"{record['value']:>10.1f}")
   print("\ntabletop trade-off (F1 mean/min, regret mean/worst/within 1%; us per tabletop "
         "candidate, jitted)")
   for record in records:
     if record["name"].startswith("scoring.tradeoff.tabletop."):
-      print(f"{record['name'][26:]:<24}{record['f1_mean']:>8.4f}/{record['f1_min']:<7.4f}"
+      print(f"{record['name'][26:]:<32}{record['f1_mean']:>8.4f}/{record['f1_min']:<7.4f}"
             f"{record['regret_mean']:>8.4f}/{record['regret_worst']:.4f}/"
             f"{record['within_1pct']:<6.3f}{record['value']:>10.1f}")
   print()

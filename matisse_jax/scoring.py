@@ -262,7 +262,8 @@ def scene_gains(cameras: Camera, token_centers: ArrayLike, occupied: ArrayLike,
                 uncertainty: ArrayLike, active: ArrayLike, *, token_size: ArrayLike,
                 occluders: ArrayLike | None = None, occluder_boxes: ArrayLike | None = None,
                 max_occupied: int | None = None, buffer_size: int = visibility.DEFAULT_BUFFER_SIZE,
-                splats: int | None = None, footprint_scale: float | None = None,
+                splats: int | None = None, slivers: bool = False,
+                footprint_scale: float | None = None,
                 return_overflow: bool = False) -> jax.Array | tuple[jax.Array, jax.Array]:
   """:func:`scene_information_gain` of N candidate cameras, their visibility included.
 
@@ -300,6 +301,8 @@ def scene_gains(cameras: Camera, token_centers: ArrayLike, occupied: ArrayLike,
     buffer_size: static buffer cells per axis.
     splats: static samples per footprint axis; default from the compacted
       count (:func:`~matisse_jax.visibility.resolve_splats`).
+    slivers: static; the face-centre rays of
+      :func:`~matisse_jax.visible_tokens_batched` (``slivers``).
     footprint_scale: deprecated, ignored.
     return_overflow: static; also return ``overflow``, [] bool, True when the
       occluders outnumber ``max_occupied`` (the gains then miss tokens).
@@ -342,7 +345,7 @@ def scene_gains(cameras: Camera, token_centers: ArrayLike, occupied: ArrayLike,
   per_point = jnp.broadcast_to(jnp.reshape(sizes, (-1, 1)), (num_objects, num_tokens)).reshape(-1)
   visibility.check_camera(cameras, 1)
   visibility.check_visibility_inputs(points, in_buffer, per_point)
-  visibility.check_options(buffer_size, splats, max_occupied, in_buffer)
+  visibility.check_options(buffer_size, splats, max_occupied, in_buffer, slivers)
   boxes = visibility.check_occluder_boxes(occluder_boxes)
   if max_occupied is None and _checks.is_concrete(*raw):
     raw_centers, raw_occupied, raw_occluders, raw_size = raw
@@ -358,21 +361,21 @@ def scene_gains(cameras: Camera, token_centers: ArrayLike, occupied: ArrayLike,
   splats = visibility.resolve_splats(splats, bound or points.shape[0])
   gains = _scene_gains(cameras, points, compacted, per_point, occupied, uncertainty, active,
                        boxes, max_occupied=bound, buffer_size=buffer_size, splats=splats,
-                       num_objects=num_objects)
+                       num_objects=num_objects, slivers=slivers)
   if return_overflow:
     return gains, visibility.buffer_overflow(in_buffer, max_occupied)
   return gains
 
 
 @functools.partial(jax.jit, static_argnames=("max_occupied", "buffer_size", "splats",
-                                             "num_objects"))
+                                             "num_objects", "slivers"))
 def _scene_gains(cameras, points, in_buffer, token_size, occupied, uncertainty, active,
-                 occluder_boxes, *, max_occupied, buffer_size, splats, num_objects):
+                 occluder_boxes, *, max_occupied, buffer_size, splats, num_objects, slivers):
   index, visible = visibility.compact_visibility(
       cameras, points, in_buffer, token_size, occluder_boxes,
       visibility.object_blocks(num_objects, points.shape[0] // num_objects),
       max_occupied=max_occupied, buffer_size=buffer_size, splats=splats,
-      num_objects=num_objects)
+      num_objects=num_objects, slivers=slivers)
   weight = token_weights(occupied, uncertainty, active)
   weight = jnp.concatenate([weight, jnp.zeros(1, weight.dtype)])[index]  # [M]
   return visible.astype(weight.dtype) @ weight

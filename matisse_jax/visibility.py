@@ -101,6 +101,12 @@ class RaySamples(typing.NamedTuple):
     lookup: with G > 1 buffers, [M, S*S, G] int32 the cell of every buffer
       that holds the sample's ray (``G * R * R``, always empty, where that
       buffer does not reach it); ``None`` with one buffer (the sample's cell).
+    origin: [G, 2] float32 pixel (u, v) of each buffer's first cell corner.
+    cell_size: [G] float32 each buffer's cell edge in pixels.
+    in_use: [G] bool, buffers with a token in the image.
+    free_cell: with static boxes, ``cell`` as if there were none (the
+      samples whose ray hits their cube); ``None`` without boxes.
+    free_entry: with static boxes, ``entry`` as if there were none.
   """
 
   cell: jax.Array
@@ -109,6 +115,11 @@ class RaySamples(typing.NamedTuple):
   u_range: tuple
   v_range: tuple
   lookup: jax.Array | None = None
+  origin: jax.Array | None = None
+  cell_size: jax.Array | None = None
+  in_use: jax.Array | None = None
+  free_cell: jax.Array | None = None
+  free_entry: jax.Array | None = None
 
 
 def _slab_coefficients(low, high):
@@ -288,6 +299,7 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
     coefficients = _slab_coefficients(offset[a] - half[a], offset[a] + half[a])
     entry, leave = _narrow(entry, leave, direction[a], tuple(map(column, coefficients)))
   hit = (j_col < column(col_count)) & (j_row < column(row_count)) & (leave <= entry)
+  cube_hit = hit
   if boxes is not None:
     for b in range(boxes.shape[0]):
       box_entry = jnp.full(sample_col.shape, jnp.inf)
@@ -302,6 +314,10 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
   cell_index = sample_row * buffer_size + sample_col
   if num_groups > 1:
     cell_index = cell_index + column(group * cells_per_buffer).astype(jnp.float32)
+  free_cell = free_entry = None
+  if boxes is not None:
+    free_cell = jnp.where(cube_hit, cell_index, num_cells).astype(jnp.int32)
+    free_entry = jnp.where(cube_hit, entry, 0.0)
   cell_index = jnp.where(hit, cell_index, num_cells).astype(jnp.int32)
   entry = jnp.where(hit, entry, 0.0)
   lookup = None
@@ -320,7 +336,9 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
     lookup = jnp.where(group[:, None, None] == jnp.arange(num_groups), cell_index[..., None],
                        lookup)
   return RaySamples(cell=cell_index, entry=entry, hit=hit, u_range=(u_min, u_max),
-                    v_range=(v_min, v_max), lookup=lookup)
+                    v_range=(v_min, v_max), lookup=lookup,
+                    origin=jnp.stack([origin_u, origin_v], axis=-1), cell_size=cell,
+                    in_use=in_use, free_cell=free_cell, free_entry=free_entry)
 
 
 def _buffer_winners(cell, entry, hit, lookup, *, num_cells):
@@ -375,21 +393,158 @@ def _depth_test(num_cells: int, grouped: bool):
   return depth_test
 
 
+def _ray_interval(direction, low, high):
+  """Inverse-depth interval ``(entry, leave)`` of rays ``direction`` [...] in boxes.
+
+  ``low``, ``high``: per axis, the box's planes minus the camera centre's
+  coordinate (broadcasting against ``direction``). The ray meets the box in
+  front of the camera when ``leave <= entry``; larger ``entry`` is nearer.
+  """
+  entry = jnp.full(jnp.shape(direction[0]), jnp.inf)
+  leave = jnp.zeros(jnp.shape(direction[0]))
+  for a in range(3):
+    entry, leave = _narrow(entry, leave, direction[a], _slab_coefficients(low[a], high[a]))
+  return entry, leave
+
+
+def _cell_owners(cell, entry, *, num_cells: int):
+  """Each cell's nearest entry and a token that holds it, static boxes ignored.
+
+  Args:
+    cell: [M, S*S] int32 buffer cell of each sample (``num_cells``: none).
+    entry: [M, S*S] inverse depth of each sample (0 for none).
+
+  Returns:
+    ``(buffer, owner)``: [C + 1] the nearest inverse depth of each cell of
+    all buffers (the last entry absorbs the samples that missed) and
+    [C + 1] int32 the highest slot among the tokens whose sample holds it
+    (-1: none). Each buffer is tested on its own: the other objects play no
+    part here.
+  """
+  entry = jax.lax.stop_gradient(entry)
+  buffer = jnp.zeros(num_cells + 1, entry.dtype).at[cell.reshape(-1)].max(
+      entry.reshape(-1), mode="promise_in_bounds")
+  wins = (cell < num_cells) & (entry >= buffer[cell] * (1.0 - TIE_TOLERANCE))
+  slot = jnp.broadcast_to(jnp.arange(entry.shape[0], dtype=jnp.int32)[:, None], wins.shape)
+  owner = jnp.full(num_cells + 1, -1, jnp.int32).at[
+      jnp.where(wins, cell, num_cells).reshape(-1)].max(slot.reshape(-1),
+                                                       mode="promise_in_bounds")
+  return buffer, owner.at[num_cells].set(-1)
+
+
+def _face_visibility(camera: Camera, points, valid, half_extent, boxes, group,
+                     samples: RaySamples, buffer, owner, *, buffer_size: int,
+                     num_groups: int) -> jax.Array:
+  """[M] bool tokens seen by a pixel ray near the centre of one of their faces.
+
+  The sliver pass of :func:`token_visibility`. Each token face that looks at
+  the camera gets one ray: the pixel centre nearest the projection of the
+  face's centre, so a face that shows as a strip thinner than a cell still
+  gets a sample where the exact rendering has one. The ray is cast exactly
+  against the token's cube, and it is hidden when it enters, nearer, the
+  cube of a token that owns one of the four cells of the token's buffer
+  around it (:func:`_cell_owners`: the tokens in front there), a static
+  box, or, with several buffers, the nearest entry of another buffer's cell
+  that holds the ray. ``buffer`` and ``owner`` ignore the static boxes, which
+  are cast exactly on the ray instead: a box only ever hides.
+  """
+  pose = camera.world_from_camera
+  k = camera.intrinsics
+  fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
+  num_tokens = points.shape[0]
+  cells_per_buffer = buffer_size * buffer_size
+  num_cells = num_groups * cells_per_buffer
+  centre = [points[:, a] - pose[a, 3] for a in range(3)]  # [M] token centre from the camera
+  half = [half_extent[:, a] for a in range(3)]
+  own = (lambda a: a[group]) if num_groups > 1 else (lambda a: a[0])  # pylint: disable=unnecessary-lambda-assignment
+  origin_u, origin_v = own(samples.origin[:, 0]), own(samples.origin[:, 1])  # [M]
+  cell_size = own(samples.cell_size)
+  # Every token's cube, (low, high) per axis from the camera, gathered by slot.
+  cubes = jnp.stack([c - h for c, h in zip(centre, half)] + [c + h for c, h in zip(centre, half)],
+                    axis=-1)  # [M, 6]
+  slots = jnp.arange(num_tokens, dtype=jnp.int32)
+  visible = jnp.zeros(num_tokens, bool)
+  for a in range(3):
+    # The face of axis a towards the camera (none when the camera lies in its slab).
+    facing = valid & (jnp.abs(centre[a]) > half[a])
+    face = [centre[b] for b in range(3)]
+    face[a] = centre[a] - jnp.sign(centre[a]) * half[a]
+    x, y, depth = (face[0] * pose[0, j] + face[1] * pose[1, j] + face[2] * pose[2, j]
+                   for j in range(3))
+    in_front = facing & (depth > 1e-6)
+    safe_depth = jnp.where(in_front, depth, 1.0)
+    u = jnp.floor(fx * x / safe_depth + cx) + 0.5
+    v = jnp.floor(fy * y / safe_depth + cy) + 0.5
+    in_image = in_front & (u > 0.0) & (u < camera.width) & (v > 0.0) & (v < camera.height)
+    ray_u, ray_v = (u - cx) / fx, (v - cy) / fy
+    direction = [pose[b, 2] + pose[b, 0] * ray_u + pose[b, 1] * ray_v for b in range(3)]
+    entry, leave = _ray_interval(direction, [cubes[:, b] for b in range(3)],
+                                 [cubes[:, 3 + b] for b in range(3)])
+    seen = in_image & (leave <= entry)
+    # The owners of the 2 x 2 cells of the own buffer around the ray.
+    col = jnp.floor((u - origin_u) / cell_size - 0.5)
+    row = jnp.floor((v - origin_v) / cell_size - 0.5)
+    first = (group * cells_per_buffer) if num_groups > 1 else 0
+    near = []
+    for dc, dr in ((0, 0), (1, 0), (0, 1), (1, 1)):
+      c, r = col + dc, row + dr
+      inside = (c >= 0) & (c < buffer_size) & (r >= 0) & (r < buffer_size)
+      near.append(jnp.where(inside, first + (r * buffer_size + c).astype(jnp.int32), num_cells))
+    front = owner[jnp.stack(near, axis=-1)]  # [M, 4]
+    front_cube = cubes[jnp.maximum(front, 0)]  # [M, 4, 6]
+    column = lambda x: x[:, None]  # pylint: disable=unnecessary-lambda-assignment
+    front_entry, front_leave = _ray_interval(
+        [column(d) for d in direction], [front_cube[..., b] for b in range(3)],
+        [front_cube[..., 3 + b] for b in range(3)])
+    hidden = jnp.any((front >= 0) & (front != column(slots)) & (front_leave <= front_entry)
+                     & (front_entry > column(entry) * (1.0 + TIE_TOLERANCE)), axis=-1)
+    if boxes is not None:
+      for b in range(boxes.shape[0]):
+        box_entry, box_leave = _ray_interval(
+            direction, [boxes[b, 0, i] - pose[i, 3] for i in range(3)],
+            [boxes[b, 1, i] - pose[i, 3] for i in range(3)])
+        hidden = hidden | ((box_leave <= box_entry) & (box_entry > entry))
+    if num_groups > 1:
+      # The other buffers' nearest entries at the ray (their cell centres).
+      other_col = jnp.floor((column(u) - samples.origin[:, 0]) / samples.cell_size)  # [M, G]
+      other_row = jnp.floor((column(v) - samples.origin[:, 1]) / samples.cell_size)
+      inside = (samples.in_use & (other_col >= 0) & (other_col < buffer_size)
+                & (other_row >= 0) & (other_row < buffer_size)
+                & (column(group) != jnp.arange(num_groups)))
+      other = jnp.where(inside, jnp.arange(num_groups) * cells_per_buffer
+                        + other_row * buffer_size + other_col, num_cells).astype(jnp.int32)
+      hidden = hidden | jnp.any(column(entry) < buffer[other] * (1.0 - TIE_TOLERANCE), axis=-1)
+    visible = visible | (seen & ~hidden)
+  return visible
+
+
 def token_visibility(camera: Camera, points, valid, half_extent, boxes=None, group=None, *,
-                     buffer_size: int, splats: int, num_groups: int = 1) -> jax.Array:
+                     buffer_size: int, splats: int, num_groups: int = 1,
+                     slivers: bool = False) -> jax.Array:
   """[M] bool visibility of M tokens from one camera (no checks; vmap it over cameras).
 
   ``group`` [M] and the static ``num_groups``: one buffer per group
   (:func:`ray_samples`); a token is visible when one of its samples in any
-  buffer is the nearest entry of its cell.
+  buffer is the nearest entry of its cell. ``slivers`` (static) adds the
+  face-centre rays of :func:`_face_visibility`.
   """
   samples = ray_samples(camera, points, valid, half_extent, boxes, group,
                         buffer_size=buffer_size, splats=splats, num_groups=num_groups)
+  num_cells = num_groups * buffer_size * buffer_size
   # Visibility is piecewise constant in the pose: no gradient flows through it.
   entry = jax.lax.stop_gradient(samples.entry)
   lookup = samples.cell if samples.lookup is None else samples.lookup
-  return _depth_test(num_groups * buffer_size * buffer_size, samples.lookup is not None)(
+  visible = _depth_test(num_cells, samples.lookup is not None)(
       samples.cell, entry, samples.hit, lookup)
+  if not slivers:
+    return visible
+  free = samples.free_cell is not None
+  buffer, owner = _cell_owners(samples.free_cell if free else samples.cell,
+                               samples.free_entry if free else samples.entry,
+                               num_cells=num_cells)
+  return visible | _face_visibility(camera, points, valid, half_extent, boxes, group, samples,
+                                    buffer, owner, buffer_size=buffer_size,
+                                    num_groups=num_groups)
 
 
 def check_visibility_inputs(points, occupied, token_size):
@@ -580,13 +735,14 @@ def _compact_tokens(points, occupied, token_size, max_occupied, object_ids=None)
 
 def compact_visibility(cameras: Camera, points, occupied, token_size, occluder_boxes=None,
                        object_ids=None, *, max_occupied, buffer_size, splats,
-                       num_objects: int = 1):
+                       num_objects: int = 1, slivers: bool = False):
   """Visibility of the occupied tokens only, in compacted order (no checks).
 
   The building block of :func:`visible_tokens_batched` for consumers that
   reduce over tokens right away (the scene gain): they avoid the [N, P]
   expansion. ``object_ids`` [P] int32 in ``[0, num_objects)`` (static
-  count): one buffer per object; ``None``: one buffer for all.
+  count): one buffer per object; ``None``: one buffer for all. ``slivers``:
+  see :func:`visible_tokens_batched`.
 
   Returns:
     ``(index, visible)``: [M] int32 point index of each compact slot (``P``
@@ -595,27 +751,29 @@ def compact_visibility(cameras: Camera, points, occupied, token_size, occluder_b
   index, mask, centers, half_extent, group = _compact_tokens(points, occupied, token_size,
                                                              max_occupied, object_ids)
   kernel = functools.partial(token_visibility, buffer_size=buffer_size, splats=splats,
-                             num_groups=num_objects if object_ids is not None else 1)
+                             num_groups=num_objects if object_ids is not None else 1,
+                             slivers=slivers)
   visible = jax.vmap(kernel, in_axes=(0, None, None, None, None, None))(
       cameras, centers, mask, half_extent, occluder_boxes, group)
   return index, visible
 
 
 def _visible_tokens(camera, points, occupied, token_size, occluder_boxes, object_ids=None, *,
-                    max_occupied, buffer_size, splats, num_objects=1):
+                    max_occupied, buffer_size, splats, num_objects=1, slivers=False):
   """[P] bool visibility from one camera (no checks); vmap it over cameras."""
   index, mask, centers, half_extent, group = _compact_tokens(points, occupied, token_size,
                                                              max_occupied, object_ids)
   compact_visible = token_visibility(camera, centers, mask, half_extent, occluder_boxes, group,
                                      buffer_size=buffer_size, splats=splats,
-                                     num_groups=num_objects if object_ids is not None else 1)
+                                     num_groups=num_objects if object_ids is not None else 1,
+                                     slivers=slivers)
   # Back to [P] by a gather: point p reads its compact slot, or a False slot.
   slot = jnp.cumsum(occupied) - 1
   slot = jnp.where(occupied & (slot < index.shape[0]), slot, index.shape[0])
   return jnp.concatenate([compact_visible, jnp.zeros(1, bool)])[slot]
 
 
-_STATIC_OPTIONS = ("max_occupied", "buffer_size", "splats", "num_objects")
+_STATIC_OPTIONS = ("max_occupied", "buffer_size", "splats", "num_objects", "slivers")
 _visible_tokens_one = jax.jit(_visible_tokens, static_argnames=_STATIC_OPTIONS)
 
 
@@ -628,7 +786,7 @@ def _visible_tokens_batched(cameras, points, occupied, token_size, occluder_boxe
 
 
 def _checked_inputs(points, occupied, token_size, occluder_boxes, max_occupied, buffer_size,
-                    splats):
+                    splats, slivers=False):
   """The public calls' boundary: checks, default compaction and splats.
 
   Returns:
@@ -638,7 +796,7 @@ def _checked_inputs(points, occupied, token_size, occluder_boxes, max_occupied, 
   """
   checked_points, checked_occupied = jnp.asarray(points), jnp.asarray(occupied)
   check_visibility_inputs(checked_points, checked_occupied, token_size)
-  check_options(buffer_size, splats, max_occupied, checked_occupied)
+  check_options(buffer_size, splats, max_occupied, checked_occupied, slivers)
   boxes = check_occluder_boxes(occluder_boxes)
   # The compaction reads the inputs as given: a NumPy array closed over by a
   # jitted function is concrete, its jnp conversion inside the trace is not.
@@ -657,7 +815,8 @@ def visible_tokens_batched(cameras: Camera, points: ArrayLike, occupied: ArrayLi
                            token_size: ArrayLike, occluder_boxes: ArrayLike | None = None,
                            object_ids: ArrayLike | None = None, max_occupied: int | None = None,
                            buffer_size: int = DEFAULT_BUFFER_SIZE, splats: int | None = None,
-                           footprint_scale: float | None = None, return_overflow: bool = False
+                           slivers: bool = False, footprint_scale: float | None = None,
+                           return_overflow: bool = False
                            ) -> jax.Array | tuple[jax.Array, jax.Array]:
   """Visibility of the tokens from N cameras at once.
 
@@ -691,6 +850,10 @@ def visible_tokens_batched(cameras: Camera, points: ArrayLike, occupied: ArrayLi
     splats: static samples per footprint axis; default
       :func:`resolve_splats` of the compacted count (3 for 256 or more
       tokens, up to 8 for few).
+    slivers: static; also cast one pixel ray near the centre of every token
+      face that looks at the camera, so that a face seen as a strip thinner
+      than a cell is found (``_face_visibility``; about 3.5x the time, see
+      docs/benchmarks.md). Default ``False``.
     footprint_scale: deprecated, ignored.
     return_overflow: static; also return ``overflow``, [] bool, True when more
       tokens are occupied than ``max_occupied`` (under ``jit`` the excess
@@ -702,11 +865,11 @@ def visible_tokens_batched(cameras: Camera, points: ArrayLike, occupied: ArrayLi
   warn_footprint_scale(footprint_scale)
   check_camera(cameras, 1)
   points, in_buffer, boxes, bound, splats = _checked_inputs(
-      points, occupied, token_size, occluder_boxes, max_occupied, buffer_size, splats)
+      points, occupied, token_size, occluder_boxes, max_occupied, buffer_size, splats, slivers)
   ids, num_objects = check_object_ids(object_ids, points.shape[0])
   visible = _visible_tokens_batched(cameras, points, in_buffer, token_size, boxes, ids,
                                     max_occupied=bound, buffer_size=buffer_size, splats=splats,
-                                    num_objects=num_objects)
+                                    num_objects=num_objects, slivers=slivers)
   if return_overflow:
     return visible, buffer_overflow(occupied, max_occupied)
   return visible
@@ -715,7 +878,8 @@ def visible_tokens_batched(cameras: Camera, points: ArrayLike, occupied: ArrayLi
 def visible_tokens(camera: Camera, points: ArrayLike, occupied: ArrayLike, *, token_size: ArrayLike,
                    occluder_boxes: ArrayLike | None = None, object_ids: ArrayLike | None = None,
                    max_occupied: int | None = None, buffer_size: int = DEFAULT_BUFFER_SIZE,
-                   splats: int | None = None, footprint_scale: float | None = None) -> jax.Array:
+                   splats: int | None = None, slivers: bool = False,
+                   footprint_scale: float | None = None) -> jax.Array:
   """Visibility of the tokens from one camera, or from N cameras at once.
 
   See the module docstring for the algorithm. With a batched camera (batch
@@ -732,15 +896,15 @@ def visible_tokens(camera: Camera, points: ArrayLike, occupied: ArrayLike, *, to
     return visible_tokens_batched(camera, points, occupied, token_size=token_size,
                                   occluder_boxes=occluder_boxes, object_ids=object_ids,
                                   max_occupied=max_occupied, buffer_size=buffer_size,
-                                  splats=splats)
+                                  splats=splats, slivers=slivers)
   warn_footprint_scale(footprint_scale)
   check_camera(camera, 0)
   points, in_buffer, boxes, bound, splats = _checked_inputs(
-      points, occupied, token_size, occluder_boxes, max_occupied, buffer_size, splats)
+      points, occupied, token_size, occluder_boxes, max_occupied, buffer_size, splats, slivers)
   ids, num_objects = check_object_ids(object_ids, points.shape[0])
   return _visible_tokens_one(camera, points, in_buffer, token_size, boxes, ids,
                              max_occupied=bound, buffer_size=buffer_size, splats=splats,
-                             num_objects=num_objects)
+                             num_objects=num_objects, slivers=slivers)
 
 
 def resolve_splats(splats: int | None, num_tokens: int) -> int:
@@ -756,9 +920,10 @@ def resolve_splats(splats: int | None, num_tokens: int) -> int:
   return int(min(MAX_SPLATS, max(DEFAULT_SPLATS, np.sqrt(SAMPLE_BUDGET / max(num_tokens, 1)))))
 
 
-def check_options(buffer_size, splats, max_occupied, occupied):
+def check_options(buffer_size, splats, max_occupied, occupied, slivers=False):
   """Checks the static visibility options (and max_occupied against a concrete count)."""
   _checks.check_static_int("buffer_size", buffer_size, minimum=1)
+  _checks.check_type("slivers", slivers, bool)
   if splats is not None:
     _checks.check_static_int("splats", splats, minimum=1)
   if max_occupied is not None:

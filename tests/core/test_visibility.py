@@ -297,6 +297,8 @@ def test_bad_inputs_raise_value_errors_naming_the_argument():
     visible_tokens(camera, points, occupied, token_size=-0.1)
   with pytest.raises(ValueError, match="token_size"):
     visible_tokens(camera, points, occupied, token_size=np.ones(3))
+  with pytest.raises(ValueError, match="slivers"):
+    visible_tokens(camera, points, occupied, token_size=0.1, slivers="yes")
   with pytest.raises(ValueError, match="points"):
     visible_tokens(camera, np.full((4, 3), np.nan, np.float32), occupied, token_size=0.1)
   with pytest.raises(ValueError, match="camera"):
@@ -347,6 +349,45 @@ def test_oblique_views_of_a_voxel_sphere_match_the_exact_rendering(direction):
   assert f1_score(fine, truth) >= 0.95
   default = np.asarray(visible_tokens(camera, points, occupied, token_size=size))
   assert f1_score(default, truth) >= 0.7
+  # The sliver pass adds the tokens whose faces show as strips thinner than a
+  # cell (F1 0.77 -> 0.91 and 0.80 -> 0.93 on the two oblique views) and
+  # keeps every token the default finds.
+  with_slivers = np.asarray(visible_tokens(camera, points, occupied, token_size=size,
+                                           slivers=True))
+  assert not np.any(default & ~with_slivers)
+  assert f1_score(with_slivers, truth) >= max(0.9, f1_score(default, truth))
+
+
+def test_the_sliver_pass_equals_the_numpy_version_for_two_objects_and_a_box():
+  """Face-centre rays: the same tokens as the plain NumPy loop, one buffer or one per object."""
+  points, occupied, size = _voxel_sphere(tokens=12)
+  occupied = lattice_exposed(points, occupied, size)
+  # A second, smaller sphere beside the first, and a slab below both.
+  points = np.concatenate([points, 0.5 * points + np.float32([0.0, 0.8, 0.0])])
+  occupied = np.concatenate([occupied, occupied])
+  ids = np.repeat([0, 1], len(occupied) // 2)
+  sizes = np.repeat(np.float32([size, 0.5 * size]), len(occupied) // 2)
+  box = np.array([[[-1.0, -1.0, -0.7], [1.0, 1.0, -0.3]]], np.float32)
+  rng = np.random.default_rng(0)
+  directions = rng.normal(size=(6, 3))
+  directions[:, 2] = np.abs(directions[:, 2])
+  target = np.float32([0.0, 0.4, 0.0])
+  eyes = 2.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True) + target
+  poses = np.asarray(look_at(jnp.asarray(eyes, jnp.float32), jnp.asarray(target)))
+  cameras = make_camera(INTRINSICS, jnp.asarray(poses), width=WIDTH, height=HEIGHT)
+  splats = visibility.resolve_splats(None, -(-int(occupied.sum()) // 64) * 64)
+  for object_ids, boxes in ((None, None), (ids, box)):
+    options = dict(token_size=sizes, object_ids=object_ids, occluder_boxes=boxes)
+    default = np.asarray(visible_tokens_batched(cameras, points, occupied, **options))
+    with_slivers = np.asarray(visible_tokens_batched(cameras, points, occupied, slivers=True,
+                                                     **options))
+    reference = np.stack([
+        sampled_visible_numpy(INTRINSICS, pose, WIDTH, HEIGHT, points, occupied, sizes,
+                              object_ids=object_ids, occluder_boxes=boxes, splats=splats,
+                              slivers=True) for pose in poses])
+    assert np.count_nonzero(with_slivers & ~default) > 100  # the pass has work to do
+    assert not np.any(default & ~with_slivers)
+    assert np.count_nonzero(with_slivers != reference) <= 0.001 * reference.size
 
 
 def _first_hits(pose, cubes, width, height):
@@ -443,6 +484,15 @@ def test_boxes_only_ever_hide_and_equal_the_numpy_algorithm(seed, count):
   reference = sampled_visible_numpy(INTRINSICS, pose, WIDTH, HEIGHT, points, occupied, 0.02,
                                     occluder_boxes=boxes, splats=4)
   assert np.count_nonzero(hidden != reference) <= 1
+  # The sliver pass only ever adds tokens, and boxes still only hide.
+  free_slivers = np.asarray(visible_tokens(camera, points, occupied, slivers=True, **options))
+  hidden_slivers = np.asarray(visible_tokens(camera, points, occupied, occluder_boxes=boxes,
+                                             slivers=True, **options))
+  assert not np.any(hidden & ~hidden_slivers)
+  assert not np.any(hidden_slivers & ~free_slivers)
+  reference = sampled_visible_numpy(INTRINSICS, pose, WIDTH, HEIGHT, points, occupied, 0.02,
+                                    occluder_boxes=boxes, splats=4, slivers=True)
+  assert np.count_nonzero(hidden_slivers != reference) <= 1
 
 
 def test_scene_gains_equals_gain_of_the_visibility_for_several_objects():
@@ -467,6 +517,15 @@ def test_scene_gains_equals_gain_of_the_visibility_for_several_objects():
   expected = scene_information_gain(uncertainty, visible.reshape(3, 3, -1), occupied, active)
   gains = scene_gains(cameras, centers, occupied, uncertainty, active, token_size=size)
   np.testing.assert_allclose(gains, expected, rtol=1e-5, atol=1e-7)
+  # The same with the sliver pass.
+  with_slivers = np.asarray(visible_tokens_batched(cameras, centers.reshape(-1, 3),
+                                                   occupied.reshape(-1), token_size=size,
+                                                   object_ids=object_ids, slivers=True))
+  np.testing.assert_allclose(
+      scene_gains(cameras, centers, occupied, uncertainty, active, token_size=size,
+                  slivers=True),
+      scene_information_gain(uncertainty, with_slivers.reshape(3, 3, -1), occupied, active),
+      rtol=1e-5, atol=1e-7)
   # Brute force for camera 0: mean over the two counted objects.
   per_object = [uncertainty[i][visible[0].reshape(3, -1)[i]].sum() / occupied[i].sum()
                 for i in (0, 1)]

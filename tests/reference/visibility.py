@@ -87,7 +87,8 @@ def _pixel_box(k, pose, width, height, lo, hi):
 
 def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int, points,
                           occupied, token_size, *, occluder_boxes=None, object_ids=None,
-                          buffer_size: int = 64, splats: int = 3) -> np.ndarray:
+                          buffer_size: int = 64, splats: int = 3,
+                          slivers: bool = False) -> np.ndarray:
   """The sampled ray z-buffer of :mod:`matisse_jax.visibility`, written plainly in NumPy.
 
   Same algorithm, one camera, float32 where the JAX path is, with a loop
@@ -99,6 +100,14 @@ def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int
   its own tokens alone; a sample enters its own object's buffer, and it wins
   when its entry is the nearest of its cell and no other object's buffer
   holds a nearer entry in the cell that contains the sample's pixel position.
+
+  With ``slivers`` each token face that looks at the camera also casts the
+  pixel ray nearest its centre's projection: it sees the token when it hits
+  the token's cube and enters no nearer cube of a token that holds the
+  nearest entry of one of the four cells of the token's buffer around it
+  (the highest index where several do), no static box, and no other
+  object's buffer cell that holds the ray has a nearer entry; those cells'
+  entries are taken without the static boxes (which the ray tests itself).
   """
   f32 = np.float32
   k = np.asarray(intrinsics, f32)
@@ -151,6 +160,7 @@ def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int
     return max(enter, 0.0) if leave >= max(enter, 0.0) else np.inf
 
   samples = []  # (token, (object, cell), depth, (u, v))
+  free_samples = []  # the same, static boxes ignored
   with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to a slab
     for p, u0, u1, v0, v1 in boxes_in:
       origin_u, origin_v, cell = frames[ids[p]]
@@ -171,6 +181,7 @@ def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int
           depth = slab_entry(direction, points[p] - half[p], points[p] + half[p])
           if not np.isfinite(depth):
             continue
+          free_samples.append((p, (ids[p], int(row * buffer_size + col)), depth))
           if any(slab_entry(direction, lo, hi) < depth for lo, hi in boxes):
             continue
           samples.append((p, (ids[p], int(row * buffer_size + col)), depth, (u, v)))
@@ -185,6 +196,47 @@ def sampled_visible_numpy(intrinsics, world_from_camera, width: int, height: int
         front = min(front, nearest.get((g, int(row * buffer_size + col)), np.inf))
     if depth <= front * (1 + 1e-6):  # the kernel's tie tolerance
       visible[p] = True
+  if not slivers:
+    return visible
+  free_nearest, owner = {}, {}  # cell -> nearest depth, the highest token index holding it
+  for _, c, depth in free_samples:
+    free_nearest[c] = min(free_nearest.get(c, np.inf), depth)
+  for p, c, depth in free_samples:
+    if depth <= free_nearest[c] * (1 + 1e-6):
+      owner[c] = max(owner.get(c, -1), p)
+  with np.errstate(divide="ignore", invalid="ignore"):
+    for p in index:
+      if ids[p] not in frames:
+        continue
+      origin_u, origin_v, cell = frames[ids[p]]
+      for a in range(3):
+        face = points[p] - origin
+        if abs(face[a]) <= half[p]:
+          continue  # the camera lies in the slab of this axis: no face looks at it
+        face[a] -= np.sign(face[a]) * half[p]
+        x, y, z = face @ rotation
+        if z <= 1e-6:
+          continue
+        u, v = np.floor(fx * x / z + cx) + f32(0.5), np.floor(fy * y / z + cy) + f32(0.5)
+        if not (0 < u < width and 0 < v < height):
+          continue
+        direction = rotation @ np.array([(u - cx) / fx, (v - cy) / fy, 1.0], f32)
+        depth = slab_entry(direction, points[p] - half[p], points[p] + half[p])
+        if not np.isfinite(depth):
+          continue
+        hidden = any(slab_entry(direction, lo, hi) < depth for lo, hi in boxes)
+        col, row = np.floor((u - origin_u) / cell - 0.5), np.floor((v - origin_v) / cell - 0.5)
+        for c, r in ((col, row), (col + 1, row), (col, row + 1), (col + 1, row + 1)):
+          if 0 <= c < buffer_size and 0 <= r < buffer_size:
+            q = owner.get((ids[p], int(r * buffer_size + c)), -1)
+            if q >= 0 and q != p:
+              hidden |= slab_entry(direction, points[q] - half[q],
+                                   points[q] + half[q]) * (1 + 1e-6) < depth
+        for g, (other_u, other_v, other_cell) in frames.items():
+          c, r = np.floor((u - other_u) / other_cell), np.floor((v - other_v) / other_cell)
+          if g != ids[p] and 0 <= c < buffer_size and 0 <= r < buffer_size:
+            hidden |= free_nearest.get((g, int(r * buffer_size + c)), np.inf) * (1 + 1e-6) < depth
+        visible[p] |= not hidden
   return visible
 
 
