@@ -1,5 +1,6 @@
 """The ``matisse`` command: both demo generators run and report; the core stays torch-free."""
 
+import functools
 import json
 import runpy
 import subprocess
@@ -11,7 +12,7 @@ import pytest
 import trimesh
 
 from matisse_jax.app import cli, evaluation
-from matisse_jax.sim import object_scene, precompute
+from tests._fixtures import GRID, OBJECT_SAMPLES, object_case
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -34,11 +35,35 @@ def _run_example(monkeypatch, capsys, module, *args):
   return capsys.readouterr().out
 
 
+# The scene sizes of the other tests (tests/_fixtures.py) for the commands that build an
+# object scene: what these tests check is the command and its outputs, not the scene size.
+SMALL_SCENE = dict(width=64, height=64, **GRID)
+SMALL_SAMPLES = OBJECT_SAMPLES
+_SMALL_SCENES = (
+    "import functools; from matisse_jax import sim; "
+    f"sim.object_scene = functools.partial(sim.object_scene, **{SMALL_SCENE!r}); "
+    f"sim.precompute = functools.partial(sim.precompute, num_samples={SMALL_SAMPLES}); ")
+
+
+@pytest.fixture
+def small_scenes(monkeypatch):
+  """``sim.object_scene`` and ``sim.precompute`` (and evaluate's own names of them) at the
+  small sizes, for this test: the fork is then the session's fork scene."""
+  from matisse_jax import sim  # noqa: PLC0415
+
+  scene = functools.partial(sim.object_scene, **SMALL_SCENE)
+  precompute_small = functools.partial(sim.precompute, num_samples=SMALL_SAMPLES)
+  for module in (sim, evaluation):
+    monkeypatch.setattr(module, "object_scene", scene)
+    monkeypatch.setattr(module, "precompute", precompute_small)
+
+
 def test_demo_with_the_geometric_stand_in_writes_its_outputs(tmp_path):
   out = tmp_path / "out"
   argv = ["demo", "--object", "030_fork", "--tabletop", "-1", "--planners",
           "matisse-g,oracle", "--out", str(out)]
-  code = (f"import sys, matisse_jax.app.cli as cli; rc = cli.main({argv!r}); "
+  code = (f"import sys; {_SMALL_SCENES}import matisse_jax.app.cli as cli; "
+          f"rc = cli.main({argv!r}); "
           "assert 'torch' not in sys.modules, 'torch was imported'; sys.exit(rc)")
   result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=300, check=False)
@@ -116,7 +141,7 @@ def test_bad_arguments_exit_with_usage(capsys):
   assert "Traceback" not in err
 
 
-def test_episode_example_runs_each_planner(monkeypatch, capsys):
+def test_episode_example_runs_each_planner(monkeypatch, capsys, small_scenes):
   out = _run_example(monkeypatch, capsys, "examples.episode", "--object", "030_fork",
                      "--planners", "matisse-g,oracle")
   rows = [line.split() for line in out.splitlines()
@@ -125,7 +150,7 @@ def test_episode_example_runs_each_planner(monkeypatch, capsys):
   assert "stand-in" in out
 
 
-def test_evaluate_writes_runs_and_summary(tmp_path, capsys):
+def test_evaluate_writes_runs_and_summary(tmp_path, capsys, small_scenes):
   out = tmp_path / "eval.json"
   assert cli.main(["evaluate", "--setting", "object", "--mesh", "030_fork", "--planners",
                    "random,matisse-g", "--seeds", "0,1", "--json", str(out),
@@ -135,7 +160,7 @@ def test_evaluate_writes_runs_and_summary(tmp_path, capsys):
   runs = payload["runs"]
   assert [(r["planner"], r["seed"]) for r in runs] == [
       ("random", 0), ("random", 1), ("matisse-g", 0), ("matisse-g", 1)]
-  arrays = precompute(object_scene("030_fork"), progress=False)
+  arrays = object_case("030_fork")[1]  # the scene the command built, at the same sizes
   for run in runs:
     assert run["scene"] == "030_fork" and run["setting"] == "object"
     assert run["views"][0] == evaluation.initial_view(arrays, run["seed"])
@@ -181,7 +206,16 @@ def test_evaluate_and_keyframes_reject_bad_input_and_leave_no_file(tmp_path, cap
       flat, unreadable}
 
 
-def test_keyframes_writes_both_curves_and_a_plot(tmp_path, capsys):
+def test_keyframes_writes_both_curves_and_a_plot(tmp_path, capsys, monkeypatch):
+  """The command's JSON, plot and table; on the small scene sizes of the other tests (a 32^3
+  grid, 8^3 tokens, 256 samples): what is checked is the command, not the scene size."""
+  from matisse_jax import sim  # noqa: PLC0415
+  from matisse_jax.sim import trajectory  # noqa: PLC0415
+
+  monkeypatch.setattr(trajectory, "trajectory_scene", functools.partial(
+      trajectory.trajectory_scene, **GRID))
+  monkeypatch.setattr(sim, "precompute", functools.partial(sim.precompute,
+                                                           num_samples=SMALL_SAMPLES))
   out = tmp_path / "kf.json"
   assert cli.main(["keyframes", "--mesh", "030_fork", "--frames", "96", "--budget", "6",
                    "--width", "64", "--height", "64", "--json", str(out)]) == 0
