@@ -341,7 +341,7 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
                     in_use=in_use, free_cell=free_cell, free_entry=free_entry)
 
 
-def _buffer_winners(cell, entry, hit, lookup, *, num_cells):
+def _buffer_winners(cell, entry, hit, lookup, owner_samples=None, *, num_cells):
   """[B, M] bool: which tokens hold the nearest entry of one of their cells, for B buffers.
 
   One flat scatter-max over all B buffers: XLA's CPU scatter is several times
@@ -349,6 +349,11 @@ def _buffer_winners(cell, entry, hit, lookup, *, num_cells):
   the same depth, to a relative :data:`TIE_TOLERANCE`) count for both tokens.
   With ``lookup`` ([B, M, S*S, G], several buffers per camera) a sample must
   also be at least as near as every other buffer's entry at its ray.
+
+  With ``owner_samples``, ``(cell, entry)`` [B, M, S*S] (the sliver pass's
+  samples, static boxes ignored), also returns each cell's nearest entry and
+  owner (:func:`_owner_scatters`) of those samples: ``(visible, buffer,
+  owner)``.
   """
   batch = cell.shape[0]
   stride = num_cells + 1  # the last cell of each buffer absorbs the samples that missed
@@ -356,7 +361,7 @@ def _buffer_winners(cell, entry, hit, lookup, *, num_cells):
   index = cell + offset.reshape(batch, 1, 1)
   look = None if lookup is None else lookup + offset.reshape(batch, 1, 1, 1)
 
-  def depth_test(index, look, entry, hit):
+  def depth_test(index, look, entry, hit, owner_samples):
     buffer = jnp.zeros(batch * stride, entry.dtype)
     buffer = buffer.at[index.reshape(-1)].max(entry.reshape(-1), mode="promise_in_bounds")
     front = buffer[index] if look is None else jnp.max(buffer[look], axis=-1)
@@ -365,30 +370,75 @@ def _buffer_winners(cell, entry, hit, lookup, *, num_cells):
     wins = hit & (entry >= front * (1.0 - TIE_TOLERANCE))
     # An int8 max is reduced in its own kernel; a boolean `any` over the few
     # samples got fused into its consumers and redone for every output.
-    return jnp.max(wins.astype(jnp.int8), axis=-1) > 0
+    visible = jnp.max(wins.astype(jnp.int8), axis=-1) > 0
+    if owner_samples is None:
+      return visible
+    return (visible,) + _owner_scatters(*owner_samples, num_cells=num_cells)
+
+  def negated(*args):
+    out = depth_test(*args)
+    return ~out if owner_samples is None else (~out[0],) + out[1:]
 
   # Through a data-dependent branch: XLA:CPU materializes the operands of a
   # conditional, instead of fusing the per-sample arithmetic into the serial
   # loop of the scatter (which made the whole kernel about 2x slower).
-  return jax.lax.cond(index[0, 0, 0] >= 0, depth_test, lambda *args: ~depth_test(*args),
-                      index, look, entry, hit)
+  return jax.lax.cond(index[0, 0, 0] >= 0, depth_test, negated, index, look, entry, hit,
+                      owner_samples)
+
+
+def _owner_scatters(cell, entry, *, num_cells: int):
+  """Each cell's nearest entry and a token that holds it, for B cameras.
+
+  Args:
+    cell: [B, M, S*S] int32 buffer cell of each sample (``num_cells``: none).
+    entry: [B, M, S*S] its inverse depth (0 for none).
+
+  Returns:
+    ``(buffer, owner)``: [B, C + 1] the nearest inverse depth of each cell of
+    all buffers (the last entry absorbs the samples that missed) and
+    [B, C + 1] int32 the highest slot among the tokens whose sample holds it
+    (-1: none). Each buffer is tested on its own: the other objects play no
+    part here.
+  """
+  batch, num_tokens = cell.shape[:2]
+  stride = num_cells + 1
+  index = cell + (jnp.arange(batch, dtype=jnp.int32) * stride).reshape(batch, 1, 1)
+  buffer = jnp.zeros(batch * stride, entry.dtype).at[index.reshape(-1)].max(
+      entry.reshape(-1), mode="promise_in_bounds")
+  wins = (cell < num_cells) & (entry >= buffer[index] * (1.0 - TIE_TOLERANCE))
+  slot = jnp.broadcast_to(jnp.arange(num_tokens, dtype=jnp.int32)[None, :, None], wins.shape)
+  none = (jnp.arange(batch, dtype=jnp.int32) * stride + num_cells).reshape(batch, 1, 1)
+  owner = jnp.full(batch * stride, -1, jnp.int32).at[
+      jnp.where(wins, index, none).reshape(-1)].max(slot.reshape(-1), mode="promise_in_bounds")
+  owner = owner.reshape(batch, stride).at[:, num_cells].set(-1)
+  return buffer.reshape(batch, stride), owner
 
 
 @functools.lru_cache(maxsize=None)
-def _depth_test(num_cells: int, grouped: bool):
-  """The one-camera depth test [M, S*S] -> [M], with a flat batching rule."""
+def _depth_test(num_cells: int, grouped: bool, owners: bool = False):
+  """The one-camera depth test [M, S*S] -> [M], with a flat batching rule.
 
-  @jax.custom_batching.custom_vmap
-  def depth_test(cell, entry, hit, lookup):
-    return _buffer_winners(cell[None], entry[None], hit[None],
-                           lookup[None] if grouped else None, num_cells=num_cells)[0]
+  ``owners``: the function takes the sliver pass's ``(owner_cell,
+  owner_entry)`` too and returns ``(visible, buffer, owner)``
+  (:func:`_buffer_winners`).
+  """
+
+  def unbatched(cell, entry, hit, lookup, *owner_samples):
+    out = _buffer_winners(cell[None], entry[None], hit[None], lookup[None] if grouped else None,
+                          tuple(x[None] for x in owner_samples) if owners else None,
+                          num_cells=num_cells)
+    return tuple(x[0] for x in out) if owners else out[0]
+
+  depth_test = jax.custom_batching.custom_vmap(unbatched)
 
   @depth_test.def_vmap
-  def _batched(axis_size, in_batched, cell, entry, hit, lookup):
-    cell, entry, hit, lookup = (x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
-                                for x, batched in zip((cell, entry, hit, lookup), in_batched))
-    return _buffer_winners(cell, entry, hit, lookup if grouped else None,
-                           num_cells=num_cells), True
+  def _batched(axis_size, in_batched, *args):
+    args = [x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+            for x, batched in zip(args, in_batched)]
+    cell, entry, hit, lookup = args[:4]
+    out = _buffer_winners(cell, entry, hit, lookup if grouped else None,
+                          tuple(args[4:]) if owners else None, num_cells=num_cells)
+    return out, ((True,) * 3 if owners else True)
 
   return depth_test
 
@@ -407,31 +457,6 @@ def _ray_interval(direction, low, high):
   return entry, leave
 
 
-def _cell_owners(cell, entry, *, num_cells: int):
-  """Each cell's nearest entry and a token that holds it, static boxes ignored.
-
-  Args:
-    cell: [M, S*S] int32 buffer cell of each sample (``num_cells``: none).
-    entry: [M, S*S] inverse depth of each sample (0 for none).
-
-  Returns:
-    ``(buffer, owner)``: [C + 1] the nearest inverse depth of each cell of
-    all buffers (the last entry absorbs the samples that missed) and
-    [C + 1] int32 the highest slot among the tokens whose sample holds it
-    (-1: none). Each buffer is tested on its own: the other objects play no
-    part here.
-  """
-  entry = jax.lax.stop_gradient(entry)
-  buffer = jnp.zeros(num_cells + 1, entry.dtype).at[cell.reshape(-1)].max(
-      entry.reshape(-1), mode="promise_in_bounds")
-  wins = (cell < num_cells) & (entry >= buffer[cell] * (1.0 - TIE_TOLERANCE))
-  slot = jnp.broadcast_to(jnp.arange(entry.shape[0], dtype=jnp.int32)[:, None], wins.shape)
-  owner = jnp.full(num_cells + 1, -1, jnp.int32).at[
-      jnp.where(wins, cell, num_cells).reshape(-1)].max(slot.reshape(-1),
-                                                       mode="promise_in_bounds")
-  return buffer, owner.at[num_cells].set(-1)
-
-
 def _face_visibility(camera: Camera, points, valid, half_extent, boxes, group,
                      samples: RaySamples, buffer, owner, *, buffer_size: int,
                      num_groups: int) -> jax.Array:
@@ -443,7 +468,7 @@ def _face_visibility(camera: Camera, points, valid, half_extent, boxes, group,
   gets a sample where the exact rendering has one. The ray is cast exactly
   against the token's cube, and it is hidden when it enters, nearer, the
   cube of a token that owns one of the four cells of the token's buffer
-  around it (:func:`_cell_owners`: the tokens in front there), a static
+  around it (:func:`_owner_scatters`: the tokens in front there), a static
   box, or, with several buffers, the nearest entry of another buffer's cell
   that holds the ray. ``buffer`` and ``owner`` ignore the static boxes, which
   are cast exactly on the ray instead: a box only ever hides.
@@ -534,14 +559,13 @@ def token_visibility(camera: Camera, points, valid, half_extent, boxes=None, gro
   # Visibility is piecewise constant in the pose: no gradient flows through it.
   entry = jax.lax.stop_gradient(samples.entry)
   lookup = samples.cell if samples.lookup is None else samples.lookup
-  visible = _depth_test(num_cells, samples.lookup is not None)(
-      samples.cell, entry, samples.hit, lookup)
+  depth_test = _depth_test(num_cells, samples.lookup is not None, slivers)
   if not slivers:
-    return visible
+    return depth_test(samples.cell, entry, samples.hit, lookup)
   free = samples.free_cell is not None
-  buffer, owner = _cell_owners(samples.free_cell if free else samples.cell,
-                               samples.free_entry if free else samples.entry,
-                               num_cells=num_cells)
+  visible, buffer, owner = depth_test(
+      samples.cell, entry, samples.hit, lookup, samples.free_cell if free else samples.cell,
+      jax.lax.stop_gradient(samples.free_entry) if free else entry)
   return visible | _face_visibility(camera, points, valid, half_extent, boxes, group, samples,
                                     buffer, owner, buffer_size=buffer_size,
                                     num_groups=num_groups)
