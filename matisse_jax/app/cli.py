@@ -77,6 +77,9 @@ def _add_evaluate(commands) -> None:
                         help="without --mesh: the first S development scenes of the "
                              "setting; tabletop, room and robot with --mesh: S scenes "
                              "(layout seeds 0..S-1) drawn from the meshes (default 1)")
+  evaluate.add_argument("--split", choices=evaluation.SPLITS, default="dev",
+                        help="without --mesh: the development scenes (default) or the test "
+                             "scenes of the setting (docs/settings.md; object, tabletop, room)")
   evaluate.add_argument("--planners", default="all", help="comma-separated planners, or all")
   evaluate.add_argument("--seeds", default="0", help="comma-separated seeds (initial view, "
                                                      "random draws)")
@@ -191,6 +194,8 @@ def bridges_default_batch() -> int:
 
 def _run_evaluate(args) -> int:
   if args.setting == robot.SETTING:
+    if args.split != "dev":
+      raise ValueError("--split test has no robot layouts (docs/settings.md)")
     return robot.run(args)
   args.budget = 5 if args.budget is None else args.budget
   planners = evaluation.parse_planners(args.planners)
@@ -207,7 +212,7 @@ def _run_evaluate(args) -> int:
                      "one compiled program already)")
   overrides = evaluation.config_overrides(tau_occ=args.tau_occ, alpha=args.alpha, lam=args.lam)
   specs = evaluation.scene_specs(args.setting, args.mesh, objects_per_scene=args.objects_per_scene,
-                                 scenes=args.scenes)
+                                 scenes=args.scenes, split=args.split)
   if args.generator == "trained":
     from matisse_jax.app import learned  # pylint: disable=import-outside-toplevel
     if args.planners.strip() == "all":
@@ -224,8 +229,8 @@ def _run_evaluate(args) -> int:
     payload = evaluation.evaluate(specs, planners, seeds, budget=args.budget,
                                   overrides=overrides, progress=not args.no_progress)
   tau_occ = overrides.get("tau_occ", evaluation.DEFAULT_TAU_OCC)
-  payload = dict(setting=args.setting, planners=planners, seeds=seeds, budget=args.budget,
-                 tau_occ=tau_occ, config=overrides, **payload)
+  payload = dict(setting=args.setting, split=args.split, planners=planners, seeds=seeds,
+                 budget=args.budget, tau_occ=tau_occ, config=overrides, **payload)
   path = evaluation.write_json(args.json, payload)
   if args.generator == "trained":
     journal.finish()

@@ -47,7 +47,9 @@ from matisse_jax.sim.metrics import metrics_per_view
 from matisse_jax.sim.precompute import precompute
 from matisse_jax.sim.scene import SETTINGS
 from matisse_jax.sim.scene import SINGLE_OBJECT_DEV_SET
+from matisse_jax.sim.scene import SINGLE_OBJECT_TEST_SET
 from matisse_jax.sim.scene import TABLETOP_DEV_SPECS
+from matisse_jax.sim.scene import TABLETOP_TEST_SPECS
 from matisse_jax.sim.scene import Scene
 from matisse_jax.sim.scene import object_scene
 from matisse_jax.sim.scene import room_scene
@@ -252,6 +254,15 @@ ROOM_DEV_SCENES = (("006_mustard_bottle", 0), ("025_mug", 1), ("035_power_drill"
                    ("010_potted_meat_can", 6), ("019_pitcher_base", 7))
 """The room development scenes: (YCB object, layout seed)."""
 
+ROOM_TEST_SCENES = (("072-c_toy_airplane", 100), ("072-d_toy_airplane", 101),
+                    ("072-b_toy_airplane", 102), ("056_tennis_ball", 103),
+                    ("058_golf_ball", 104), ("032_knife", 105))
+"""The room test scenes: (test object, layout seed), 6 test objects drawn
+once after the tabletop test scenes with the same generator (docs/settings.md)."""
+
+SPLITS = ("dev", "test")
+"""``matisse evaluate --split``: the development scenes, or the test scenes."""
+
 
 @dataclasses.dataclass(frozen=True)
 class SceneSpec:
@@ -266,8 +277,8 @@ def _stem(name) -> str:
 
 
 def scene_specs(setting: str, meshes: Sequence[str] | None = None, *,
-                objects_per_scene: int | None = None,
-                scenes: int | None = None) -> list[SceneSpec]:
+                objects_per_scene: int | None = None, scenes: int | None = None,
+                split: str = "dev") -> list[SceneSpec]:
   """The scenes of ``matisse evaluate`` (meshes are loaded and checked here).
 
   * ``object``: one scene per mesh (default: the 30 single-object
@@ -280,23 +291,33 @@ def scene_specs(setting: str, meshes: Sequence[str] | None = None, *,
     that many); with meshes, each mesh in ``scenes`` (default 1) rooms (layout
     seeds ``0 .. scenes - 1``).
 
+  ``split="test"`` takes the test scenes instead of the development ones
+  where no meshes are given: :data:`~matisse_jax.sim.scene.SINGLE_OBJECT_TEST_SET`,
+  :data:`~matisse_jax.sim.scene.TABLETOP_TEST_SPECS`, :data:`ROOM_TEST_SCENES`.
+
   Raises:
-    ValueError: for an unknown setting, a bad count (``scenes`` above the
-      development scenes there are, or with ``object`` meshes, which are one
-      scene each), or a mesh that cannot be read or is degenerate.
+    ValueError: for an unknown setting or split, a bad count (``scenes``
+      above the scenes the split has, or with ``object`` meshes, which are
+      one scene each), a split with meshes, or a mesh that cannot be read or
+      is degenerate.
   """
   _checks.check_choice("--setting", setting, SETTINGS)
+  _checks.check_choice("--split", split, SPLITS)
+  if meshes and split != "dev":
+    raise ValueError("--split selects the built-in scenes; it does not apply with --mesh")
   if scenes is not None:
     scenes = _checks.check_static_int("--scenes", scenes, minimum=1)
   meshes = list(meshes) if meshes else None
   for mesh in meshes or ():
     load_mesh(mesh)  # fails early, before any work, on a bad mesh
   if meshes is None:
-    dev = {"object": SINGLE_OBJECT_DEV_SET, "room": ROOM_DEV_SCENES,
-           "tabletop": TABLETOP_DEV_SPECS}[setting]
+    dev = {("object", "dev"): SINGLE_OBJECT_DEV_SET, ("room", "dev"): ROOM_DEV_SCENES,
+           ("tabletop", "dev"): TABLETOP_DEV_SPECS,
+           ("object", "test"): SINGLE_OBJECT_TEST_SET, ("room", "test"): ROOM_TEST_SCENES,
+           ("tabletop", "test"): TABLETOP_TEST_SPECS}[setting, split]
     if scenes is not None and scenes > len(dev):
-      raise ValueError(f"--scenes ({scenes}) exceeds the {len(dev)} {setting} development "
-                       "scenes")
+      kind = "development" if split == "dev" else "test"
+      raise ValueError(f"--scenes ({scenes}) exceeds the {len(dev)} {setting} {kind} scenes")
     dev = list(dev)[:scenes]
   elif setting == "object" and scenes is not None:
     raise ValueError("--scenes does not apply to --setting object with --mesh (one scene "

@@ -93,6 +93,33 @@ TABLETOP_DEV_SPECS = (
 two or three scenes. Drawn once with a seeded generator and fixed here.
 """
 
+SINGLE_OBJECT_TEST_SET = (
+    "032_knife", "044_flat_screwdriver", "055_baseball", "056_tennis_ball", "058_golf_ball",
+    "063-a_marbles", "065-c_cups", "065-f_cups", "070-b_colored_wood_blocks",
+    "072-b_toy_airplane", "072-c_toy_airplane", "072-d_toy_airplane", "073-c_lego_duplo",
+    "073-f_lego_duplo")
+"""The 14 test meshes: every YCB object in neither the development sets, nor
+YCB-V, nor the training meshes (``TRAINING_YCB``). Eight are variants of an
+object of those sets (docs/settings.md); the split was fixed before any
+result on it was looked at."""
+
+TABLETOP_TEST_SPECS = (
+    (("032_knife", "065-c_cups", "073-f_lego_duplo"), 100),
+    (("032_knife", "063-a_marbles", "072-c_toy_airplane", "073-f_lego_duplo"), 101),
+    (("058_golf_ball", "063-a_marbles", "072-c_toy_airplane", "072-d_toy_airplane",
+      "073-f_lego_duplo"), 102),
+    (("055_baseball", "065-c_cups", "072-c_toy_airplane"), 103),
+    (("063-a_marbles", "072-c_toy_airplane", "073-c_lego_duplo", "073-f_lego_duplo"), 104),
+    (("032_knife", "044_flat_screwdriver", "055_baseball", "056_tennis_ball",
+      "073-f_lego_duplo"), 105),
+)
+"""The 6 seeded tabletop test scenes: (test object names, layout seed).
+
+3, 4, 5 objects repeating, drawn from :data:`SINGLE_OBJECT_TEST_SET` once
+with ``numpy.random.default_rng(20261222)`` and fixed here (layout seeds 100
+to 105).
+"""
+
 TABLE_THICKNESS = 0.05
 WALL_THICKNESS = 0.1
 ROOM_SIZE = (6.0, 6.0, 3.0)
