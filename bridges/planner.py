@@ -441,7 +441,7 @@ def _check_planner(planner, key, given_scene, built_scene, visibility):
   entry = mj.PLANNERS[planner]
   if visibility and entry.gains is not planning.evidential_gains:
     raise ValueError(f"visibility options apply to Matisse's gain only, not to {planner!r}")
-  if entry.search == "random" and key is None:
+  if entry.search in planning.RANDOM_SEARCHES and key is None:
     raise ValueError(f"planner {planner!r} needs a key (jax.random.PRNGKey)")
   key = jax.random.PRNGKey(0) if key is None else key
   if given_scene is None:

@@ -23,6 +23,9 @@ view's precomputed evidence and carving). Planners (a static name of
   first view, then replans. The horizon stays ``config.horizon`` near the
   end of the budget too.
 - ``"random"``: uniform over the valid unacquired candidates (needs a key).
+- ``"random-walk"``: uniform over the 4 valid unacquired candidates nearest
+  the last view (:func:`~matisse_jax.planning.random_walk_candidates`; needs
+  a key).
 - ``"occupancy-f"``: the scene gain with ``U = 1`` on unobserved tokens and
   0 on observed ones (a token of the current reconstruction that an
   acquired view sees, :func:`~matisse_jax.planning.observed_tokens`), i.e.
@@ -234,7 +237,7 @@ def check_episode_inputs(arrays, config, initial_view, key, *, planner, max_occu
   max_occupied = _checks.check_static_int("max_occupied", max_occupied, minimum=1)
   initial_view = check_view_index("initial_view", initial_view, arrays)
   if key is None:
-    if planner == "random":
-      raise ValueError("key is required for planner='random'")
+    if PLANNERS[planner].search in planning.RANDOM_SEARCHES:
+      raise ValueError(f"key is required for planner={planner!r}")
     key = jax.random.PRNGKey(0)
   return initial_view, key, max_occupied

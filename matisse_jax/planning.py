@@ -509,7 +509,11 @@ def coverage_gains(state, scene, config, *, max_occupied):
   return gains, jnp.int32(0)
 
 
-SEARCHES = ("greedy", "receding-horizon", "random")
+SEARCHES = ("greedy", "receding-horizon", "random", "random-walk")
+RANDOM_SEARCHES = ("random", "random-walk")
+"""The searches that draw the view (they need a key and have no gains)."""
+RANDOM_WALK_NEIGHBOURS = 4
+"""A random-walk step draws among this many allowed candidates nearest the last view."""
 
 GainFunction = Callable[..., tuple[jax.Array, jax.Array]]
 
@@ -519,13 +523,16 @@ class Planner(NamedTuple):
 
   Attributes:
     gains: ``gains(state, scene, config, *, max_occupied) -> ([N] gains, []
-      occluders)``, the planner's gain of every candidate; None for
-      ``search="random"``.
+      occluders)``, the planner's gain of every candidate; None for the
+      random searches.
     explore: whether the score multiplies the gain by the exploration
       factor ``w(c; S)`` (the receding-horizon search always does).
     search: ``"greedy"`` (best score), ``"receding-horizon"`` (the first view
       of the best discounted branch, :func:`~matisse_jax.receding_horizon`)
-      or ``"random"`` (uniform over the allowed candidates; needs a key).
+      ``"random"`` (uniform over the allowed candidates; needs a key) or
+      ``"random-walk"`` (uniform over the :data:`RANDOM_WALK_NEIGHBOURS`
+      allowed candidates whose centres lie nearest the last view's; the first
+      step after no view is uniform; needs a key).
     description: one line for the docs and the CLI.
   """
 
@@ -541,6 +548,8 @@ _REGISTRY: dict[str, Planner] = {
     "matisse-rh": Planner(evidential_gains, True, "receding-horizon",
                           "receding-horizon search on the evidential gains"),
     "random": Planner(None, False, "random", "uniform over the allowed candidates"),
+    "random-walk": Planner(None, False, "random-walk",
+                           "uniform over the 4 allowed candidates nearest the last view"),
     "occupancy-f": Planner(unobserved_gains, True, "greedy",
                            "greedy on visible occupied tokens no acquired view sees, times w"),
     "occupancy-rh": Planner(unobserved_gains, True, "receding-horizon",
@@ -586,8 +595,9 @@ def register_planner(name: str, planner: Planner) -> None:
     raise ValueError(f"planner {name!r} is already registered")
   _checks.check_type("planner", planner, Planner)
   _checks.check_choice("planner.search", planner.search, SEARCHES)
-  if (planner.gains is None) != (planner.search == "random"):
-    raise ValueError("planner.gains must be None exactly when planner.search is 'random'")
+  if (planner.gains is None) != (planner.search in RANDOM_SEARCHES):
+    raise ValueError("planner.gains must be None exactly when planner.search is 'random' or "
+                     "'random-walk'")
   _REGISTRY[name] = planner
 
 
@@ -646,6 +656,24 @@ def allowed_candidates(state: PlannerState, scene: PlanningScene) -> jax.Array:
   return scene.valid & ~state.acquired
 
 
+def random_walk_candidates(state: PlannerState, scene: PlanningScene,
+                           allowed: jax.Array) -> jax.Array:
+  """[N] bool the next step of a random walk: the allowed candidates nearest the last view.
+
+  The :data:`RANDOM_WALK_NEIGHBOURS` allowed candidates whose centres lie
+  nearest (Euclidean) the centre of the last view taken (all of them when
+  fewer are allowed; ties at the last distance all count); before any view,
+  every allowed candidate.
+  """
+  last = state.views[jnp.clip(state.step - 1, 0, state.budget - 1)]
+  origin = scene.positions[jnp.maximum(last, 0)]
+  distance = jnp.where(allowed, jnp.linalg.norm(scene.positions - origin, axis=-1), jnp.inf)
+  count = min(RANDOM_WALK_NEIGHBOURS, distance.shape[0])
+  bound = jnp.sort(distance)[count - 1]
+  near = allowed & (distance <= bound)
+  return jnp.where((state.step > 0) & (last >= 0), near, allowed)
+
+
 class ViewChoice(NamedTuple):
   """The outcome of :func:`select_view`.
 
@@ -680,7 +708,7 @@ def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig
     state: the current :class:`PlannerState`.
     scene: the :class:`PlanningScene` (the oracle needs a SceneArrays).
     config: a scalar :class:`~matisse_jax.PlannerConfig`.
-    key: a PRNG key (``"random"`` only; folded with the step).
+    key: a PRNG key (the random searches only; folded with the step).
     planner: static name in :data:`PLANNERS`.
     max_occupied: static bound on the depth buffer's occluders (default
       ``O * Q``, which drops none; smaller is faster, see
@@ -701,7 +729,9 @@ def _select_view(state, scene, config, key, *, planner, max_occupied, method, vi
   entry = PLANNERS[planner]
   allowed = allowed_candidates(state, scene)
   factor = exploration(state, scene, config)
-  if entry.search == "random":
+  if entry.search in RANDOM_SEARCHES:
+    if entry.search == "random-walk":
+      allowed = random_walk_candidates(state, scene, allowed)
     logits = jnp.where(allowed, 0.0, -jnp.inf)
     choice = jax.random.categorical(jax.random.fold_in(key, state.step), logits)
     view = jnp.where(jnp.any(allowed), choice.astype(jnp.int32), jnp.int32(-1))

@@ -238,3 +238,35 @@ def test_the_choice_carries_every_candidates_gain_exploration_and_score(planner)
     best = np.flatnonzero(allowed)[np.argmax(np.asarray(choice.scores)[allowed])]
     assert int(choice.view) == best
   assert float(choice.score) == pytest.approx(float(choice.scores[int(choice.view)]))
+
+
+@hypothesis.settings(max_examples=20, deadline=None)
+@hypothesis.given(seed=st.integers(0, 2 ** 16), taken=st.integers(0, 3))
+def test_the_random_walk_draws_among_the_allowed_candidates_nearest_the_last_view(seed, taken):
+  """``random_walk_candidates`` against a NumPy loop, and the planner's draws stay inside it."""
+  arrays, config = _arrays(), _config()
+  rng = np.random.default_rng(seed)
+  valid = np.flatnonzero(np.asarray(arrays.valid))
+  views = rng.choice(valid, size=taken, replace=False)
+  state = mj.init_state(arrays, memory_depth=config.memory_depth, budget=BUDGET)
+  acquired = np.zeros(arrays.num_candidates, bool)
+  acquired[views] = True
+  state = dataclasses.replace(
+      state, acquired=jnp.asarray(acquired), step=jnp.int32(taken),
+      views=jnp.asarray(np.concatenate([views, -np.ones(BUDGET - taken)]).astype(np.int32)))
+  allowed = np.asarray(arrays.valid) & ~acquired
+  near = np.asarray(mj.planning.random_walk_candidates(state, arrays, jnp.asarray(allowed)))
+  if taken == 0:
+    expected = allowed
+  else:
+    positions = np.asarray(arrays.positions, np.float64)
+    distance = np.array([np.linalg.norm(positions[i] - positions[views[-1]]) if allowed[i]
+                         else np.inf for i in range(len(allowed))])
+    kth = np.sort(distance)[min(mj.planning.RANDOM_WALK_NEIGHBOURS, len(distance)) - 1]
+    expected = allowed & (distance <= kth + 1e-6)
+    assert expected.sum() >= min(mj.planning.RANDOM_WALK_NEIGHBOURS, allowed.sum())
+  np.testing.assert_array_equal(near, expected)
+  choice = mj.select_view(state, arrays, config, jax.random.PRNGKey(seed), planner="random-walk")
+  assert near[int(choice.view)]
+  with pytest.raises(ValueError, match="key is required"):
+    mj.run_episode(arrays, config, initial_view=int(valid[0]), planner="random-walk")
