@@ -96,7 +96,7 @@ def _interleaved(functions: dict, rounds: int, repeats: int, setup: dict | None 
   return best
 
 
-def _load_average() -> float:
+def load_average() -> float:
   try:
     return round(os.getloadavg()[0], 2)
   except OSError:  # pragma: no cover - not on every platform
@@ -173,9 +173,9 @@ def _timing(per_axis: int, *, rounds: int, repeats: int) -> list[dict]:
       functions[f"torch_gains_{threads}"] = torch_gains
       for kind in ("visibility", "gains"):
         setup[f"torch_{kind}_{threads}"] = lambda n=threads: torch.set_num_threads(n)
-  load_before = _load_average()
+  load_before = load_average()
   seconds = _interleaved(functions, rounds, repeats, setup if torch is not None else None)
-  common["load_avg"] = [load_before, _load_average()]
+  common["load_avg"] = [load_before, load_average()]
   if torch is not None:
     torch.set_num_threads(default_threads)
     per_threads = {}
@@ -235,7 +235,7 @@ def _timing(per_axis: int, *, rounds: int, repeats: int) -> list[dict]:
   return records
 
 
-def _tradeoff_timing(per_axis: int, settings, *, rounds: int, repeats: int) -> dict:
+def tradeoff_timing(per_axis: int, settings, *, rounds: int, repeats: int) -> dict:
   """Seconds per candidate of the default visibility call per (buffer_size, splats, slivers)."""
   obj = voxelize(load_mesh(TIMING_OBJECT))
   intrinsics = pinhole_intrinsics(WIDTH, HEIGHT, fov_x_deg=FOV_DEG)
@@ -253,7 +253,7 @@ def _tradeoff_timing(per_axis: int, settings, *, rounds: int, repeats: int) -> d
   return {key: value / per_axis ** 3 for key, value in seconds.items()}
 
 
-def _scene_timing(view_set, settings, *, rounds: int, repeats: int) -> dict:
+def scene_timing(view_set, settings, *, rounds: int, repeats: int) -> dict:
   """Per (buffer_size, splats, per_object, slivers): (seconds per candidate, compile seconds)
   of the jitted default call on one scene with all its candidates (arrays closed over)."""
   functions, compile_s = {}, {}
@@ -344,7 +344,7 @@ def _object_set(names):
   return [_scene_views(name, object_scene(name)) for name in names]
 
 
-def _tabletop_set(count):
+def tabletop_set(count):
   from matisse_jax.sim.scene import TABLETOP_DEV_SPECS, tabletop_scene  # pylint: disable=import-outside-toplevel
   return [_scene_views(f"tabletop{seed}:" + "+".join(names), tabletop_scene(names, seed=seed))
           for names, seed in TABLETOP_DEV_SPECS[:count]]
@@ -575,7 +575,7 @@ def _f1_benchmark(args) -> list[dict]:
   start = time.perf_counter()
   builders = {
       "object": lambda: _object_set(names),
-      "tabletop": lambda: _tabletop_set(2 if quick else 12),
+      "tabletop": lambda: tabletop_set(2 if quick else 12),
       "room": lambda: _room_set(1 if quick else 4, room_stride),
       "robot": lambda: _robot_set(1 if quick else 2, max(room_stride, 4 if quick else 2)),
       "primitives": lambda: _primitive_set(20 if quick else 48),
@@ -668,7 +668,7 @@ def _f1_benchmark(args) -> list[dict]:
 
   # Trade-off: F1 on the object and tabletop sets against time (mustard, N = 512).
   start = time.perf_counter()
-  times = _tradeoff_timing(8, TRADE_OFF, rounds=2 if quick else 3, repeats=3 if quick else 10)
+  times = tradeoff_timing(8, TRADE_OFF, rounds=2 if quick else 3, repeats=3 if quick else 10)
   print(f"(trade-off timing took {time.perf_counter() - start:.0f} s)")
   for buffer_size, splats, slivers in TRADE_OFF:
     extra = {}
@@ -685,7 +685,7 @@ def _f1_benchmark(args) -> list[dict]:
 
   # Trade-off on the tabletops: F1 and regret against us per tabletop candidate (jitted).
   start = time.perf_counter()
-  table_times = _scene_timing(sets["tabletop"][0], SCENE_TRADE_OFF, rounds=2 if quick else 3,
+  table_times = scene_timing(sets["tabletop"][0], SCENE_TRADE_OFF, rounds=2 if quick else 3,
                               repeats=3 if quick else 5)
   print(f"(tabletop timing took {time.perf_counter() - start:.0f} s)")
   for buffer_size, splats, per_object, slivers in SCENE_TRADE_OFF:
@@ -705,7 +705,7 @@ def _f1_benchmark(args) -> list[dict]:
         compile_s=round(compile_s, 2), f1_mean=round(summary["mean"], 4),
         f1_min=round(summary["min"], 4), regret_mean=round(regret["mean"], 4),
         regret_worst=round(regret["worst"], 4), within_1pct=round(regret["within_1pct"], 3),
-        load_avg=_load_average()))
+        load_avg=load_average()))
 
   print("\nF1 against the exact rendering (per view; views where both are empty left out)")
   print(f"{'set':<11}{'mean':>8}{'min':>8}{'p5':>8}{'p50':>8}{'pooled':>8}{'views':>7}"

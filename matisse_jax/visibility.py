@@ -46,6 +46,16 @@ docs/benchmarks.md).
 With one-pixel cells this is the exact rendering. With coarser cells it is
 the exact rendering at the cell centres, so the only error left is the
 sampling: a token that shows less than a cell of itself can be missed.
+
+The sliver pass (``slivers=True``, off by default) finds most of those: each
+token face that looks at the camera casts the pixel ray nearest its centre's
+projection, exactly against the token's cube; the ray is hidden when it
+enters, nearer, the cube of a token that holds one of the four cells of the
+buffer around it, a static box, or another object's nearest entry at the
+ray. The cells' owners are taken without the static boxes, so a box only
+ever hides. It can err where the token in front at the ray holds none of
+those four cells (a front token that is itself a sliver); it costs about
+3.5x the default per candidate (docs/benchmarks.md).
 ``benchmarks/scoring.py`` measures F1 against the exact rendering on the
 development sets (docs/benchmarks.md); a finer buffer (``splats``,
 ``buffer_size``) converges to it.
