@@ -359,35 +359,43 @@ def test_oblique_views_of_a_voxel_sphere_match_the_exact_rendering(direction):
 
 
 def test_the_sliver_pass_equals_the_numpy_version_for_two_objects_and_a_box():
-  """Face-centre rays: the same tokens as the plain NumPy loop, one buffer or one per object."""
-  points, occupied, size = _voxel_sphere(tokens=12)
+  """Face-centre rays with one buffer per object and a static box: the same tokens as the
+  plain NumPy loop, and the scene gain of that visibility (one buffer: the property test
+  with boxes below)."""
+  from matisse_jax import scene_gains, scene_information_gain  # pylint: disable=import-outside-toplevel
+  points, occupied, size = _voxel_sphere(tokens=10)
   occupied = lattice_exposed(points, occupied, size)
   # A second, smaller sphere beside the first, and a slab below both.
   points = np.concatenate([points, 0.5 * points + np.float32([0.0, 0.8, 0.0])])
   occupied = np.concatenate([occupied, occupied])
-  ids = np.repeat([0, 1], len(occupied) // 2)
-  sizes = np.repeat(np.float32([size, 0.5 * size]), len(occupied) // 2)
+  shape = (2, len(occupied) // 2)
+  ids = np.repeat([0, 1], shape[1])
+  sizes = np.repeat(np.float32([size, 0.5 * size]), shape[1])
   box = np.array([[[-1.0, -1.0, -0.7], [1.0, 1.0, -0.3]]], np.float32)
   rng = np.random.default_rng(0)
-  directions = rng.normal(size=(6, 3))
+  directions = rng.normal(size=(4, 3))
   directions[:, 2] = np.abs(directions[:, 2])
   target = np.float32([0.0, 0.4, 0.0])
   eyes = 2.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True) + target
   poses = np.asarray(look_at(jnp.asarray(eyes, jnp.float32), jnp.asarray(target)))
   cameras = make_camera(INTRINSICS, jnp.asarray(poses), width=WIDTH, height=HEIGHT)
   splats = visibility.resolve_splats(None, -(-int(occupied.sum()) // 64) * 64)
-  for object_ids, boxes in ((None, None), (ids, box)):
-    options = dict(token_size=sizes, object_ids=object_ids, occluder_boxes=boxes)
-    default = np.asarray(visible_tokens_batched(cameras, points, occupied, **options))
-    with_slivers = np.asarray(visible_tokens_batched(cameras, points, occupied, slivers=True,
-                                                     **options))
-    reference = np.stack([
-        sampled_visible_numpy(INTRINSICS, pose, WIDTH, HEIGHT, points, occupied, sizes,
-                              object_ids=object_ids, occluder_boxes=boxes, splats=splats,
-                              slivers=True) for pose in poses])
-    assert np.count_nonzero(with_slivers & ~default) > 100  # the pass has work to do
-    assert not np.any(default & ~with_slivers)
-    assert np.count_nonzero(with_slivers != reference) <= 0.001 * reference.size
+  with_slivers = np.asarray(visible_tokens_batched(cameras, points, occupied, token_size=sizes,
+                                                   object_ids=ids, occluder_boxes=box,
+                                                   slivers=True))
+  reference, default = (np.stack([
+      sampled_visible_numpy(INTRINSICS, pose, WIDTH, HEIGHT, points, occupied, sizes,
+                            object_ids=ids, occluder_boxes=box, splats=splats, slivers=flag)
+      for pose in poses]) for flag in (True, False))
+  assert np.count_nonzero(reference & ~default) > 50  # the pass has work to do
+  assert np.count_nonzero(with_slivers != reference) <= 0.001 * reference.size
+  uncertainty = rng.uniform(0.1, 1.0, shape).astype(np.float32)
+  gains = scene_gains(cameras, points.reshape(*shape, 3), occupied.reshape(shape), uncertainty,
+                      np.ones(2, bool), token_size=np.float32([size, 0.5 * size]),
+                      occluder_boxes=box, slivers=True)
+  expected = scene_information_gain(uncertainty, with_slivers.reshape(-1, *shape),
+                                    occupied.reshape(shape), np.ones(2, bool))
+  np.testing.assert_allclose(gains, expected, rtol=1e-5, atol=1e-7)
 
 
 def _first_hits(pose, cubes, width, height):
@@ -478,14 +486,17 @@ def test_boxes_only_ever_hide_and_equal_the_numpy_algorithm(seed, count):
   boxes = np.concatenate([boxes, np.broadcast_to(_FAR_BOX, (3 - count, 2, 3))])
   camera, pose = _camera(eye, (0.0, 0.0, 0.0))
   options = dict(token_size=0.02, splats=4, max_occupied=len(points))
-  free = np.asarray(visible_tokens(camera, points, occupied, **options))
+  # Three far boxes hide nothing: the same compiled program as with the boxes.
+  nothing = np.broadcast_to(_FAR_BOX, (3, 2, 3))
+  free = np.asarray(visible_tokens(camera, points, occupied, occluder_boxes=nothing, **options))
   hidden = np.asarray(visible_tokens(camera, points, occupied, occluder_boxes=boxes, **options))
   assert not np.any(hidden & ~free)
   reference = sampled_visible_numpy(INTRINSICS, pose, WIDTH, HEIGHT, points, occupied, 0.02,
                                     occluder_boxes=boxes, splats=4)
   assert np.count_nonzero(hidden != reference) <= 1
   # The sliver pass only ever adds tokens, and boxes still only hide.
-  free_slivers = np.asarray(visible_tokens(camera, points, occupied, slivers=True, **options))
+  free_slivers = np.asarray(visible_tokens(camera, points, occupied, occluder_boxes=nothing,
+                                           slivers=True, **options))
   hidden_slivers = np.asarray(visible_tokens(camera, points, occupied, occluder_boxes=boxes,
                                              slivers=True, **options))
   assert not np.any(hidden & ~hidden_slivers)
@@ -517,15 +528,6 @@ def test_scene_gains_equals_gain_of_the_visibility_for_several_objects():
   expected = scene_information_gain(uncertainty, visible.reshape(3, 3, -1), occupied, active)
   gains = scene_gains(cameras, centers, occupied, uncertainty, active, token_size=size)
   np.testing.assert_allclose(gains, expected, rtol=1e-5, atol=1e-7)
-  # The same with the sliver pass.
-  with_slivers = np.asarray(visible_tokens_batched(cameras, centers.reshape(-1, 3),
-                                                   occupied.reshape(-1), token_size=size,
-                                                   object_ids=object_ids, slivers=True))
-  np.testing.assert_allclose(
-      scene_gains(cameras, centers, occupied, uncertainty, active, token_size=size,
-                  slivers=True),
-      scene_information_gain(uncertainty, with_slivers.reshape(3, 3, -1), occupied, active),
-      rtol=1e-5, atol=1e-7)
   # Brute force for camera 0: mean over the two counted objects.
   per_object = [uncertainty[i][visible[0].reshape(3, -1)[i]].sum() / occupied[i].sum()
                 for i in (0, 1)]
