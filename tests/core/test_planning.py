@@ -270,3 +270,18 @@ def test_the_random_walk_draws_among_the_allowed_candidates_nearest_the_last_vie
   assert near[int(choice.view)]
   with pytest.raises(ValueError, match="key is required"):
     mj.run_episode(arrays, config, initial_view=int(valid[0]), planner="random-walk")
+
+
+def test_the_planner_takes_the_sliver_pass_through_its_visibility_options():
+  """``visibility={"slivers": True}`` reaches Matisse's gain: it only adds visible tokens."""
+  arrays, config = _arrays(), _config()
+  state = mj.init_state(arrays, memory_depth=config.memory_depth, budget=BUDGET)
+  first = _first(arrays)
+  state = mj.observe(state, first, arrays.evidence[first],
+                     mj.carve(state.occupancy, arrays.free_bits[first]),
+                     pose=arrays.positions[first], tau_occ=0.0)
+  default = mj.select_view(state, arrays, config, planner="matisse-g")
+  with_slivers = mj.select_view(state, arrays, config, planner="matisse-g",
+                                visibility={"slivers": True})
+  assert np.all(np.asarray(with_slivers.gains) >= np.asarray(default.gains) - 1e-7)
+  assert np.any(np.asarray(with_slivers.gains) > np.asarray(default.gains) + 1e-4)
