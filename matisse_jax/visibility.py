@@ -55,7 +55,8 @@ buffer around it, a static box, or another object's nearest entry at the
 ray. The cells' owners are taken without the static boxes, so a box only
 ever hides. It can err where the token in front at the ray holds none of
 those four cells (a front token that is itself a sliver); it costs about
-3.5x the default per candidate (docs/benchmarks.md).
+4x the default per candidate on one object (docs/benchmarks.md).
+
 ``benchmarks/scoring.py`` measures F1 against the exact rendering on the
 development sets (docs/benchmarks.md); a finer buffer (``splats``,
 ``buffer_size``) converges to it.
@@ -886,7 +887,7 @@ def visible_tokens_batched(cameras: Camera, points: ArrayLike, occupied: ArrayLi
       tokens, up to 8 for few).
     slivers: static; also cast one pixel ray near the centre of every token
       face that looks at the camera, so that a face seen as a strip thinner
-      than a cell is found (``_face_visibility``; about 3.5x the time, see
+      than a cell is found (``_face_visibility``; about 4x the time, see
       docs/benchmarks.md). Default ``False``.
     footprint_scale: deprecated, ignored.
     return_overflow: static; also return ``overflow``, [] bool, True when more
