@@ -80,6 +80,10 @@ def _add_evaluate(commands) -> None:
   evaluate.add_argument("--split", choices=evaluation.SPLITS, default="dev",
                         help="without --mesh: the development scenes (default) or the test "
                              "scenes of the setting (docs/settings.md; object, tabletop, room)")
+  evaluate.add_argument("--initial-views", choices=evaluation.INITIAL_VIEW_RULES, default="uniform",
+                        help="how each seed draws the first view: among all valid candidates "
+                             "(default) or among those that see every object (object, "
+                             "tabletop, room)")
   evaluate.add_argument("--planners", default="all", help="comma-separated planners, or all")
   evaluate.add_argument("--seeds", default="0", help="comma-separated seeds (initial view, "
                                                      "random draws)")
@@ -196,6 +200,8 @@ def _run_evaluate(args) -> int:
   if args.setting == robot.SETTING:
     if args.split != "dev":
       raise ValueError("--split test has no robot layouts (docs/settings.md)")
+    if args.initial_views != "uniform":
+      raise ValueError("--initial-views applies to the object, tabletop and room settings")
     return robot.run(args)
   args.budget = 5 if args.budget is None else args.budget
   planners = evaluation.parse_planners(args.planners)
@@ -220,17 +226,21 @@ def _run_evaluate(args) -> int:
     generator = learned.load_trained_generator(args.weights)
     batch = bridges_default_batch() if args.batch is None else args.batch
     journal = Journal(Path(str(args.json) + ".journal"), learned.evaluation_fingerprint(
-        specs, planners, seeds, generator, args.budget, overrides, batch), resume=args.resume)
+        specs, planners, seeds, generator, args.budget, overrides, batch,
+        initial_views=args.initial_views), resume=args.resume)
     journal.start()
     payload = learned.evaluate(specs, planners, seeds, generator=generator,
                                budget=args.budget, overrides=overrides,
-                               progress=not args.no_progress, batch=batch, journal=journal)
+                               progress=not args.no_progress, batch=batch, journal=journal,
+                               initial_views=args.initial_views)
   else:
     payload = evaluation.evaluate(specs, planners, seeds, budget=args.budget,
-                                  overrides=overrides, progress=not args.no_progress)
+                                  overrides=overrides, progress=not args.no_progress,
+                                  initial_views=args.initial_views)
   tau_occ = overrides.get("tau_occ", evaluation.DEFAULT_TAU_OCC)
-  payload = dict(setting=args.setting, split=args.split, planners=planners, seeds=seeds,
-                 budget=args.budget, tau_occ=tau_occ, config=overrides, **payload)
+  payload = dict(setting=args.setting, split=args.split, initial_views=args.initial_views,
+                 planners=planners, seeds=seeds, budget=args.budget, tau_occ=tau_occ,
+                 config=overrides, **payload)
   path = evaluation.write_json(args.json, payload)
   if args.generator == "trained":
     journal.finish()

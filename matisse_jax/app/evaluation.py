@@ -54,6 +54,7 @@ from matisse_jax.sim.scene import Scene
 from matisse_jax.sim.scene import object_scene
 from matisse_jax.sim.scene import room_scene
 from matisse_jax.sim.scene import tabletop_scene
+from matisse_jax.sim.sweep import INITIAL_VIEW_RULES  # pylint: disable=unused-import
 from matisse_jax.sim.sweep import initial_view
 from matisse_jax.sim.voxelize import load_mesh
 
@@ -114,7 +115,8 @@ def _timed_call(fn, *args) -> tuple[object, float, float]:
 
 def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
                 config: PlannerConfig | None = None, scene: Scene | None = None,
-                max_points: int = DEFAULT_MAX_POINTS) -> list[dict]:
+                max_points: int = DEFAULT_MAX_POINTS,
+                initial_views: str = "uniform") -> list[dict]:
   """Runs one planner on one scene for every seed (one compiled, vmapped call).
 
   Args:
@@ -126,6 +128,7 @@ def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
     scene: the :class:`~matisse_jax.sim.Scene` of ``arrays``, needed by
       ``"matisse-g+refine"`` (it renders the refined poses live).
     max_points: reconstruction points per object for the metrics.
+    initial_views: the rule of :func:`~matisse_jax.sim.sweep.initial_view`.
 
   Returns:
     One dict per seed: ``planner``, ``seed``, ``views`` (candidate indices,
@@ -143,8 +146,8 @@ def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
   if planner == REFINED_PLANNER:
     if scene is None:
       raise ValueError(f"planner {REFINED_PLANNER!r} needs the scene (it renders live)")
-    return [_refined_run(scene, arrays, config, seed) for seed in seeds]
-  starts = jnp.asarray([initial_view(arrays, s) for s in seeds], jnp.int32)
+    return [_refined_run(scene, arrays, config, seed, initial_views) for seed in seeds]
+  starts = jnp.asarray([initial_view(arrays, s, rule=initial_views) for s in seeds], jnp.int32)
   keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
   fn = batched_episode(planner)
   result, compile_s, steady = _timed_call(fn, arrays, config, starts, keys)
@@ -164,12 +167,13 @@ def run_planner(arrays: SceneArrays, planner: str, seeds: Sequence[int], *,
   return runs
 
 
-def _refined_run(scene, arrays, config, seed) -> dict:
+def _refined_run(scene, arrays, config, seed, initial_views="uniform") -> dict:
   """One ``matisse-g+refine`` episode as a run record."""
   from matisse_jax.sim import live  # pylint: disable=import-outside-toplevel
 
   start = time.perf_counter()
-  episode = live.run_refined_episode(scene, arrays, config, initial_view=initial_view(arrays, seed))
+  episode = live.run_refined_episode(scene, arrays, config,
+                                     initial_view=initial_view(arrays, seed, rule=initial_views))
   total = time.perf_counter() - start
   count = int(episode.num_views)
   final = {name: float(np.mean(getattr(episode.metrics, name))) for name in METRIC_NAMES}
@@ -364,7 +368,7 @@ def config_overrides(*, tau_occ: float | None = None, alpha: float | None = None
 
 def evaluate(specs: Sequence[SceneSpec], planners: Sequence[str], seeds: Sequence[int], *,
              budget: int = 5, overrides: dict | None = None, progress: bool = True,
-             max_points: int = DEFAULT_MAX_POINTS) -> dict:
+             max_points: int = DEFAULT_MAX_POINTS, initial_views: str = "uniform") -> dict:
   """Runs every planner on every scene for every seed.
 
   Args:
@@ -376,6 +380,7 @@ def evaluate(specs: Sequence[SceneSpec], planners: Sequence[str], seeds: Sequenc
       :func:`config_overrides` (``tau_occ = 0`` turns termination off).
     progress: show a progress bar on stderr.
     max_points: reconstruction points per object for the metrics.
+    initial_views: the rule of :func:`~matisse_jax.sim.sweep.initial_view`.
 
   Returns:
     ``{"generator", "runs", "summary"}``: ``runs`` as from
@@ -396,7 +401,7 @@ def evaluate(specs: Sequence[SceneSpec], planners: Sequence[str], seeds: Sequenc
       for planner in planners:
         bar.set_description(f"{spec.label}: {planner}")
         for run in run_planner(arrays, planner, seeds, config=config, scene=scene,
-                               max_points=max_points):
+                               max_points=max_points, initial_views=initial_views):
           runs.append(dict(scene=spec.label, setting=scene.setting, **run))
         bar.update(1)
   return dict(generator=STAND_IN, runs=runs, summary=summarize(runs))

@@ -308,7 +308,8 @@ def _record(planner: str, seed: int, record, per_view: dict, compile_s: float) -
 
 
 def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, planner: str,
-                seed: int, max_points: int = DEFAULT_MAX_POINTS, return_result: bool = False):
+                seed: int, max_points: int = DEFAULT_MAX_POINTS, return_result: bool = False,
+                initial_views: str = "uniform"):
   """One episode of ``planner`` with the generator in the loop (:func:`plan_scene`), as a run.
 
   Args:
@@ -321,6 +322,8 @@ def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, plann
     planner: a name of :data:`~matisse_jax.PLANNERS`.
     seed: picks the initial view (like the stand-in's runs) and the key.
     max_points: reconstruction points per object for the metrics.
+    return_result: also return :func:`plan_scene`'s result.
+    initial_views: the rule of :func:`~matisse_jax.sim.sweep.initial_view`.
 
   Returns:
     ``planner``, ``seed``, ``views``, ``metrics`` (final object means),
@@ -331,7 +334,8 @@ def run_episode(scene: Scene, arrays, generator, config: PlannerConfig, *, plann
   """
   _checks.check_choice("planner", planner, tuple(PLANNERS))
   result = plan_scene(scene, arrays, generator, config, planner=planner,
-                      first=initial_view(arrays, seed), key=jax.random.PRNGKey(seed))
+                      first=initial_view(arrays, seed, rule=initial_views),
+                      key=jax.random.PRNGKey(seed))
   rows = [view_metrics(arrays, occupancy, result["views"][:t + 1], max_points=max_points)
           for t, occupancy in enumerate(result["occupancy"])]
   per_view = {name: [row[name] for row in rows] for name in METRIC_NAMES}
@@ -365,19 +369,25 @@ def generator_fields(scene: Scene, generator, views: Sequence[int], *, alpha: fl
   return evidence, uncertainty, token_occupancy, occupancy
 
 
-def evaluation_fingerprint(specs, planners, seeds, generator, budget, overrides, batch) -> dict:
-  """The arguments a resumed evaluation must share with the journal's run."""
+def evaluation_fingerprint(specs, planners, seeds, generator, budget, overrides, batch,
+                           initial_views: str = "uniform") -> dict:
+  """The arguments a resumed evaluation must share with the journal's run.
+
+  ``initial_views`` enters only when it is not the default (journals written
+  before it existed stay resumable).
+  """
   manifest = getattr(generator, "manifest", {}) or {}
+  rule = {} if initial_views == "uniform" else dict(initial_views=initial_views)
   return dict(scenes=[spec.label for spec in specs], planners=list(planners),
               seeds=[int(s) for s in seeds], budget=int(budget), config=dict(overrides or {}),
               batch=int(batch), generator=manifest.get("name", type(generator).__name__),
-              weights=manifest.get("checksum"))
+              weights=manifest.get("checksum"), **rule)
 
 
 def evaluate(specs: Sequence, planners: Sequence[str], seeds: Sequence[int], *, generator,
              budget: int = 5, overrides: dict | None = None, progress: bool = True,
              max_points: int = DEFAULT_MAX_POINTS, batch: int | None = None,
-             journal=None) -> dict:
+             journal=None, initial_views: str = "uniform") -> dict:
   """:func:`matisse_jax.app.evaluation.evaluate` with a torch generator in the loop.
 
   Every planner's episodes (scenes x seeds, in that order) are played in
@@ -385,7 +395,8 @@ def evaluate(specs: Sequence, planners: Sequence[str], seeds: Sequence[int], *, 
   cache of view encodings. With a :class:`~matisse_jax.app.journal.Journal`
   each finished chunk is recorded, and chunks it already holds are not
   played again (a resumed run). Runs are listed scene by scene, then
-  planner, then seed, as the stand-in's.
+  planner, then seed, as the stand-in's. ``initial_views``: the rule of
+  :func:`~matisse_jax.sim.sweep.initial_view`.
   """
   import bridges  # pylint: disable=import-outside-toplevel
   from tqdm import tqdm  # pylint: disable=import-outside-toplevel
@@ -417,7 +428,8 @@ def evaluate(specs: Sequence, planners: Sequence[str], seeds: Sequence[int], *, 
         rows = None if journal is None else journal.get(chunk)
         if rows is None:
           episodes = [bridges.Episode(
-              scene=s, first=initial_view(arrays[s], seed), key=jax.random.PRNGKey(seed),
+              scene=s, first=initial_view(arrays[s], seed, rule=initial_views),
+              key=jax.random.PRNGKey(seed),
               config=s, label=f"scene {specs[s].label}, planner {planner}, seed {seed}")
                       for s, seed in part]
           records, timings = play(scenes, arrays, generator, configs, episodes,

@@ -146,6 +146,10 @@ def evaluation_table(payload: dict, *, reference: str = REFERENCE_PLANNER) -> st
   tau = payload.get("tau_occ")
   protocol = ("fixed budget, termination off" if tau == 0 else
               f"termination at tau_occ = {tau:g}" if tau is not None else "termination")
+  if payload.get("split", "dev") != "dev":
+    protocol += f", {payload['split']} split"
+  if payload.get("initial_views", "uniform") != "uniform":
+    protocol += f", initial views: {payload['initial_views']}"
   lines = [
       f"*{payload.get('setting', '?')}: {scenes} scenes x {seeds} seeds, budget "
       f"{payload.get('budget', '?')}, {protocol}; generator: {payload['generator']}. "

@@ -90,7 +90,12 @@ BATCH_AXIS = "batch"
 _METRIC_NAMES = ("chamfer_mm", "iou", "coverage")
 
 
-def initial_view(arrays: SceneArrays, seed: int) -> int:
+INITIAL_VIEW_RULES = ("uniform", "sees-every-object")
+"""How :func:`initial_view` draws: among all valid candidates, or among those that see
+every object."""
+
+
+def initial_view(arrays: SceneArrays, seed: int, *, rule: str = "uniform") -> int:
   """The initial view of seed ``seed``: a seeded uniform draw among the valid candidates.
 
   ``valid[np.random.default_rng(seed).integers(len(valid))]`` with ``valid``
@@ -100,15 +105,27 @@ def initial_view(arrays: SceneArrays, seed: int) -> int:
   Args:
     arrays: one unbatched :class:`~matisse_jax.sim.SceneArrays`.
     seed: a non-negative int.
+    rule: ``"uniform"`` (default, above) or ``"sees-every-object"``: the same
+      draw among the valid candidates that observe a true surface sample of
+      every real object (``arrays.observed``), so that no episode starts
+      blind; where no candidate sees them all, among those that see the most
+      objects.
 
   Returns:
     A candidate index (Python int).
   """
   if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
     raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+  _checks.check_choice("rule", rule, INITIAL_VIEW_RULES)
   valid = np.flatnonzero(np.asarray(arrays.valid))
   if valid.size == 0:
     raise ValueError("arrays has no valid candidate")
+  if rule == "sees-every-object":
+    seen = np.asarray(arrays.observed)[valid].any(axis=-1)  # [V, O]
+    if arrays.object_mask is not None:
+      seen = seen[:, np.asarray(arrays.object_mask)]
+    count = seen.sum(axis=-1)
+    valid = valid[count == count.max()]
   return int(valid[np.random.default_rng(seed).integers(len(valid))])
 
 

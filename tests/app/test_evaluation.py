@@ -43,6 +43,40 @@ def test_initial_views_spread_over_the_valid_candidates():
   assert views == set(np.flatnonzero(np.asarray(arrays.valid)).tolist())
 
 
+def test_initial_views_that_see_every_object_never_start_blind():
+  """``rule="sees-every-object"``: the seeded draw among the candidates that see every real
+  object, else among those that see the most; the default rule is unchanged."""
+  import dataclasses  # pylint: disable=import-outside-toplevel
+  from matisse_jax.sim.sweep import initial_view  # pylint: disable=import-outside-toplevel
+  arrays = tabletop_case()[1]
+  valid = np.flatnonzero(np.asarray(arrays.valid))
+  observed = np.zeros(arrays.observed.shape, bool)  # [N, O, S]
+  both, one = valid[:3], valid[3:6]
+  observed[both, :, 0] = True
+  observed[one, 0, 0] = True
+  seeing = dataclasses.replace(arrays, observed=jnp.asarray(observed))
+  views = {initial_view(seeing, seed, rule="sees-every-object") for seed in range(60)}
+  assert views == set(both.tolist())
+  # None sees every object: those that see the most (one object) are drawn.
+  observed[both, 1:] = False
+  seeing = dataclasses.replace(arrays, observed=jnp.asarray(observed))
+  views = {initial_view(seeing, seed, rule="sees-every-object") for seed in range(60)}
+  assert views == set(both.tolist()) | set(one.tolist())
+  # A padded object (object_mask False) does not count: only the views of object 0 do.
+  observed[:] = False
+  observed[one, 0, 0] = True
+  observed[both, 1, 0] = True
+  mask = np.arange(arrays.observed.shape[1]) == 0
+  padded = dataclasses.replace(arrays, observed=jnp.asarray(observed),
+                               object_mask=jnp.asarray(mask))
+  assert {initial_view(padded, seed, rule="sees-every-object") for seed in range(60)} == set(
+      one.tolist())
+  assert [initial_view(arrays, seed) for seed in range(5)] == [
+      initial_view(arrays, seed, rule="uniform") for seed in range(5)]
+  with pytest.raises(ValueError, match="rule"):
+    initial_view(arrays, 0, rule="trajectory")
+
+
 def test_metrics_per_view_equal_a_carving_replay():
   arrays = _arrays()
   valid = np.flatnonzero(np.asarray(arrays.valid))
@@ -155,9 +189,10 @@ def test_the_test_split_is_every_ycb_object_no_other_set_uses():
   with pytest.raises(ValueError, match="does not apply with --mesh"):
     evaluation.scene_specs("object", ["025_mug"], split="test")
   from matisse_jax.app import cli  # pylint: disable=import-outside-toplevel
-  with pytest.raises(SystemExit) as raised:
-    cli.main(["evaluate", "--setting", "robot", "--split", "test"])
-  assert raised.value.code == 2
+  for bad in (["--split", "test"], ["--initial-views", "sees-every-object"]):
+    with pytest.raises(SystemExit) as raised:
+      cli.main(["evaluate", "--setting", "robot", *bad])
+    assert raised.value.code == 2
   with pytest.raises(ValueError, match="no_such"):
     evaluation.scene_specs("object", ["no_such_mesh"])
   with pytest.raises(ValueError, match="setting"):

@@ -24,7 +24,7 @@ def _runs(values: dict, scenes=("a", "b"), seeds=(0, 1)):
   return runs
 
 
-def _payload(runs, tau_occ=0.1):
+def _payload(runs, tau_occ=0.1, **extra):
   summary = {}
   for run in runs:
     row = summary.setdefault(run["planner"], dict(chamfer_mm=[], iou=[], coverage=[],
@@ -36,7 +36,7 @@ def _payload(runs, tau_occ=0.1):
   summary = {p: {k: (float(np.mean(v)) if isinstance(v, list) else v) for k, v in row.items()}
              for p, row in summary.items()}
   return dict(setting="object", budget=5, tau_occ=tau_occ, generator="test generator",
-              runs=runs, summary=summary)
+              runs=runs, summary=summary, **extra)
 
 
 def _bootstrap_loop(difference, resamples, seed):
@@ -124,6 +124,10 @@ def test_the_table_marks_intervals_that_exclude_zero():
   noisy_row = next(line for line in table.splitlines() if line.startswith("| no-ig "))
   assert "**+1.00 [+1.00, +1.00]**" in random_row
   assert "**" not in noisy_row.split("|")[6]  # the interval of a zero-mean noise holds 0
+  assert "split" not in table and "initial views" not in table  # the defaults go unsaid
+  other = report.evaluation_table(_payload(runs, tau_occ=0.0, split="test",
+                                           initial_views="sees-every-object"))
+  assert "test split, initial views: sees-every-object" in other
 
 
 def test_regenerate_rewrites_only_the_blocks_and_check_writes_nothing(tmp_path, capsys):
