@@ -528,7 +528,7 @@ class Planner(NamedTuple):
     explore: whether the score multiplies the gain by the exploration
       factor ``w(c; S)`` (the receding-horizon search always does).
     search: ``"greedy"`` (best score), ``"receding-horizon"`` (the first view
-      of the best discounted branch, :func:`~matisse_jax.receding_horizon`)
+      of the best discounted branch, :func:`~matisse_jax.receding_horizon`),
       ``"random"`` (uniform over the allowed candidates; needs a key) or
       ``"random-walk"`` (uniform over the :data:`RANDOM_WALK_NEIGHBOURS`
       allowed candidates whose centres lie nearest the last view's; the first
