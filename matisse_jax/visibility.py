@@ -183,6 +183,34 @@ def _round_up_to_ladder(x):
   return jax.lax.bitcast_convert_type(bits, jnp.float32)
 
 
+def _ray_interval(direction, low, high):
+  """Inverse-depth interval ``(entry, leave)`` of rays ``direction`` [...] in boxes.
+
+  ``low``, ``high``: per axis, the box's planes minus the camera centre's
+  coordinate (broadcasting against ``direction``). The ray meets the box in
+  front of the camera when ``leave <= entry``; larger ``entry`` is nearer.
+  """
+  entry = jnp.full(jnp.shape(direction[0]), jnp.inf)
+  leave = jnp.zeros(jnp.shape(direction[0]))
+  for a in range(3):
+    entry, leave = _narrow(entry, leave, direction[a], _slab_coefficients(low[a], high[a]))
+  return entry, leave
+
+
+def _buffer_cells(u, v, origin_u, origin_v, cell, usable, *, buffer_size: int, num_cells: int):
+  """[..., G] int32 the cell of each of G buffers that holds pixel position (u, v) [...].
+
+  ``origin_u``, ``origin_v``, ``cell``: [G] each buffer's first corner and
+  cell edge; ``usable``: [..., G] bool. ``num_cells`` (always empty) where a
+  buffer does not reach the position or ``usable`` is False.
+  """
+  col = jnp.floor((u[..., None] - origin_u) / cell)
+  row = jnp.floor((v[..., None] - origin_v) / cell)
+  inside = usable & (col >= 0) & (col < buffer_size) & (row >= 0) & (row < buffer_size)
+  first = jnp.arange(cell.shape[0], dtype=jnp.float32) * (buffer_size * buffer_size)
+  return jnp.where(inside, first + row * buffer_size + col, num_cells).astype(jnp.int32)
+
+
 def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent: jax.Array,
                 boxes: jax.Array | None = None, group: jax.Array | None = None, *,
                 buffer_size: int, splats: int, num_groups: int = 1) -> RaySamples:
@@ -304,20 +332,15 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
   sample_row = column(row_first) + j_row
   direction = [column(corner[a] + step_u[a] * col_first + step_v[a] * row_first)
                + column(step_u[a]) * j_col + column(step_v[a]) * j_row for a in range(3)]
-  entry = jnp.full(sample_col.shape, jnp.inf)
-  leave = jnp.zeros(sample_col.shape)
-  for a in range(3):
-    coefficients = _slab_coefficients(offset[a] - half[a], offset[a] + half[a])
-    entry, leave = _narrow(entry, leave, direction[a], tuple(map(column, coefficients)))
+  entry, leave = _ray_interval(direction, [column(offset[a] - half[a]) for a in range(3)],
+                               [column(offset[a] + half[a]) for a in range(3)])
   hit = (j_col < column(col_count)) & (j_row < column(row_count)) & (leave <= entry)
   cube_hit = hit
   if boxes is not None:
     for b in range(boxes.shape[0]):
-      box_entry = jnp.full(sample_col.shape, jnp.inf)
-      box_leave = jnp.zeros(sample_col.shape)
-      for a in range(3):
-        coefficients = _slab_coefficients(boxes[b, 0, a] - pose[a, 3], boxes[b, 1, a] - pose[a, 3])
-        box_entry, box_leave = _narrow(box_entry, box_leave, direction[a], coefficients)
+      box_entry, box_leave = _ray_interval(
+          direction, [boxes[b, 0, a] - pose[a, 3] for a in range(3)],
+          [boxes[b, 1, a] - pose[a, 3] for a in range(3)])
       # The ray meets the box (in front of the camera) before the token.
       hit = hit & ~((box_leave <= box_entry) & (box_entry > entry))
   cells_per_buffer = buffer_size * buffer_size
@@ -337,12 +360,8 @@ def ray_samples(camera: Camera, points: jax.Array, valid: jax.Array, half_extent
     # objects' nearest entries (at their own cells' centres) may hide it.
     u = column(own_u) + (sample_col + 0.5) * column(own_cell)
     v = column(own_v) + (sample_row + 0.5) * column(own_cell)
-    col = jnp.floor((u[..., None] - origin_u) / cell)  # [M, S*S, G]
-    row = jnp.floor((v[..., None] - origin_v) / cell)
-    inside = (in_use & (col >= 0) & (col < buffer_size) & (row >= 0) & (row < buffer_size)
-              & hit[..., None])
-    groups = jnp.arange(num_groups, dtype=jnp.float32) * cells_per_buffer
-    lookup = jnp.where(inside, groups + row * buffer_size + col, num_cells).astype(jnp.int32)
+    lookup = _buffer_cells(u, v, origin_u, origin_v, cell, in_use & hit[..., None],
+                           buffer_size=buffer_size, num_cells=num_cells)  # [M, S*S, G]
     # Its own buffer: exactly the sample's cell.
     lookup = jnp.where(group[:, None, None] == jnp.arange(num_groups), cell_index[..., None],
                        lookup)
@@ -454,20 +473,6 @@ def _depth_test(num_cells: int, grouped: bool, owners: bool = False):
   return depth_test
 
 
-def _ray_interval(direction, low, high):
-  """Inverse-depth interval ``(entry, leave)`` of rays ``direction`` [...] in boxes.
-
-  ``low``, ``high``: per axis, the box's planes minus the camera centre's
-  coordinate (broadcasting against ``direction``). The ray meets the box in
-  front of the camera when ``leave <= entry``; larger ``entry`` is nearer.
-  """
-  entry = jnp.full(jnp.shape(direction[0]), jnp.inf)
-  leave = jnp.zeros(jnp.shape(direction[0]))
-  for a in range(3):
-    entry, leave = _narrow(entry, leave, direction[a], _slab_coefficients(low[a], high[a]))
-  return entry, leave
-
-
 def _face_visibility(camera: Camera, points, valid, half_extent, boxes, group,
                      samples: RaySamples, buffer, owner, *, buffer_size: int,
                      num_groups: int) -> jax.Array:
@@ -542,13 +547,9 @@ def _face_visibility(camera: Camera, points, valid, half_extent, boxes, group,
         hidden = hidden | ((box_leave <= box_entry) & (box_entry > entry))
     if num_groups > 1:
       # The other buffers' nearest entries at the ray (their cell centres).
-      other_col = jnp.floor((column(u) - samples.origin[:, 0]) / samples.cell_size)  # [M, G]
-      other_row = jnp.floor((column(v) - samples.origin[:, 1]) / samples.cell_size)
-      inside = (samples.in_use & (other_col >= 0) & (other_col < buffer_size)
-                & (other_row >= 0) & (other_row < buffer_size)
-                & (column(group) != jnp.arange(num_groups)))
-      other = jnp.where(inside, jnp.arange(num_groups) * cells_per_buffer
-                        + other_row * buffer_size + other_col, num_cells).astype(jnp.int32)
+      other = _buffer_cells(u, v, samples.origin[:, 0], samples.origin[:, 1], samples.cell_size,
+                            samples.in_use & (column(group) != jnp.arange(num_groups)),
+                            buffer_size=buffer_size, num_cells=num_cells)  # [M, G]
       hidden = hidden | jnp.any(column(entry) < buffer[other] * (1.0 - TIE_TOLERANCE), axis=-1)
     visible = visible | (seen & ~hidden)
   return visible
