@@ -38,21 +38,20 @@ def _run_example(monkeypatch, capsys, module, *args):
 # The scene sizes of the other tests (tests/_fixtures.py) for the commands that build an
 # object scene: what these tests check is the command and its outputs, not the scene size.
 SMALL_SCENE = dict(width=64, height=64, **GRID)
-SMALL_SAMPLES = OBJECT_SAMPLES
 _SMALL_SCENES = (
     "import functools; from matisse_jax import sim; "
     f"sim.object_scene = functools.partial(sim.object_scene, **{SMALL_SCENE!r}); "
-    f"sim.precompute = functools.partial(sim.precompute, num_samples={SMALL_SAMPLES}); ")
+    f"sim.precompute = functools.partial(sim.precompute, num_samples={OBJECT_SAMPLES}); ")
 
 
 @pytest.fixture
 def small_scenes(monkeypatch):
   """``sim.object_scene`` and ``sim.precompute`` (and evaluate's own names of them) at the
   small sizes, for this test: the fork is then the session's fork scene."""
-  from matisse_jax import sim  # noqa: PLC0415
+  from matisse_jax import sim  # pylint: disable=import-outside-toplevel
 
   scene = functools.partial(sim.object_scene, **SMALL_SCENE)
-  precompute_small = functools.partial(sim.precompute, num_samples=SMALL_SAMPLES)
+  precompute_small = functools.partial(sim.precompute, num_samples=OBJECT_SAMPLES)
   for module in (sim, evaluation):
     monkeypatch.setattr(module, "object_scene", scene)
     monkeypatch.setattr(module, "precompute", precompute_small)
@@ -209,13 +208,13 @@ def test_evaluate_and_keyframes_reject_bad_input_and_leave_no_file(tmp_path, cap
 def test_keyframes_writes_both_curves_and_a_plot(tmp_path, capsys, monkeypatch):
   """The command's JSON, plot and table; on the small scene sizes of the other tests (a 32^3
   grid, 8^3 tokens, 256 samples): what is checked is the command, not the scene size."""
-  from matisse_jax import sim  # noqa: PLC0415
-  from matisse_jax.sim import trajectory  # noqa: PLC0415
+  from matisse_jax import sim  # pylint: disable=import-outside-toplevel
+  from matisse_jax.sim import trajectory  # pylint: disable=import-outside-toplevel
 
   monkeypatch.setattr(trajectory, "trajectory_scene", functools.partial(
       trajectory.trajectory_scene, **GRID))
   monkeypatch.setattr(sim, "precompute", functools.partial(sim.precompute,
-                                                           num_samples=SMALL_SAMPLES))
+                                                           num_samples=OBJECT_SAMPLES))
   out = tmp_path / "kf.json"
   assert cli.main(["keyframes", "--mesh", "030_fork", "--frames", "96", "--budget", "6",
                    "--width", "64", "--height", "64", "--json", str(out)]) == 0
