@@ -186,7 +186,7 @@ def _observe(state, scenes, configs, scene_index, config_index, view, evidence, 
   return planning.observe_views(state, view, evidence, occupancy,
                                 pose=scene.positions[jnp.maximum(view, 0)],
                                 tau_occ=config.tau_occ, occluders=occluders,
-                                freezable=freezable)
+                                freezable=freezable, scene=scene)
 
 
 def _select(state, scenes, configs, scene_index, config_index, key, group, object_groups,

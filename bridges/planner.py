@@ -162,7 +162,8 @@ def _step(state: mj.PlannerState, scene: mj.PlanningScene, config: mj.PlannerCon
   state = planning.observe_views(state, view, evidence, occupancy,
                                  pose=scene.positions[jnp.maximum(view, 0)],
                                  tau_occ=config.tau_occ,
-                                 freezable=planning.seen_objects(state, scene, view))
+                                 freezable=planning.seen_objects(state, scene, view),
+                                 scene=scene)
   choice = planning.select_view(state, scene, config, key, planner=planner,
                                 max_occupied=scene.num_objects * scene.num_tokens,
                                 visibility=visibility)

@@ -64,7 +64,7 @@ def plan_episode(scene, config, evidence, occupancy, first, *, max_occupied):
   def observe(state, view, occluders=0):
     index = jnp.maximum(view, 0)
     return mj.observe(state, view, evidence[index], occupancy, pose=scene.positions[index],
-                      tau_occ=config.tau_occ, occluders=occluders)
+                      tau_occ=config.tau_occ, occluders=occluders, scene=scene)
 
   def step(state, _):
     choice = mj.select_view(state, scene, config, planner="matisse-g",

@@ -123,7 +123,7 @@ def _arrive(state: BaseState, arrays, config, params, groups) -> BaseState:
   planner = mj.observe(state.planner, view, arrays.evidence[view],
                        mj.carve(state.planner.occupancy, arrays.free_bits[view]),
                        pose=arrays.positions[view], tau_occ=config.tau_occ,
-                       freezable=groups.objects == state.group)
+                       freezable=groups.objects == state.group, scene=arrays)
   deadlines = mj.group_deadlines(groups.objects, planner.budget)
   group = mj.next_group(planner, arrays, groups.objects, groups.candidates, state.group,
                         deadlines=deadlines)

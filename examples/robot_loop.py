@@ -147,7 +147,7 @@ def _arrive(state: LoopState, arrays, config, params) -> LoopState:
   view = state.goal
   planner = mj.observe(state.planner, view, arrays.evidence[view],
                        mj.carve(state.planner.occupancy, arrays.free_bits[view]),
-                       pose=arrays.positions[view], tau_occ=config.tau_occ)
+                       pose=arrays.positions[view], tau_occ=config.tau_occ, scene=arrays)
   index = jnp.minimum(state.planner.step, planner.budget - 1)
   goal = _choose(planner, state.position, arrays, config, params)
   return state._replace(planner=planner, arrival=state.arrival.at[index].set(state.tick),

@@ -26,13 +26,19 @@ view's precomputed evidence and carving). Planners (a static name of
 - ``"random-walk"``: uniform over the 4 valid unacquired candidates nearest
   the last view (:func:`~matisse_jax.planning.random_walk_candidates`; needs
   a key).
-- ``"occupancy-f"``: the scene gain with ``U = 1`` on unobserved tokens and
+- ``"occupancy-f"``: Bircher et al.'s next-best-view gain on the persistent
+  map of the predicted occupancy (:mod:`~matisse_jax.occupancy_map`): the
+  unmapped cells a candidate sees, times ``exp(-0.25 * metres)`` from the
+  last view; no exploration factor, no object balancing.
+- ``"occupancy-rh"``: the first view of the branch of ``config.horizon``
+  candidates with the most path-discounted unmapped cells.
+- ``"coverage-f"``: the scene gain with ``U = 1`` on unobserved tokens and
   0 on observed ones (a token of the current reconstruction that an
   acquired view sees, :func:`~matisse_jax.planning.observed_tokens`), i.e.
   the object-balanced share of visible unobserved occupied tokens, times
-  ``w``.
-- ``"occupancy-rh"``: the receding-horizon search of ``"matisse-rh"`` on the
-  gains of ``"occupancy-f"``.
+  ``w`` (``"occupancy-f"`` before definition 2).
+- ``"coverage-rh"``: the receding-horizon search of ``"matisse-rh"`` on the
+  gains of ``"coverage-f"``.
 - ``"no-ig"``: the exploration factor alone (ties go to the smallest index).
 - ``"no-exploration"``: the scene gain alone.
 - ``"oracle"``: the true coverage gain, the number of true surface samples
@@ -126,7 +132,7 @@ def observe_precomputed(state: planning.PlannerState, arrays: SceneArrays, view,
   return planning.observe(state, view, arrays.evidence[index],
                           carve(state.occupancy, arrays.free_bits[index]),
                           pose=arrays.positions[index], tau_occ=tau_occ, occluders=occluders,
-                          freezable=freezable)
+                          freezable=freezable, scene=arrays)
 
 
 def episode_result(state: planning.PlannerState) -> EpisodeResult:

@@ -50,6 +50,7 @@ from jax.typing import ArrayLike
 
 from matisse_jax import _checks
 from matisse_jax import occupancy as occupancy_lib
+from matisse_jax import occupancy_map
 from matisse_jax import scoring
 from matisse_jax import search
 from matisse_jax import termination
@@ -160,6 +161,10 @@ class PlannerState:
     updated: [B, O] bool the objects each view updated.
     max_occluders: [] int32 the most occluding tokens a depth buffer had
       to hold at a planning step (see ``EpisodeResult.max_occluders``).
+    mapped: [O, Q] bool the occupancy baselines' persistent map: token cells
+      (free or occupied) some view taken has seen through the reconstruction
+      as it stood then (:mod:`~matisse_jax.occupancy_map`); kept when
+      :func:`observe` is given the scene.
   """
 
   memory: EvidenceMemory  # [O, Q, D]
@@ -173,6 +178,7 @@ class PlannerState:
   deltas: jax.Array  # [B, O]
   updated: jax.Array  # [B, O]
   max_occluders: jax.Array  # []
+  mapped: jax.Array  # [O, Q]
 
   @property
   def budget(self) -> int:
@@ -214,7 +220,8 @@ def init_state(scene: PlanningScene, *, memory_depth: int, budget: int,
       poses=jnp.zeros((budget, 3), jnp.float32), active=real, step=jnp.int32(0),
       done=jnp.asarray(False), views=jnp.full(budget, -1, jnp.int32),
       deltas=jnp.zeros((budget, num_objects), jnp.float32),
-      updated=jnp.zeros((budget, num_objects), bool), max_occluders=jnp.int32(0))
+      updated=jnp.zeros((budget, num_objects), bool), max_occluders=jnp.int32(0),
+      mapped=jnp.zeros((num_objects, scene.num_tokens), bool))
 
 
 @jax.jit
@@ -243,7 +250,8 @@ def update_active(active: ArrayLike, deltas: ArrayLike, updated: ArrayLike, *, t
 @jax.jit
 def observe(state: PlannerState, view: ArrayLike, evidence: ArrayLike, occupancy: ArrayLike, *,
             pose: ArrayLike, tau_occ: ArrayLike, occluders: ArrayLike = 0,
-            freezable: ArrayLike | None = None) -> PlannerState:
+            freezable: ArrayLike | None = None,
+            scene: PlanningScene | None = None) -> PlannerState:
   """The state after acquiring ``view``: memory, reconstruction, termination.
 
   The view updates the active objects only: their memories take the view's
@@ -266,6 +274,11 @@ def observe(state: PlannerState, view: ArrayLike, evidence: ArrayLike, occupancy
       (every object). The view still updates every active object; the
       multi-group episode (:func:`~matisse_jax.run_grouped_episode`) freezes
       only the objects of the group being reconstructed.
+    scene: the :class:`PlanningScene` of ``view``, or None. With it, the
+      view's camera also maps the cells it sees through the new
+      reconstruction into ``state.mapped``, the map of the occupancy
+      baselines (``"occupancy-f"``, ``"occupancy-rh"``); without it the map
+      stays as it was. Every driver of the library passes it.
 
   Returns:
     The next :class:`PlannerState`.
@@ -275,13 +288,14 @@ def observe(state: PlannerState, view: ArrayLike, evidence: ArrayLike, occupancy
   update = jax.vmap(memory_update_unchecked, in_axes=(0, 0, None))
   memory = update(state.memory, evidence[:, None, :], index)
   return _take_view(state, view, memory, occupancy, pose=pose, tau_occ=tau_occ,
-                    occluders=occluders, freezable=freezable)
+                    occluders=occluders, freezable=freezable, scene=scene)
 
 
 @jax.jit
 def observe_views(state: PlannerState, view: ArrayLike, evidence: ArrayLike, occupancy: ArrayLike,
                   *, pose: ArrayLike, tau_occ: ArrayLike, occluders: ArrayLike = 0,
-                  freezable: ArrayLike | None = None) -> PlannerState:
+                  freezable: ArrayLike | None = None,
+                  scene: PlanningScene | None = None) -> PlannerState:
   """:func:`observe` for a generator that re-reads every view taken so far.
 
   A multi-view generator (a torch generator in the loop, SAM 3D's
@@ -300,7 +314,7 @@ def observe_views(state: PlannerState, view: ArrayLike, evidence: ArrayLike, occ
       this one included: row ``i < state.step`` is ``state.views[i]``'s, row
       ``state.step`` this view's; later rows are ignored (B = the budget).
     occupancy: [O, G^3] bool the reconstruction after the view.
-    pose, tau_occ, occluders, freezable: as in :func:`observe`.
+    pose, tau_occ, occluders, freezable, scene: as in :func:`observe`.
 
   Returns:
     The next :class:`PlannerState`.
@@ -313,11 +327,24 @@ def observe_views(state: PlannerState, view: ArrayLike, evidence: ArrayLike, occ
   evidence = jnp.asarray(evidence, state.memory.evidence.dtype)
   memory = jax.vmap(lambda rows: memory_update_unchecked(empty, rows, frames))(evidence)
   return _take_view(state, view, memory, occupancy, pose=pose, tau_occ=tau_occ,
-                    occluders=occluders, freezable=freezable)
+                    occluders=occluders, freezable=freezable, scene=scene)
+
+
+def _mapped_after(state: PlannerState, scene: PlanningScene | None, view, occupancy,
+                  take) -> jax.Array:
+  """[O, Q] bool ``state.mapped`` with the cells ``view`` sees through ``occupancy`` added."""
+  if scene is None:
+    return state.mapped
+  tokens = occupancy_lib.token_occupancy_unchecked(occupancy, grid_size=scene.grid_size,
+                                                   token_grid=scene.token_grid)
+  mapped = occupancy_map.integrate_view(
+      state.mapped, scene.cameras[jnp.maximum(view, 0)], tokens, scene.token_centers,
+      scene.token_size, scene.occluder_boxes, token_grid=scene.token_grid)
+  return jnp.where(take, mapped, state.mapped)
 
 
 def _take_view(state: PlannerState, view, new_memory: EvidenceMemory, occupancy, *, pose,
-               tau_occ, occluders, freezable) -> PlannerState:
+               tau_occ, occluders, freezable, scene=None) -> PlannerState:
   """The state after ``view``, the updated objects' memories replaced by ``new_memory``."""
   view = jnp.asarray(view, jnp.int32)
   occupancy = jnp.asarray(occupancy, bool)
@@ -348,7 +375,8 @@ def _take_view(state: PlannerState, view, new_memory: EvidenceMemory, occupancy,
       views=record(state.views, view), deltas=record(state.deltas, delta),
       updated=record(state.updated, update),
       max_occluders=jnp.maximum(state.max_occluders,
-                                jnp.where(state.done, 0, occluders).astype(jnp.int32)))
+                                jnp.where(state.done, 0, occluders).astype(jnp.int32)),
+      mapped=_mapped_after(state, scene, view, occupancy, take))
 
 
 # --- Candidate scores --------------------------------------------------------------
@@ -484,11 +512,36 @@ def evidential_gains(state, scene, config, *, max_occupied, **visibility):
 
 
 def unobserved_gains(state, scene, config, *, max_occupied):
-  """The occupancy baselines' gain: visible occupied tokens no acquired view sees."""
+  """The coverage planners' gain: visible occupied tokens no acquired view sees."""
   del config
   return visible_uncertainty_gains(scene, token_occupancy(state, scene),
                                    unobserved_tokens(state, scene, max_occupied=max_occupied),
                                    state.active, max_occupied=max_occupied)
+
+
+def unmapped_gains(state, scene, config, *, max_occupied):
+  """The occupancy baselines' gain: unmapped cells a candidate sees (NBVP's volumetric gain).
+
+  Counted over the active objects' token cells, through the token occupancy
+  of the reconstruction (:func:`~matisse_jax.occupancy_map.unmapped_gains`).
+  """
+  del config, max_occupied
+  gains = occupancy_map.unmapped_gains(scene.cameras, state.mapped, token_occupancy(state, scene),
+                                       state.active, scene.token_centers, scene.token_size,
+                                       scene.occluder_boxes, token_grid=scene.token_grid)
+  return gains, jnp.int32(0)
+
+
+def last_pose(state: PlannerState) -> tuple[jax.Array, jax.Array]:
+  """[3] the centre of the last view taken and [] bool whether there is one."""
+  return state.poses[jnp.clip(state.step - 1, 0, state.budget - 1)], state.step > 0
+
+
+def path_discounted_unmapped_gains(state, scene, config, *, max_occupied):
+  """Occupancy-F's score: :func:`unmapped_gains` times NBVP's ``exp(-0.25 * path metres)``."""
+  gains, occluders = unmapped_gains(state, scene, config, max_occupied=max_occupied)
+  start, has_start = last_pose(state)
+  return gains * occupancy_map.path_discount(scene.positions, start, has_start), occluders
 
 
 def uniform_gains(state, scene, config, *, max_occupied):
@@ -509,7 +562,7 @@ def coverage_gains(state, scene, config, *, max_occupied):
   return gains, jnp.int32(0)
 
 
-SEARCHES = ("greedy", "receding-horizon", "random", "random-walk")
+SEARCHES = ("greedy", "receding-horizon", "random", "random-walk", "path-cost-horizon")
 RANDOM_SEARCHES = ("random", "random-walk")
 """The searches that draw the view (they need a key and have no gains)."""
 RANDOM_WALK_NEIGHBOURS = 4
@@ -532,14 +585,19 @@ class Planner(NamedTuple):
       ``"random"`` (uniform over the allowed candidates; needs a key) or
       ``"random-walk"`` (uniform over the :data:`RANDOM_WALK_NEIGHBOURS`
       allowed candidates whose centres lie nearest the last view's; the first
-      step after no view is uniform; needs a key).
+      step after no view is uniform; needs a key) or ``"path-cost-horizon"``
+      (the first view of the best branch under NBVP's path-discounted gain,
+      :func:`~matisse_jax.occupancy_map.path_cost_horizon`, from the last view).
     description: one line for the docs and the CLI.
+    version: the version of the entry's definition; it changes when a name
+      comes to mean another planner, and result files record it.
   """
 
   gains: GainFunction | None
   explore: bool
   search: str
   description: str = ""
+  version: int = 1
 
 
 _REGISTRY: dict[str, Planner] = {
@@ -550,10 +608,16 @@ _REGISTRY: dict[str, Planner] = {
     "random": Planner(None, False, "random", "uniform over the allowed candidates"),
     "random-walk": Planner(None, False, "random-walk",
                            "uniform over the 4 allowed candidates nearest the last view"),
-    "occupancy-f": Planner(unobserved_gains, True, "greedy",
-                           "greedy on visible occupied tokens no acquired view sees, times w"),
-    "occupancy-rh": Planner(unobserved_gains, True, "receding-horizon",
-                            "receding-horizon search on the occupancy gains"),
+    "occupancy-f": Planner(path_discounted_unmapped_gains, False, "greedy",
+                           "greedy on the unmapped cells of the predicted-occupancy map a view "
+                           "sees, times exp(-0.25 * metres) (Bircher et al. 2016)", version=2),
+    "occupancy-rh": Planner(unmapped_gains, False, "path-cost-horizon",
+                            "the first view of the best branch of path-discounted unmapped "
+                            "cells (Bircher et al. 2016)", version=2),
+    "coverage-f": Planner(unobserved_gains, True, "greedy",
+                          "greedy on visible occupied tokens no acquired view sees, times w"),
+    "coverage-rh": Planner(unobserved_gains, True, "receding-horizon",
+                           "receding-horizon search on the coverage gains"),
     "no-ig": Planner(uniform_gains, True, "greedy", "the exploration factor alone"),
     "no-exploration": Planner(evidential_gains, False, "greedy", "the scene gain alone"),
     "oracle": Planner(coverage_gains, False, "greedy",
@@ -739,6 +803,12 @@ def _select_view(state, scene, config, key, *, planner, max_occupied, method, vi
     return ViewChoice(view, jnp.float32(jnp.nan), jnp.int32(0), unscored, factor, unscored)
   gains, occluders = _candidate_gains(state, scene, config, planner=planner,
                                       max_occupied=max_occupied, visibility=visibility)
+  if entry.search == "path-cost-horizon":
+    start, has_start = last_pose(state)
+    view, _ = occupancy_map.path_cost_horizon(gains, scene.positions, start, has_start, allowed,
+                                              horizon=config.horizon)
+    scores = gains * occupancy_map.path_discount(scene.positions, start, has_start)
+    return ViewChoice(view, scores[jnp.maximum(view, 0)], occluders, gains, factor, scores)
   if entry.search == "receding-horizon":
     result = search.receding_horizon(
         gains, scene.positions, state.poses, state.taken, allowed, horizon=config.horizon,

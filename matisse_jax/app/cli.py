@@ -32,6 +32,7 @@ from pathlib import Path
 
 from matisse_jax.app import demo as demo_lib
 from matisse_jax.app import evaluation
+from matisse_jax.app import result_format
 from matisse_jax.app import robot
 from matisse_jax.app import sweep_command
 from matisse_jax.app.journal import Journal
@@ -238,8 +239,8 @@ def _run_evaluate(args) -> int:
                                   overrides=overrides, progress=not args.no_progress,
                                   initial_views=args.initial_views)
   tau_occ = overrides.get("tau_occ", evaluation.DEFAULT_TAU_OCC)
-  payload = dict(setting=args.setting, split=args.split, initial_views=args.initial_views,
-                 planners=planners, seeds=seeds, budget=args.budget, tau_occ=tau_occ,
+  payload = dict(**result_format.result_header(planners), setting=args.setting,
+                 split=args.split, initial_views=args.initial_views, planners=planners, seeds=seeds, budget=args.budget, tau_occ=tau_occ,
                  config=overrides, **payload)
   path = evaluation.write_json(args.json, payload)
   if args.generator == "trained":

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from matisse_jax.app import result_format
 from matisse_jax.config import DEFAULT_LAM
 from matisse_jax.sim.io import atomic_write
 
@@ -379,12 +380,16 @@ def robot_table(payload: dict) -> str:
 
 
 def _load(path: Path) -> dict:
+  """A result JSON; one with runs must be of this format and definitions (exit 2 otherwise)."""
   try:
-    return json.loads(path.read_text())
+    payload = json.loads(path.read_text())
   except FileNotFoundError:
     raise ValueError(f"no result file {path}") from None
   except json.JSONDecodeError as error:
     raise ValueError(f"{path} is not valid JSON: {error}") from None
+  if isinstance(payload, dict) and "runs" in payload:
+    result_format.check_result(payload, path)
+  return payload
 
 
 def render(path) -> str:

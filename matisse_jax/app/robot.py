@@ -31,6 +31,7 @@ import numpy as np
 
 from matisse_jax import grouping
 from matisse_jax.app import evaluation
+from matisse_jax.app import result_format
 from matisse_jax.episode import PLANNERS
 from matisse_jax.sim.metrics import METRIC_NAMES
 from matisse_jax.sim.metrics import reconstruction_metrics
@@ -304,7 +305,8 @@ def run(args) -> int:
   payload = evaluate(planners, seeds, budget=budget, meshes=args.mesh, layouts=layouts,
                      overrides=overrides, progress=not args.no_progress, generator=generator)
   tau_occ = overrides.get("tau_occ", evaluation.DEFAULT_TAU_OCC)
-  payload = dict(setting=SETTING, planners=planners, seeds=seeds, budget=budget,
+  payload = dict(**result_format.result_header(planners), setting=SETTING, planners=planners,
+                 seeds=seeds, budget=budget,
                  tau_occ=tau_occ, config=overrides, **payload)
   path = evaluation.write_json(args.json, payload)
   print(format_table(payload["summary"], title=(

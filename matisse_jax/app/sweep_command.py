@@ -51,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
+from matisse_jax.app import result_format
 from matisse_jax.app.evaluation import STAND_IN, add_weights_argument, check_weights_argument
 from matisse_jax.sim.io import atomic_write_all
 from matisse_jax.episode import PLANNERS
@@ -319,7 +320,8 @@ def _payload(args, names, points, grid, result, generator=STAND_IN):
       means = {m: _finite(np.mean(metrics[m][p, c])) for m, _ in _METRICS}
       summary.append(dict(config=point, planner=planner, episodes=len(names) * len(result.seeds),
                           **means))
-  return dict(command="sweep", setting=args.setting, grid=grid, planners=list(result.planners),
+  return dict(**result_format.result_header(result.planners), command="sweep",
+              setting=args.setting, grid=grid, planners=list(result.planners),
               seeds=list(result.seeds), scenes=names, budget=args.budget,
               generator=generator, runs=runs, summary=summary)
 

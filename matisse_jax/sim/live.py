@@ -222,10 +222,19 @@ def _plan(state: planning.PlannerState, arrays: SceneArrays, config: PlannerConf
 
 
 @jax.jit
-def _observe(state: planning.PlannerState, view, evidence, free_bits, pose, tau_occ):
+def _observe(state: planning.PlannerState, view, evidence, free_bits, pose, tau_occ, scene):
   """:func:`~matisse_jax.observe` of a live view (its evidence and carving)."""
   return planning.observe(state, view, evidence, carving.carve(state.occupancy, free_bits),
-                          pose=pose, tau_occ=tau_occ)
+                          pose=pose, tau_occ=tau_occ, scene=scene)
+
+
+def _with_camera(scene: planning.PlanningScene, view: int, camera) -> planning.PlanningScene:
+  """``scene`` with candidate ``view``'s camera replaced by the pose actually taken."""
+  cameras = scene.cameras
+  cameras = dataclasses.replace(
+      cameras, intrinsics=cameras.intrinsics.at[view].set(camera.intrinsics),
+      world_from_camera=cameras.world_from_camera.at[view].set(camera.world_from_camera))
+  return dataclasses.replace(scene, cameras=cameras)
 
 
 class _Recorder:
@@ -333,7 +342,7 @@ def run_refined_episode(scene: Scene, arrays: SceneArrays, config: PlannerConfig
     row = render_observation(scene, camera, samples, geometry=geometry)
     state = _observe(state, jnp.int32(view), jnp.asarray(row.evidence),
                      jnp.asarray(row.free_bits), jnp.asarray(position, jnp.float32),
-                     config.tau_occ)
+                     config.tau_occ, _with_camera(arrays.planning_scene, view, camera))
     record.view_taken(int(state.step) - 1, view, position, row.observed, state.occupancy)
     return state
 

@@ -156,6 +156,8 @@ def test_evaluate_writes_runs_and_summary(tmp_path, capsys, small_scenes):
                    "--no-progress"]) == 0
   stdout = capsys.readouterr().out
   payload = json.loads(out.read_text())
+  assert payload["format_version"] == 2
+  assert payload["planner_definitions"] == {"random": 1, "matisse-g": 1}
   runs = payload["runs"]
   assert [(r["planner"], r["seed"]) for r in runs] == [
       ("random", 0), ("random", 1), ("matisse-g", 0), ("matisse-g", 1)]

@@ -8,7 +8,7 @@ import hypothesis.strategies as st
 import numpy as np
 import pytest
 
-from matisse_jax.app import cli, report
+from matisse_jax.app import cli, report, result_format
 
 
 def _runs(values: dict, scenes=("a", "b"), seeds=(0, 1)):
@@ -35,8 +35,9 @@ def _payload(runs, tau_occ=0.1, **extra):
     row["runs"] += 1
   summary = {p: {k: (float(np.mean(v)) if isinstance(v, list) else v) for k, v in row.items()}
              for p, row in summary.items()}
-  return dict(setting="object", budget=5, tau_occ=tau_occ, generator="test generator",
-              runs=runs, summary=summary, **extra)
+  header = result_format.result_header(sorted({run["planner"] for run in runs}))
+  return dict(**header, setting="object", budget=5, tau_occ=tau_occ,
+              generator="test generator", runs=runs, summary=summary, **extra)
 
 
 def _bootstrap_loop(difference, resamples, seed):
@@ -160,6 +161,32 @@ def test_a_missing_result_file_leaves_the_docs_untouched(tmp_path, capsys):
   assert raised.value.code == 2
   assert "missing.json" in capsys.readouterr().err
   assert docs.read_text() == original
+
+
+def test_a_result_of_another_format_or_planner_definition_exits_2_naming_both(tmp_path,
+                                                                             capsys):
+  docs = tmp_path / "results.md"
+  original = "<!-- report: a.json -->\nold\n<!-- /report -->\n"
+  docs.write_text(original)
+  payload = _payload(_runs({"matisse-g": lambda i, s: 2.0, "occupancy-f": lambda i, s: 1.0}))
+  cases = {
+      # Format 1: no header; its occupancy-f was today's coverage-f.
+      "result format 1": {k: v for k, v in payload.items()
+                          if k not in ("format_version", "planner_definitions")},
+      "planner 'occupancy-f' has definition 1 there, definition 2": dict(
+          payload, planner_definitions=dict(payload["planner_definitions"], **{"occupancy-f": 1})),
+  }
+  for expected, bad in cases.items():
+    (tmp_path / "a.json").write_text(json.dumps(bad))
+    with pytest.raises(SystemExit) as raised:
+      cli.main(["report", str(tmp_path), "--docs", str(docs)])
+    assert raised.value.code == 2
+    message = capsys.readouterr().err
+    assert expected in message and "a.json" in message
+    assert docs.read_text() == original
+  (tmp_path / "a.json").write_text(json.dumps(payload))
+  assert cli.main(["report", str(tmp_path), "--docs", str(docs)]) == 0
+  assert "| occupancy-f |" in docs.read_text()
 
 
 ROOT = Path(__file__).resolve().parents[2]

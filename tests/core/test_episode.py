@@ -165,7 +165,7 @@ def test_occupancy_rh_searches_the_unobserved_gains():
                                arrays.valid & ~acquired, horizon=config.horizon,
                                gamma=config.gamma, lam=config.lam, ell=config.ell,
                                metric=arrays.metric, center=arrays.target)
-  assert int(_episode("occupancy-rh").views[1]) == int(search.first)
+  assert int(_episode("coverage-rh").views[1]) == int(search.first)
 
 
 def test_second_call_does_not_retrace():

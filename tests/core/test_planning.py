@@ -36,7 +36,7 @@ def _own_loop(arrays, config, planner):
     state = mj.observe(state, view, arrays.evidence[view],
                        mj.carve(state.occupancy, arrays.free_bits[view]),
                        pose=arrays.positions[view], tau_occ=config.tau_occ,
-                       occluders=occluders)
+                       occluders=occluders, scene=arrays)
     if bool(state.done):
       return state
     choice = mj.select_view(state, arrays, config, planner=planner,
@@ -58,7 +58,7 @@ def test_a_users_own_loop_equals_run_episode(planner):
 
 def test_observed_tokens_are_what_the_acquired_views_see_of_the_current_reconstruction():
   arrays, config = _arrays(), _config()
-  result = mj.run_episode(arrays, config, initial_view=_first(arrays), planner="occupancy-f")
+  result = mj.run_episode(arrays, config, initial_view=_first(arrays), planner="coverage-f")
   state = mj.init_state(arrays, memory_depth=config.memory_depth, budget=config.budget)
   # Every view's evidence is positive everywhere (as a learned generator's attention is):
   # "observed" must not read it.

@@ -226,6 +226,8 @@ def _cli(tmp_path, *extra):
 def test_the_sweep_command_writes_runs_summary_table_and_plot(tmp_path, capsys):
   assert _cli(tmp_path) == 0
   payload = json.loads((tmp_path / "out.json").read_text())
+  assert payload["format_version"] == 2
+  assert set(payload["planner_definitions"]) == set(payload["planners"])
   assert (tmp_path / "out.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
   assert len(payload["runs"]) == 2 * 4 * 2 * 2  # planners x configurations x scenes x seeds
   _, points = sweep_lib.config_grid(_base(), **GRID)
