@@ -7,8 +7,10 @@ docs (``docs/results.md`` by default): a block starts with a line
 result table is edited by hand. ``--check`` only says whether the docs are
 up to date (for CI). A result is an ``evaluate`` JSON (:func:`evaluation_table`),
 a ``sweep`` JSON (:func:`sweep_table`), a directory of ``keyframes`` JSONs
-(:func:`keyframe_table`) or a directory of ``evaluate`` JSONs that differ in
-their configuration (:func:`sensitivity_table`).
+(:func:`keyframe_table`), a directory of ``evaluate`` JSONs that differ in
+their configuration (:func:`sensitivity_table`), or a directory of ``evaluate``
+JSONs of several settings, generators or protocols (:func:`paired_table`, the
+reference minus every baseline in one table).
 
 The table gives, per planner, the means over scenes x seeds (x objects) of
 Chamfer distance, IoU, coverage and the time per planning step, and the
@@ -237,6 +239,51 @@ def sweep_table(payload: dict) -> str:
   return "\n".join(lines) + "\n"
 
 
+def _generator_name(generator: str) -> str:
+  """The short name of a generator description (the quoted weights name, or "stand-in")."""
+  match = re.search(r"'([^']+)'", generator)
+  return match[1] if match else "stand-in" if "stand-in" in generator else generator
+
+
+def _protocol(payload: dict) -> str:
+  return "fixed budget" if payload.get("tau_occ") == 0 else "termination"
+
+
+def paired_table(payloads: Sequence[dict], *, reference: str = REFERENCE_PLANNER) -> str:
+  """Matisse-G minus every baseline, one row per generator, setting, protocol and baseline.
+
+  The differences are ``reference`` minus the baseline (CD below 0 or IoU
+  above 0: the reference is better), paired by (scene, seed), with 95%
+  bootstrap intervals that resample scenes with their seeds.
+  """
+  lines = [f"*{reference} minus each baseline over the paired (scene, seed) runs of each "
+           "result, with 95% bootstrap intervals that resample scenes, each with its seeds; "
+           f"CD below 0 or IoU above 0: {reference} is better; bold: the interval excludes 0. "
+           "views: the mean views the baseline took (the reference's in brackets).*", "",
+           f"| generator | setting | split | protocol | baseline | views | {reference} - "
+           "baseline, CD (mm) | IoU | scenes x seeds |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+  keyed = sorted(payloads, key=lambda p: (_generator_name(p["generator"]), p.get("setting", ""),
+                                          p.get("split", "dev"), _protocol(p)))
+  for payload in keyed:
+    runs = payload["runs"]
+    paired = paired_differences(runs, reference=reference)
+    scenes = len({run["scene"] for run in runs})
+    seeds = len({run["seed"] for run in runs})
+    for planner in payload["summary"]:
+      if planner not in paired:
+        continue
+      flipped = {metric: dict(d, mean=-d["mean"], low=-d["high"], high=-d["low"])
+                 for metric, d in paired[planner].items()}
+      cd = _interval(flipped["chamfer_mm"], 2) if "chamfer_mm" in flipped else ""
+      iou = _interval(flipped["iou"], 3) if "iou" in flipped else ""
+      lines.append(f"| {_generator_name(payload['generator'])} | {payload.get('setting', '?')} | "
+                   f"{payload.get('split', 'dev')} | {_protocol(payload)} | {planner} | "
+                   f"{mean_views(runs, planner):.2f} ({mean_views(runs, reference):.2f}) | {cd} | "
+                   f"{iou} | {scenes} x {seeds} |")
+  return "\n".join(lines) + "\n"
+
+
 def sensitivity_table(payloads: Sequence[dict], *, planner: str = REFERENCE_PLANNER) -> str:
   """One row per ``matisse evaluate`` JSON (its ``config`` overrides) for ``planner``."""
   rows = []
@@ -403,6 +450,8 @@ def render(path) -> str:
         raise ValueError("the directory holds no JSON")
       if all("methods" in p for p in payloads):
         return keyframe_table(payloads)
+      if len({(p.get("setting"), p["generator"], _protocol(p)) for p in payloads}) > 1:
+        return paired_table(payloads)
       return sensitivity_table(payloads)
     payload = _load(path)
     if payload.get("command") == "sweep":
