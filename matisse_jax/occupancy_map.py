@@ -135,15 +135,33 @@ def ray_cast_depth(camera: Camera, occupied, token_centers, token_size, occluder
   Returns:
     [H * W] float32 distances, ``inf`` where a ray hits nothing.
   """
+  low, _ = _lattices(token_centers, token_size)
+  return lattice_depth(camera, occupied, low, token_size, occluder_boxes, grid=token_grid,
+                       width=width)
+
+
+def lattice_depth(camera: Camera, occupied, low, cell_size, occluder_boxes=None, *,
+                  grid: int, width: int) -> jax.Array:
+  """[H * W] :func:`ray_cast_depth` through grids given by their corners.
+
+  Args:
+    camera: an unbatched :class:`~matisse_jax.Camera`.
+    occupied: [O, grid^3] bool cells (C order of ``[x, y, z]``).
+    low: [O, 3] each grid's minimum corner.
+    cell_size: [O] each grid's cell edge.
+    occluder_boxes: [K, 2, 3] static boxes, or None.
+    grid: static cells per edge.
+    width: static pixels across the image (height by aspect).
+  """
   origin = camera.center
   directions = _pixel_directions(camera, width)  # [R, 3]
-  low, high = _lattices(token_centers, token_size)
+  high = low + grid * cell_size[:, None]
 
   def object_depth(occupied_o, low_o, high_o, size_o):
     return _first_occupied(origin, directions, occupied_o, low_o, high_o, size_o,
-                           token_grid=token_grid)
+                           token_grid=grid)
 
-  depth = jnp.min(jax.vmap(object_depth)(occupied, low, high, token_size), axis=0)
+  depth = jnp.min(jax.vmap(object_depth)(occupied, low, high, cell_size), axis=0)
   if occluder_boxes is not None and occluder_boxes.shape[0]:
     entry, leave = jax.vmap(lambda box: _box_interval(origin, directions, box[0], box[1]))(
         occluder_boxes)

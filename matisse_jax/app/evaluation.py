@@ -190,14 +190,19 @@ def _refined_run(scene, arrays, config, seed, initial_views="uniform") -> dict:
 
 
 def summarize(runs: Sequence[dict], *, key: str = "planner") -> dict[str, dict[str, float]]:
-  """Per ``key`` value (in first-seen order), the mean of each metric and of ``plan_time_s``."""
+  """Per ``key`` value (in first-seen order), the mean of each metric and of ``plan_time_s``.
+
+  A metric is summarized when every run of the group records it; the mask IoU
+  is averaged over the runs that had a held-out view (NaN otherwise).
+  """
   groups: dict[str, list[dict]] = {}
   for run in runs:
     groups.setdefault(run[key], []).append(run)
   summary = {}
   for name, members in groups.items():
-    row = {metric: float(np.mean([m["metrics"][metric] for m in members]))
-           for metric in METRIC_NAMES}
+    row = {metric: float((np.nanmean if metric == "mask_iou" else np.mean)(
+        [m["metrics"][metric] for m in members]))
+           for metric in METRIC_NAMES if all(metric in m["metrics"] for m in members)}
     row["plan_time_s"] = float(np.mean([m["plan_time_s"] for m in members]))
     row["runs"] = len(members)
     summary[name] = row

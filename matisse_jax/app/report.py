@@ -87,13 +87,13 @@ def paired_difference(values, reference, *, groups=None, resamples: int = RESAMP
 
 
 def paired_differences(runs: Sequence[dict], *, reference: str = REFERENCE_PLANNER,
-                       metrics: Sequence[str] = ("chamfer_mm", "iou", "coverage"),
+                       metrics: Sequence[str] = ("chamfer_mm", "iou", "coverage", "mask_iou"),
                        resamples: int = RESAMPLES) -> dict[str, dict[str, dict]]:
   """Per planner and metric, :func:`paired_difference` against ``reference``.
 
   Runs pair by ``(scene, seed)`` and the bootstrap resamples scenes (each with
   its seeds); planners without a common pair, and the reference itself, are
-  left out.
+  left out, and so is a metric that older runs do not record.
   """
   by_planner: dict[str, dict[tuple, dict]] = {}
   # A run whose reconstruction is empty (its views never saw the object) has an infinite
@@ -111,7 +111,8 @@ def paired_differences(runs: Sequence[dict], *, reference: str = REFERENCE_PLANN
     result[planner] = {}
     for metric in metrics:
       finite = [k for k in common
-                if np.isfinite(pairs[k][metric]) and np.isfinite(base[k][metric])]
+                if np.isfinite(pairs[k].get(metric, np.nan))
+                and np.isfinite(base[k].get(metric, np.nan))]
       if finite:
         result[planner][metric] = paired_difference([pairs[k][metric] for k in finite],
                                                     [base[k][metric] for k in finite],
@@ -153,18 +154,21 @@ def evaluation_table(payload: dict, *, reference: str = REFERENCE_PLANNER) -> st
     protocol += f", {payload['split']} split"
   if payload.get("initial_views", "uniform") != "uniform":
     protocol += f", initial views: {payload['initial_views']}"
+  masks = all("mask_iou" in row for row in payload["summary"].values())
   lines = [
       f"*{payload.get('setting', '?')}: {scenes} scenes x {seeds} seeds, budget "
       f"{payload.get('budget', '?')}, {protocol}; generator: {payload['generator']}. "
       f"Differences are planner minus {reference} over the paired (scene, seed) runs, "
       f"with 95% bootstrap intervals that resample scenes, each with its seeds (CD above 0 "
       f"or IoU below 0: worse than {reference}); bold: the interval excludes 0. views: the "
-      "mean number of views taken." + (f" {payload['timing_note']}" if "timing_note" in payload
-                                       else "") + "*",
+      "mean number of views taken." + (" mask IoU: the silhouettes from the held-out "
+                                       "candidates." if masks else "")
+      + (f" {payload['timing_note']}" if "timing_note" in payload else "") + "*",
       "",
-      f"| planner | views | CD (mm) | IoU | coverage | ms/step | CD - {reference} (mm) | "
-      f"IoU - {reference} |",
-      "| --- | --- | --- | --- | --- | --- | --- | --- |",
+      f"| planner | views | CD (mm) | IoU |{' mask IoU |' if masks else ''} coverage | ms/step | "
+      f"CD - {reference} (mm) | IoU - {reference} |"
+      + (f" mask IoU - {reference} |" if masks else ""),
+      "| --- | --- | --- | --- | --- | --- | --- | --- |" + (" --- | --- |" if masks else ""),
   ]
   empty_note = False
   for planner, row in payload["summary"].items():
@@ -180,8 +184,12 @@ def evaluation_table(payload: dict, *, reference: str = REFERENCE_PLANNER) -> st
       empty_note = True
       mean_cd = f"{np.mean([c for c in chamfer if np.isfinite(c)]):.2f} ({empty} empty)"
     views = mean_views(payload["runs"], planner)
-    lines.append(f"| {planner} | {'-' if np.isnan(views) else f'{views:.2f}'} | {mean_cd} | {row['iou']:.3f} | "
-                 f"{row['coverage']:.3f} | {_milliseconds(row['plan_time_s'])} | {cd} | {iou} |")
+    mask = f" {row['mask_iou']:.3f} |" if masks else ""
+    mask_diff = (f" {_interval(diff['mask_iou'], 3)} |" if "mask_iou" in diff else " |"
+                 ) if masks else ""
+    lines.append(f"| {planner} | {'-' if np.isnan(views) else f'{views:.2f}'} | {mean_cd} | "
+                 f"{row['iou']:.3f} |{mask} {row['coverage']:.3f} | "
+                 f"{_milliseconds(row['plan_time_s'])} | {cd} | {iou} |{mask_diff}")
   if empty_note:
     lines.append("")
     lines.append("*(k empty): k runs reconstructed nothing (their views never saw the object), "
@@ -261,8 +269,8 @@ def paired_table(payloads: Sequence[dict], *, reference: str = REFERENCE_PLANNER
            f"CD below 0 or IoU above 0: {reference} is better; bold: the interval excludes 0. "
            "views: the mean views the baseline took (the reference's in brackets).*", "",
            f"| generator | setting | split | protocol | baseline | views | {reference} - "
-           "baseline, CD (mm) | IoU | scenes x seeds |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "baseline, CD (mm) | IoU | mask IoU | scenes x seeds |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   keyed = sorted(payloads, key=lambda p: (_generator_name(p["generator"]), p.get("setting", ""),
                                           p.get("split", "dev"), _protocol(p)))
   for payload in keyed:
@@ -277,10 +285,11 @@ def paired_table(payloads: Sequence[dict], *, reference: str = REFERENCE_PLANNER
                  for metric, d in paired[planner].items()}
       cd = _interval(flipped["chamfer_mm"], 2) if "chamfer_mm" in flipped else ""
       iou = _interval(flipped["iou"], 3) if "iou" in flipped else ""
+      mask = _interval(flipped["mask_iou"], 3) if "mask_iou" in flipped else "-"
       lines.append(f"| {_generator_name(payload['generator'])} | {payload.get('setting', '?')} | "
                    f"{payload.get('split', 'dev')} | {_protocol(payload)} | {planner} | "
                    f"{mean_views(runs, planner):.2f} ({mean_views(runs, reference):.2f}) | {cd} | "
-                   f"{iou} | {scenes} x {seeds} |")
+                   f"{iou} | {mask} | {scenes} x {seeds} |")
   return "\n".join(lines) + "\n"
 
 

@@ -154,7 +154,7 @@ def greedy_keyframes(arrays: SceneArrays, config: PlannerConfig, *, initial_fram
   unstoppable = dataclasses.replace(config, tau_occ=jnp.zeros_like(config.tau_occ))
   result = run_episode(arrays, unstoppable, initial_view=initial_frame, planner="matisse-g")
   per_view = metrics_per_view(arrays, result.views, updated=result.updated,
-                              max_points=max_points)
+                              max_points=max_points, masks=False)
   steps = jnp.arange(config.budget)
   selected = jnp.where(steps[None, :] <= steps[:, None], result.views[None, :], -1)
   stable = (steps >= 1) & (steps < result.num_views) & jnp.all(

@@ -261,6 +261,10 @@ class _Recorder:
     quality = metrics_lib.reconstruction_metrics(self.arrays, carved, self._nothing)
     self.per_view["chamfer_mm"][step] = np.asarray(quality.chamfer_mm)
     self.per_view["iou"][step] = np.asarray(quality.iou)
+    # Masks from the candidates whose index no view has taken yet.
+    taken = self._nothing.at[jnp.asarray(self.views[:step + 1])].set(True)
+    self.per_view["mask_iou"][step] = np.asarray(
+        metrics_lib.mask_iou(self.arrays, jnp.asarray(carved), taken))
     self.per_view["coverage"][step] = np.mean(np.any(self.observed[:step + 1], axis=0), axis=-1)
 
   def episode(self, state: planning.PlannerState) -> RefinedEpisode:

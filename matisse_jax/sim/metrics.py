@@ -11,6 +11,12 @@ thousand points per set.
   empty).
 * Surface coverage: the fraction of true surface samples within ``radius``
   (one grid cell) of an observed point.
+* Mask IoU (:func:`mask_iou`): the paper's 2D metric. Each object's
+  reconstruction and its true occupancy are rendered as silhouettes (one
+  exact ray per pixel of a ``MASK_WIDTH``-pixel-wide image through the
+  ``G^3`` grid) from every held-out candidate (valid, not acquired); the IoU
+  of the two masks, averaged over the views where either is non-empty. Each
+  object is rendered alone (no other object or box hides it).
 
 :func:`reconstruction_metrics` evaluates all three per object of a scene
 from a carved reconstruction (reconstruction surface: the centres of its
@@ -28,6 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from matisse_jax import _checks
+from matisse_jax import occupancy_map
 from matisse_jax.episode import EpisodeResult
 from matisse_jax.occupancy import carve
 from matisse_jax.scene_arrays import SceneArrays
@@ -36,7 +43,9 @@ from matisse_jax.termination import occupancy_change
 
 DEFAULT_CHUNK = 1024
 DEFAULT_MAX_POINTS = 4096
-METRIC_NAMES = ("chamfer_mm", "iou", "coverage")
+MASK_WIDTH = 48
+"""Pixels across the masks of :func:`mask_iou` (height by the camera's aspect)."""
+METRIC_NAMES = ("chamfer_mm", "iou", "coverage", "mask_iou")
 """The fields of :class:`ReconstructionMetrics`, the keys of :func:`metrics_per_view`."""
 
 
@@ -275,6 +284,10 @@ class ReconstructionMetrics:
     iou: [O] float32 IoU of the carved grid against the true voxelization.
     coverage: [O] float32 fraction of true surface samples within one cell of
       a point observed by an acquired view.
+    mask_iou: [O] float32 mean IoU of the reconstruction's and the truth's
+      silhouettes from the held-out candidates (:func:`mask_iou`), or None
+      where it was not computed (``matisse_jax.sim.sweep`` leaves it out: a
+      sweep is the fast path).
 
   Padded objects (``SceneArrays.object_mask``) get NaN in every field.
   """
@@ -282,6 +295,7 @@ class ReconstructionMetrics:
   chamfer_mm: jax.Array  # [O]
   iou: jax.Array  # [O]
   coverage: jax.Array  # [O]
+  mask_iou: jax.Array | None = None  # [O]
 
 
 def reconstruction_metrics(arrays, carved, acquired, *, max_points: int = DEFAULT_MAX_POINTS,
@@ -331,11 +345,60 @@ def reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, chunk
   iou = occupancy_iou(carved, arrays.true_occupancy, batch_dims=1)
   seen = jnp.any(arrays.observed & acquired[:, None, None], axis=0)  # [O, S]
   coverage = jnp.mean(seen.astype(jnp.float32), axis=-1)
+  masks = mask_iou_unchecked(arrays, carved, acquired, MASK_WIDTH)
   real = arrays.real_objects
   nan = jnp.float32(jnp.nan)
   return ReconstructionMetrics(chamfer_mm=jnp.where(real, 1000.0 * chamfer, nan),
                                iou=jnp.where(real, iou, nan),
-                               coverage=jnp.where(real, coverage, nan))
+                               coverage=jnp.where(real, coverage, nan),
+                               mask_iou=jnp.where(real, masks, nan))
+
+
+def mask_iou(arrays: SceneArrays, carved, acquired, *, width: int = MASK_WIDTH) -> jax.Array:
+  """[O] float32 mask IoU of every object's reconstruction from the held-out candidates.
+
+  Each object's ``carved`` grid and its true occupancy are rendered as
+  silhouettes from every valid candidate not in ``acquired`` (an exact ray
+  per pixel of a ``width``-pixel-wide image through the ``G^3`` cells, the
+  object alone); the IoU of the two masks is averaged over the views where
+  either mask is non-empty. NaN where no held-out view sees either.
+
+  Args:
+    arrays: a :class:`~matisse_jax.sim.SceneArrays`.
+    carved: [O, G^3] bool reconstruction.
+    acquired: [N] bool, the views acquired (not held out).
+    width: static pixels across the masks.
+  """
+  carved = jnp.asarray(carved)
+  acquired = jnp.asarray(acquired)
+  _checks.check_bool("carved", carved)
+  _checks.check_shape("carved", carved, (arrays.num_objects, arrays.grid_size ** 3))
+  _checks.check_bool("acquired", acquired)
+  _checks.check_shape("acquired", acquired, (arrays.num_candidates,))
+  width = _checks.check_static_int("width", width, minimum=1)
+  return mask_iou_unchecked(arrays, carved, acquired, width)
+
+
+@functools.partial(jax.jit, static_argnums=(3,))
+def mask_iou_unchecked(arrays, carved, acquired, width):
+  grid = arrays.grid_size
+
+  def per_camera(camera):
+    def silhouette(cells, low, size):
+      return jnp.isfinite(occupancy_map.lattice_depth(camera, cells[None], low[None], size[None],
+                                                      grid=grid, width=width))
+
+    silhouettes = jax.vmap(silhouette, in_axes=(0, 0, 0))
+    mine = silhouettes(carved, arrays.cube_origin, arrays.cell_size)  # [O, R]
+    truth = silhouettes(arrays.true_occupancy, arrays.cube_origin, arrays.cell_size)
+    return jnp.sum(mine & truth, axis=-1), jnp.sum(mine | truth, axis=-1)
+
+  inter, union = jax.lax.map(per_camera, arrays.cameras)  # [N, O]
+  counted = (arrays.valid & ~acquired)[:, None] & (union > 0)
+  iou = jnp.where(counted, inter / jnp.maximum(union, 1), 0.0)
+  views = jnp.sum(counted, axis=0)
+  return jnp.where(views > 0, jnp.sum(iou, axis=0) / jnp.maximum(views, 1),
+                   jnp.nan).astype(jnp.float32)
 
 
 def episode_metrics(arrays, result: EpisodeResult, **options) -> ReconstructionMetrics:
@@ -369,6 +432,14 @@ def frames_metrics(arrays: SceneArrays, frames, *, carves=None,
     ``(chamfer_mm, iou, coverage)``, [] float32 each, means over the real
     (not padded) objects.
   """
+  return _object_means(arrays, frames, carves, max_points)[:3]
+
+
+def _object_means(arrays: SceneArrays, frames, carves, max_points: int):
+  """(chamfer_mm, iou, coverage, mask_iou) object means of the reconstruction of ``frames``.
+
+  The mask IoU is the mean over the real objects with a held-out view.
+  """
   if carves is None:
     carves = jnp.ones((frames.shape[0], arrays.num_objects), bool)
 
@@ -382,24 +453,26 @@ def frames_metrics(arrays: SceneArrays, frames, *, carves=None,
   metrics = reconstruction_metrics(arrays, carved, acquired, max_points=max_points)
   real = arrays.real_objects  # padded objects (NaN metrics) do not count
   count = jnp.maximum(jnp.sum(real), 1)
-  return tuple(jnp.sum(jnp.where(real, m, 0.0)) / count
-               for m in (metrics.chamfer_mm, metrics.iou, metrics.coverage))
+  means = tuple(jnp.sum(jnp.where(real, m, 0.0)) / count
+                for m in (metrics.chamfer_mm, metrics.iou, metrics.coverage))
+  return means + (jnp.nanmean(jnp.where(real, metrics.mask_iou, jnp.nan)),)
 
 
-@functools.partial(jax.jit, static_argnames=("max_points",))
-def _metrics_per_view(arrays: SceneArrays, views, updated, max_points: int):
+@functools.partial(jax.jit, static_argnames=("max_points", "masks"))
+def _metrics_per_view(arrays: SceneArrays, views, updated, max_points: int, masks: bool):
   budget = views.shape[0]
   steps = jnp.arange(budget)
   # Row t holds the first t + 1 views (the rest -1).
   prefixes = jnp.where(steps[None, :] <= steps[:, None], views[None, :], -1)
-  values = jax.lax.map(lambda f: frames_metrics(arrays, f, carves=updated,
-                                                max_points=max_points), prefixes)
+  count = len(METRIC_NAMES) if masks else 3
+  values = jax.lax.map(lambda f: _object_means(arrays, f, updated, max_points)[:count], prefixes)
   taken = views >= 0
   return prefixes, tuple(jnp.where(taken, v, jnp.nan) for v in values)
 
 
 def metrics_per_view(arrays: SceneArrays, views, *, updated=None,
-                     max_points: int = DEFAULT_MAX_POINTS) -> dict[str, jax.Array]:
+                     max_points: int = DEFAULT_MAX_POINTS,
+                     masks: bool = True) -> dict[str, jax.Array]:
   """The object-mean metrics after each acquired view of an episode (jit-compiled).
 
   Args:
@@ -410,9 +483,11 @@ def metrics_per_view(arrays: SceneArrays, views, *, updated=None,
       (:attr:`~matisse_jax.episode.EpisodeResult.updated`: frozen objects
       are not carved); default all.
     max_points: static bound on reconstruction points per object.
+    masks: static; False leaves out the mask IoU (it renders every held-out
+      candidate at every view).
 
   Returns:
-    ``{"chamfer_mm", "iou", "coverage"}`` -> [B] float32: entry ``t`` is the
+    ``{"chamfer_mm", "iou", "coverage", "mask_iou"}`` -> [B] float32: entry ``t`` is the
     metric of the reconstruction carved by ``views[:t + 1]``, NaN where
     ``views[t] == -1``.
   """
@@ -425,5 +500,6 @@ def metrics_per_view(arrays: SceneArrays, views, *, updated=None,
   _checks.check_bool("updated", updated)
   _checks.check_shape("updated", updated, (views.shape[0], arrays.num_objects))
   max_points = _checks.check_static_int("max_points", max_points, minimum=1)
-  _, values = _metrics_per_view(arrays, views.astype(jnp.int32), updated, max_points)
+  _checks.check_type("masks", masks, bool)
+  _, values = _metrics_per_view(arrays, views.astype(jnp.int32), updated, max_points, masks)
   return dict(zip(METRIC_NAMES, values))

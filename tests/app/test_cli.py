@@ -166,7 +166,7 @@ def test_evaluate_writes_runs_and_summary(tmp_path, capsys, small_scenes):
     assert run["scene"] == "030_fork" and run["setting"] == "object"
     assert run["views"][0] == evaluation.initial_view(arrays, run["seed"])
     assert all(bool(arrays.valid[v]) for v in run["views"])
-    assert set(run["metrics"]) == {"chamfer_mm", "iou", "coverage"}
+    assert set(run["metrics"]) == {"chamfer_mm", "iou", "coverage", "mask_iou"}
   for planner in ("random", "matisse-g"):
     mine = [r for r in runs if r["planner"] == planner]
     for metric in ("chamfer_mm", "iou", "coverage"):

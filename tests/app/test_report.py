@@ -228,7 +228,8 @@ def test_a_directory_of_settings_gives_one_paired_table_with_the_sign_turned(tmp
   rows = [line for line in table.splitlines() if line.startswith("| test generator")]
   assert len(rows) == 2
   # Matisse-G minus the baseline: -1.00 where the baseline is 1 mm worse, exact (a shift).
-  assert "| object | dev | fixed budget | occupancy-f | 3.50 (3.50) | **-1.00 [-1.00, -1.00]** |" in rows[0]
+  assert ("| object | dev | fixed budget | occupancy-f | 3.50 (3.50) | **-1.00 [-1.00, -1.00]** |"
+          in rows[0])
   assert "| room | dev | fixed budget | occupancy-f |" in rows[1] and "**+0.50 [+0.50, +0.50]**" in rows[1]
 
 

@@ -149,3 +149,44 @@ def test_metrics_reject_bad_inputs():
     metrics.surface_coverage(jnp.zeros((3, 3)), jnp.zeros((3, 3)), radius=-1.0)
   with pytest.raises(ValueError, match="occupancy"):
     metrics.surface_cells(jnp.zeros((4, 4), bool))
+
+
+def _silhouette_loop(arrays, cells, camera_index, width):
+  """[R] bool one object's silhouette from one camera, one object at a time (plain loop)."""
+  from matisse_jax import occupancy_map  # pylint: disable=import-outside-toplevel
+  camera = arrays.cameras[camera_index]
+  depth = occupancy_map.lattice_depth(camera, cells[None], arrays.cube_origin[:1],
+                                      arrays.cell_size[:1], grid=arrays.grid_size, width=width)
+  return np.isfinite(np.asarray(depth))
+
+
+def test_mask_iou_averages_the_held_out_silhouettes_and_is_one_on_the_truth():
+  from tests._fixtures import object_case  # pylint: disable=import-outside-toplevel
+  arrays = object_case()[1]
+  truth = np.asarray(arrays.true_occupancy)
+  acquired = np.zeros(arrays.num_candidates, bool)
+  acquired[[0, 5]] = True
+  # A reconstruction: the truth with its upper half filled in (a coarse blob).
+  grid = arrays.grid_size
+  blob = truth.reshape(-1, grid, grid, grid).copy()
+  blob[:, :, :, grid // 2:] |= np.any(blob, axis=-1, keepdims=True)
+  blob = blob.reshape(truth.shape)
+  width = 16
+  got = np.asarray(metrics.mask_iou(arrays, jnp.asarray(blob), jnp.asarray(acquired), width=width))
+  ious = []
+  for c in np.flatnonzero(np.asarray(arrays.valid) & ~acquired):
+    mine = _silhouette_loop(arrays, jnp.asarray(blob[0]), int(c), width)
+    true = _silhouette_loop(arrays, jnp.asarray(truth[0]), int(c), width)
+    if (mine | true).any():
+      ious.append((mine & true).sum() / (mine | true).sum())
+  np.testing.assert_allclose(got, [np.mean(ious)], rtol=1e-5)
+  assert 0.0 < got[0] < 1.0
+  np.testing.assert_allclose(metrics.mask_iou(arrays, jnp.asarray(truth), jnp.asarray(acquired),
+                                              width=width), [1.0])
+  assert float(metrics.mask_iou(arrays, jnp.zeros_like(truth), jnp.asarray(acquired),
+                                width=width)[0]) == 0.0
+  # Nothing held out: no view to judge by.
+  assert np.isnan(metrics.mask_iou(arrays, jnp.asarray(truth),
+                                   jnp.ones(arrays.num_candidates, bool), width=width)[0])
+  with pytest.raises(ValueError, match="carved"):
+    metrics.mask_iou(arrays, jnp.asarray(truth[:, :8]), jnp.asarray(acquired))
