@@ -154,6 +154,8 @@ def evaluation_table(payload: dict, *, reference: str = REFERENCE_PLANNER) -> st
     protocol += f", {payload['split']} split"
   if payload.get("initial_views", "uniform") != "uniform":
     protocol += f", initial views: {payload['initial_views']}"
+  if "centre" in payload:
+    protocol += f", centre {payload['centre']}"
   masks = all("mask_iou" in row for row in payload["summary"].values())
   lines = [
       f"*{payload.get('setting', '?')}: {scenes} scenes x {seeds} seeds, budget "

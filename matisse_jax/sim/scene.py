@@ -340,7 +340,8 @@ def check_scene_arguments(seed, min_distance, grid_size, token_grid):
 def object_scene(mesh, *, width: int = 256, height: int = 256,
                  fov_x_deg: float = DEFAULT_FOV_X_DEG, cube_size: float = 1.0,
                  per_axis: int = 3, grid_size: int = 64, token_grid: int = 16,
-                 min_distance: float = 0.05, ell: float = 0.5, seed: int = 0) -> Scene:
+                 min_distance: float = 0.05, ell: float = 0.5, seed: int = 0,
+                 target=None) -> Scene:
   """The single-object setting: one mesh, cameras on a cube grid around it.
 
   Args:
@@ -356,6 +357,9 @@ def object_scene(mesh, *, width: int = 256, height: int = 256,
     min_distance: clearance of a valid camera from the object's tokens.
     ell: exploration length scale (metres).
     seed: seeds the surface samples.
+    target: [3] the point the camera grid is centred on and every camera
+      looks at, e.g. an estimate of the object's centre; default the centre
+      of the object's canonical cube (which stays on the object either way).
 
   Returns:
     A :class:`Scene` with ``setting == "object"``.
@@ -364,7 +368,11 @@ def object_scene(mesh, *, width: int = 256, height: int = 256,
   mesh, name = as_mesh(mesh)
   obj = voxelize(mesh, grid_size=grid_size, token_grid=token_grid, margin=CUBE_MARGIN,
                  method="surface")
-  target = np.asarray(obj.center, np.float32)
+  if target is None:
+    target = obj.center
+  target = np.asarray(target, np.float32)
+  if target.shape != (3,) or not np.all(np.isfinite(target)):
+    raise ValueError(f"target must be a finite [3] point, got {target!r}")
   positions = np.asarray(cube_grid_positions(center=target, size=cube_size, per_axis=per_axis))
   static_boxes = np.zeros((0, 2, 3))
   valid = candidate_validity(positions, [obj], static_boxes, None, min_distance)

@@ -45,6 +45,16 @@ def test_object_scene_is_the_cube_grid_around_the_object():
   assert _looks_at(scene)
   assert (scene.width, scene.height) == (32, 32)
   assert scene.static_boxes.shape == (0, 2, 3) and scene.bounds is None
+  # An estimated centre moves the grid and where it looks, not the object's cube.
+  shift = np.array([0.03, -0.02, 0.01], np.float32)
+  moved = object_scene("006_mustard_bottle", width=32, height=32, grid_size=16, token_grid=4,
+                       target=scene.target + shift)
+  np.testing.assert_allclose(moved.positions, scene.positions + shift, atol=1e-6)
+  np.testing.assert_allclose(moved.target, scene.target + shift, atol=1e-6)
+  assert _looks_at(moved)
+  np.testing.assert_array_equal(moved.objects[0].token_centers, scene.objects[0].token_centers)
+  with pytest.raises(ValueError, match="target"):
+    object_scene("006_mustard_bottle", width=32, height=32, target=(0.0, np.nan, 0.0))
 
 
 def test_object_scene_accepts_paths_and_meshes(tmp_path):
