@@ -159,3 +159,30 @@ def test_observe_maps_what_the_view_sees_and_the_occupancy_planners_read_the_map
                                     True, 0.25)
              for c in np.flatnonzero(allowed) if c != int(choice.view))
   np.testing.assert_allclose(tail, best, rtol=1e-5)
+
+
+def test_the_map_only_grows_and_a_mapped_scene_has_no_gain():
+  occupied, centers, sizes = _two_objects(5)
+  cameras = [_camera(eye)[0] for eye in ((1.2, 0.4, 0.8), (-1.0, -1.1, 0.5))]
+  mapped = np.zeros_like(occupied)
+  for camera in cameras:
+    after = np.asarray(occupancy_map.integrate_view(jnp.asarray(mapped), camera, occupied,
+                                                    centers, sizes, BOX, token_grid=TOKENS,
+                                                    width=MAP_WIDTH))
+    assert np.all(after >= mapped) and after.sum() > mapped.sum()
+    mapped = after
+  batched = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *cameras)
+  counted = jnp.ones(2, bool)
+  gains = np.asarray(occupancy_map.unmapped_gains(batched, jnp.asarray(mapped), occupied, counted,
+                                                  centers, sizes, BOX, token_grid=TOKENS,
+                                                  width=MAP_WIDTH))
+  np.testing.assert_array_equal(gains, 0.0)  # every cell these cameras see is mapped
+  fresh = np.asarray(occupancy_map.unmapped_gains(batched, jnp.zeros_like(mapped), occupied,
+                                                  counted, centers, sizes, BOX, token_grid=TOKENS,
+                                                  width=MAP_WIDTH))
+  assert np.all(fresh > 0) and np.all(fresh <= occupied.size)
+  # Frozen objects do not count.
+  none = np.asarray(occupancy_map.unmapped_gains(batched, jnp.zeros_like(mapped), occupied,
+                                                 jnp.zeros(2, bool), centers, sizes, BOX,
+                                                 token_grid=TOKENS, width=MAP_WIDTH))
+  np.testing.assert_array_equal(none, 0.0)
