@@ -50,9 +50,14 @@ BRANCH_WIDTH = 64
 """Prefixes the receding-horizon beam keeps at each depth."""
 
 
+def _image_height(camera: Camera, width: int) -> int:
+  """H, the rows of a ``width``-pixel-wide image with the camera's aspect."""
+  return max(1, round(camera.height * width / camera.width))
+
+
 def _pixel_directions(camera: Camera, width: int) -> jax.Array:
   """[H * W, 3] unit world directions of the centres of a ``width``-pixel-wide image."""
-  height = max(1, round(camera.height * width / camera.width))
+  height = _image_height(camera, width)
   u = (jnp.arange(width, dtype=jnp.float32) + 0.5) * (camera.width / width)
   v = (jnp.arange(height, dtype=jnp.float32) + 0.5) * (camera.height / height)
   uu, vv = jnp.meshgrid(u, v)
@@ -76,10 +81,9 @@ def _box_interval(origin, directions, low, high):
   return entry, leave
 
 
-def _lattices(token_centers, token_size):
-  """[O, 3] low corners and [O, 3] high corners of every object's token cube."""
-  half = token_size[:, None] / 2
-  return jnp.min(token_centers, axis=1) - half, jnp.max(token_centers, axis=1) + half
+def _low_corners(token_centers, token_size):
+  """[O, 3] the minimum corner of every object's token cube."""
+  return jnp.min(token_centers, axis=1) - token_size[:, None] / 2
 
 
 def _first_occupied(origin, directions, occupied, low, high, size, *, token_grid: int):
@@ -135,7 +139,7 @@ def ray_cast_depth(camera: Camera, occupied, token_centers, token_size, occluder
   Returns:
     [H * W] float32 distances, ``inf`` where a ray hits nothing.
   """
-  low, _ = _lattices(token_centers, token_size)
+  low = _low_corners(token_centers, token_size)
   return lattice_depth(camera, occupied, low, token_size, occluder_boxes, grid=token_grid,
                        width=width)
 
@@ -179,7 +183,7 @@ def visible_cells(camera: Camera, occupied, token_centers, token_size, occluder_
   """
   depth = ray_cast_depth(camera, occupied, token_centers, token_size, occluder_boxes,
                          token_grid=token_grid, width=width)
-  height = max(1, round(camera.height * width / camera.width))
+  height = _image_height(camera, width)
   points = token_centers.reshape(-1, 3)
   local = (points - camera.center) @ camera.world_from_camera[:3, :3]
   z = local[:, 2]
