@@ -129,9 +129,12 @@ def test_observe_maps_what_the_view_sees_and_the_occupancy_planners_read_the_map
   arrays = object_case()[1]
   state, config, first = _after_first_view(arrays, scene=True)
   tokens = np.asarray(mj.planning.token_occupancy(state, arrays))
-  seen = np.asarray(occupancy_map.visible_cells(
-      arrays.cameras[first], jnp.asarray(tokens), arrays.token_centers, arrays.token_size,
-      arrays.occluder_boxes, token_grid=arrays.token_grid))
+  def cells_seen(camera):  # one compiled program for every camera below
+    return np.asarray(_seen(camera, jnp.asarray(tokens), arrays.token_centers, arrays.token_size,
+                            arrays.occluder_boxes, token_grid=arrays.token_grid,
+                            width=occupancy_map.MAP_IMAGE_WIDTH))
+
+  seen = cells_seen(arrays.cameras[first])
   np.testing.assert_array_equal(state.mapped, seen)
   assert seen.any()
   unmapped = _after_first_view(arrays, scene=False)[0]
@@ -139,11 +142,8 @@ def test_observe_maps_what_the_view_sees_and_the_occupancy_planners_read_the_map
 
   # Occupancy-F: the most unmapped cells seen, times exp(-0.25 * metres from the last view).
   choice = mj.select_view(state, arrays, config, planner="occupancy-f")
-  counts = np.array([
-      (np.asarray(occupancy_map.visible_cells(
-          arrays.cameras[c], jnp.asarray(tokens), arrays.token_centers, arrays.token_size,
-          arrays.occluder_boxes, token_grid=arrays.token_grid)) & ~seen).sum()
-      for c in range(arrays.num_candidates)], np.float32)
+  counts = np.array([(cells_seen(arrays.cameras[c]) & ~seen).sum()
+                     for c in range(arrays.num_candidates)], np.float32)
   positions = np.asarray(arrays.positions)
   discount = np.exp(-0.25 * np.linalg.norm(positions - positions[first], axis=-1))
   np.testing.assert_allclose(choice.gains, counts * discount, rtol=1e-6)

@@ -155,8 +155,9 @@ def _silhouette_loop(arrays, cells, camera_index, width):
   """[R] bool one object's silhouette from one camera, one object at a time (plain loop)."""
   from matisse_jax import occupancy_map  # pylint: disable=import-outside-toplevel
   camera = arrays.cameras[camera_index]
-  depth = occupancy_map.lattice_depth(camera, cells[None], arrays.cube_origin[:1],
-                                      arrays.cell_size[:1], grid=arrays.grid_size, width=width)
+  depth = jax.jit(occupancy_map.lattice_depth, static_argnames=("grid", "width"))(
+      camera, cells[None], arrays.cube_origin[:1], arrays.cell_size[:1], grid=arrays.grid_size,
+      width=width)
   return np.isfinite(np.asarray(depth))
 
 
