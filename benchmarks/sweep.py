@@ -65,6 +65,7 @@ import numpy as np
 
 from benchmarks._common import RESULTS_DIR, block, report, write_results
 from matisse_jax import episode as episode_lib
+from matisse_jax import as_planner
 from matisse_jax import planner_config
 from matisse_jax import sim
 from matisse_jax.sim import sweep as sweep_lib
@@ -124,10 +125,9 @@ def _statics(config):
   return dict(budget=config.budget, horizon=config.horizon)
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))
-def _STEP(state, arrays, config, key, *, planner, max_occupied, method):
-  return episode_lib.episode_step(state, arrays, config, key, planner=planner,
-                                  max_occupied=max_occupied, method=method)
+@functools.partial(jax.jit, static_argnames=("planner",))
+def _STEP(state, arrays, config, key, *, planner):
+  return episode_lib.episode_step(state, arrays, config, key, planner=planner)
 
 
 
@@ -151,8 +151,8 @@ def _step_loop(scenes, base, points, seed=0, *, eager=False):
         for _ in range(config.budget - 1):
           state = jax.device_get(step(
               jax.tree_util.tree_map(jnp.asarray, state), arrays, config, key,
-              planner="matisse-g", max_occupied=arrays.num_objects * arrays.num_tokens,
-              method="auto"))
+              planner=as_planner("matisse-g",
+                                 max_occupied=arrays.num_objects * arrays.num_tokens)))
         result = episode_lib.episode_result(jax.tree_util.tree_map(jnp.asarray, state))
         block(episode_metrics(arrays, result))
         row.append(np.asarray(result.views))

@@ -53,6 +53,7 @@ from matisse_jax.occupancy import token_occupancy
 from matisse_jax.occupancy import unpack_cells
 from matisse_jax.planning import PLANNERS
 from matisse_jax.planning import Planner
+from matisse_jax.planning import as_planner
 from matisse_jax.planning import PlannerState
 from matisse_jax.planning import PlanningScene
 from matisse_jax.planning import ViewChoice
@@ -126,6 +127,7 @@ __all__ = (
     "ViewChoice",
     "accumulated_evidence",
     "action_space",
+    "as_planner",
     "box_action_space",
     "cameras_looking_at",
     "candidate_gains",

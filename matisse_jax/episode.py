@@ -72,7 +72,7 @@ from matisse_jax.config import check_scalar_config
 from matisse_jax.memory import EvidenceMemory
 from matisse_jax.occupancy import carve
 from matisse_jax.scene_arrays import SceneArrays
-from matisse_jax.search import METHODS
+from matisse_jax.planning import Planner
 
 PLANNERS = planning.PLANNERS
 """The planner registry (see :data:`matisse_jax.planning.PLANNERS`)."""
@@ -148,22 +148,20 @@ def initial_state(arrays: SceneArrays, config: PlannerConfig, initial_view):
   return observe_precomputed(state, arrays, initial_view, tau_occ=config.tau_occ)
 
 
-def episode_step(state, arrays: SceneArrays, config: PlannerConfig, key, *, planner,
-                 max_occupied, method):
-  choice = planning.select_view(state, arrays, config, key, planner=planner,
-                                max_occupied=max_occupied, method=method)
+def episode_step(state, arrays: SceneArrays, config: PlannerConfig, key, *, planner: Planner):
+  """One planning step of :func:`run_episode`: select, then observe (``planner`` a value)."""
+  choice = planning.select_view(state, arrays, config, key, planner=planner)
   # Only objects some view has seen may freeze: an unseen one does not change.
-  seen = planning.seen_objects(state, arrays, choice.view, max_occupied=max_occupied)
+  seen = planning.seen_objects(state, arrays, choice.view, max_occupied=planner.max_occupied)
   return observe_precomputed(state, arrays, choice.view, tau_occ=config.tau_occ,
                              occluders=choice.occluders, freezable=seen)
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))
+@functools.partial(jax.jit, static_argnames=("planner",))
 def _run_episode(arrays: SceneArrays, config: PlannerConfig, initial_view, key, *,
-                 planner: str, max_occupied: int, method: str) -> EpisodeResult:
+                 planner: Planner) -> EpisodeResult:
   state = initial_state(arrays, config, initial_view)
-  body = functools.partial(episode_step, arrays=arrays, config=config, key=key, planner=planner,
-                           max_occupied=max_occupied, method=method)
+  body = functools.partial(episode_step, arrays=arrays, config=config, key=key, planner=planner)
   state, _ = jax.lax.scan(lambda s, _: (body(s), None), state, None,
                           length=config.budget - 1)
   return episode_result(state)
@@ -196,8 +194,8 @@ def check_view_index(name: str, view, arrays) -> jax.Array:
 
 
 def run_episode(arrays: SceneArrays, config: PlannerConfig, *, initial_view: ArrayLike,
-                planner: str, key: jax.Array | None = None, max_occupied: int | None = None,
-                method: str = "auto") -> EpisodeResult:
+                planner: str | Planner, key: jax.Array | None = None,
+                max_occupied: int | None = None, method: str | None = None) -> EpisodeResult:
   """Plays one active-reconstruction episode in one compiled call.
 
   Args:
@@ -206,44 +204,45 @@ def run_episode(arrays: SceneArrays, config: PlannerConfig, *, initial_view: Arr
       (``vmap`` over batched ones). ``budget`` counts the initial view.
     initial_view: scalar int index of a valid candidate, acquired first (may
       be traced).
-    planner: static, a name in :data:`PLANNERS` (see the module docstring).
+    planner: static, a name in :data:`PLANNERS` or a
+      :class:`~matisse_jax.Planner` value (see the module docstring).
     key: a PRNG key, required by ``"random"`` (ignored by the others).
     max_occupied: static bound on the occluding tokens of the depth buffer
-      (see :func:`~matisse_jax.scene_gains`); default ``O * Q``, which never
-      drops a token (with a concrete ``arrays.object_mask``, the real
-      objects' ``O * Q``, so that a padded scene runs the same program as
-      the unpadded one). A smaller bound is faster but silently ignores the
-      tokens past it.
-    method: static search method of ``"matisse-rh"`` (see
-      :func:`~matisse_jax.receding_horizon`).
+      (see :func:`~matisse_jax.scene_gains`); overrides the planner's own;
+      by default ``O * Q``, which never drops a token (with a concrete
+      ``arrays.object_mask``, the real objects' ``O * Q``, so that a padded
+      scene runs the same program as the unpadded one). A smaller bound is
+      faster but silently ignores the tokens past it.
+    method: static search method of the receding-horizon planners (see
+      :func:`~matisse_jax.receding_horizon`); overrides the planner's own
+      (``"auto"`` for the registry's).
 
   Returns:
     An :class:`EpisodeResult`.
   """
-  initial_view, key, max_occupied = check_episode_inputs(
+  initial_view, key, planner = check_episode_inputs(
       arrays, config, initial_view, key, planner=planner, max_occupied=max_occupied,
       method=method)
-  return _run_episode(arrays, config, initial_view, key, planner=planner,
-                      max_occupied=max_occupied, method=method)
+  return _run_episode(arrays, config, initial_view, key, planner=planner)
 
 
 def check_episode_inputs(arrays, config, initial_view, key, *, planner, max_occupied, method):
   """The public boundary's checks of an episode driver.
 
   Returns:
-    ``(initial_view, key, max_occupied)``: the checked initial view, the key
-    (``PRNGKey(0)`` for ``None``, which only ``"random"`` refuses) and the
-    static depth-buffer bound (its default for ``None``).
+    ``(initial_view, key, planner)``: the checked initial view, the key
+    (``PRNGKey(0)`` for ``None``, which only the random searches refuse) and
+    the :class:`~matisse_jax.Planner` value with its options set (the
+    depth-buffer bound's default for ``None``).
   """
   _checks.check_type("arrays", arrays, SceneArrays)
   check_scalar_config(config)
-  _checks.check_choice("planner", planner, PLANNERS)
-  _checks.check_choice("method", method, METHODS)
-  max_occupied = default_max_occupied(arrays) if max_occupied is None else max_occupied
-  max_occupied = _checks.check_static_int("max_occupied", max_occupied, minimum=1)
+  planner = planning.as_planner(planner, max_occupied=max_occupied, method=method)
+  if planner.max_occupied is None:
+    planner = planner.with_options(max_occupied=default_max_occupied(arrays))
   initial_view = check_view_index("initial_view", initial_view, arrays)
   if key is None:
-    if PLANNERS[planner].search in planning.RANDOM_SEARCHES:
-      raise ValueError(f"key is required for planner={planner!r}")
+    if planner.search in planning.RANDOM_SEARCHES:
+      raise ValueError(f"key is required for the {planner.search!r} search")
     key = jax.random.PRNGKey(0)
-  return initial_view, key, max_occupied
+  return initial_view, key, planner

@@ -230,27 +230,26 @@ def _take(carry: _Carry, arrays, view, group, object_groups, *, tau_occ, max_occ
   return _Carry(state, group, view_groups)
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method"))
+@functools.partial(jax.jit, static_argnames=("planner",))
 def _run_grouped_episode(arrays, config, object_groups, candidate_groups, initial_view, key, *,
-                         planner, max_occupied, method) -> GroupedEpisodeResult:
+                         planner: planning.Planner) -> GroupedEpisodeResult:
   budget = config.budget
   deadlines = group_deadlines(object_groups, budget)
   state = planning.init_state(arrays, memory_depth=config.memory_depth, budget=budget)
   first = next_group(state, arrays, object_groups, candidate_groups, 0, deadlines=deadlines)
   carry = _Carry(state, first, jnp.full(budget, -1, jnp.int32))
   carry = _take(carry, arrays, initial_view, first, object_groups, tau_occ=config.tau_occ,
-                max_occupied=max_occupied)
+                max_occupied=planner.max_occupied)
 
   def step(carry: _Carry, _):
     group = next_group(carry.state, arrays, object_groups, candidate_groups, carry.group,
                        deadlines=deadlines)
     view_state, view_scene = group_view(carry.state, arrays, object_groups, candidate_groups,
                                         group)
-    choice = planning.select_view(view_state, view_scene, config, key, planner=planner,
-                                  max_occupied=max_occupied, method=method)
+    choice = planning.select_view(view_state, view_scene, config, key, planner=planner)
     view = jnp.where(group < object_groups.shape[0], choice.view, -1)
     return _take(carry, arrays, view, group, object_groups, tau_occ=config.tau_occ,
-                 max_occupied=max_occupied, occluders=choice.occluders), None
+                 max_occupied=planner.max_occupied, occluders=choice.occluders), None
 
   carry, _ = jax.lax.scan(step, carry, None, length=budget - 1)
   return GroupedEpisodeResult(episode_lib.episode_result(carry.state), carry.view_groups)
@@ -269,9 +268,10 @@ def _check_groups(name: str, groups, size: int, num_objects: int) -> jax.Array:
 
 
 def run_grouped_episode(arrays: SceneArrays, config: PlannerConfig, *, object_groups: ArrayLike,
-                        candidate_groups: ArrayLike, initial_view: ArrayLike, planner: str,
-                        key: jax.Array | None = None, max_occupied: int | None = None,
-                        method: str = "auto") -> GroupedEpisodeResult:
+                        candidate_groups: ArrayLike, initial_view: ArrayLike,
+                        planner: str | planning.Planner, key: jax.Array | None = None,
+                        max_occupied: int | None = None,
+                        method: str | None = None) -> GroupedEpisodeResult:
   """Plays the groups of a scene in sequence, one compiled call (the real-robot procedure).
 
   The episode is on one group at a time, from group 0 up
@@ -296,16 +296,18 @@ def run_grouped_episode(arrays: SceneArrays, config: PlannerConfig, *, object_gr
     candidate_groups: [N] int the group whose candidate set holds each
       candidate (-1: no group's).
     initial_view: scalar int index of a valid candidate (may be traced).
-    planner: static name in :data:`~matisse_jax.PLANNERS`.
+    planner: static, a name in :data:`~matisse_jax.PLANNERS` or a
+      :class:`~matisse_jax.Planner` value.
     key: a PRNG key, required by ``"random"``.
     max_occupied: static depth-buffer bound (see
       :func:`~matisse_jax.run_episode`).
-    method: static search method of the receding-horizon planners.
+    method: static search method of the receding-horizon planners
+      (overrides the planner's own).
 
   Returns:
     A :class:`GroupedEpisodeResult`.
   """
-  initial_view, key, max_occupied = episode_lib.check_episode_inputs(
+  initial_view, key, planner = episode_lib.check_episode_inputs(
       arrays, config, initial_view, key, planner=planner, max_occupied=max_occupied,
       method=method)
   object_groups = _check_groups("object_groups", object_groups, arrays.num_objects,
@@ -313,4 +315,4 @@ def run_grouped_episode(arrays: SceneArrays, config: PlannerConfig, *, object_gr
   candidate_groups = _check_groups("candidate_groups", candidate_groups, arrays.num_candidates,
                                    arrays.num_objects)
   return _run_grouped_episode(arrays, config, object_groups, candidate_groups, initial_view, key,
-                              planner=planner, max_occupied=max_occupied, method=method)
+                              planner=planner)

@@ -25,8 +25,9 @@ The sub-steps (see docs/math.md for the equations):
 * selection: :func:`select_view`, greedy on the scores or the receding-horizon
   search on the gains, or a uniform draw, as the planner's entry says.
 
-A planner is one entry of :data:`PLANNERS` (name -> :class:`Planner`); adding
-one means adding an entry with :func:`register_planner`.
+A planner is a :class:`Planner` value (its gain, its search, its static
+options); :data:`PLANNERS` names the built-in ones, and :func:`register_planner`
+adds a name. Every ``planner=`` takes a name or a value.
 
 Everything here is pure and jit-able: no Python loops over tokens, candidates
 or branches, and no checks (the public entry points, e.g. ``run_episode``,
@@ -572,7 +573,12 @@ GainFunction = Callable[..., tuple[jax.Array, jax.Array]]
 
 
 class Planner(NamedTuple):
-  """One entry of the planner registry.
+  """A planner, as a value: its gain, its search and its static options (hashable).
+
+  The registry :data:`PLANNERS` names the built-in ones; every function that
+  takes ``planner=`` takes a name or a value, e.g.
+  ``PLANNERS["matisse-g"].with_options(max_occupied=256)``, which the
+  planning step reads instead of separate static arguments.
 
   Attributes:
     gains: ``gains(state, scene, config, *, max_occupied) -> ([N] gains, []
@@ -591,6 +597,10 @@ class Planner(NamedTuple):
     description: one line for the docs and the CLI.
     version: the version of the entry's definition; it changes when a name
       comes to mean another planner, and result files record it.
+    max_occupied: static bound on the depth buffer's occluders, or None
+      (``O * Q``, which drops none; see :func:`~matisse_jax.scene_gains`).
+    method: static method of the receding-horizon search
+      (:func:`~matisse_jax.receding_horizon`).
   """
 
   gains: GainFunction | None
@@ -598,6 +608,25 @@ class Planner(NamedTuple):
   search: str
   description: str = ""
   version: int = 1
+  max_occupied: int | None = None
+  method: str = "auto"
+
+  def with_options(self, *, max_occupied: int | None = None,
+                   method: str | None = None) -> "Planner":
+    """This planner with the given static options set (None keeps an option).
+
+    Raises:
+      ValueError: on a ``max_occupied`` that is not a Python int >= 1 or an
+        unknown ``method``.
+    """
+    planner = self
+    if max_occupied is not None:
+      planner = planner._replace(
+          max_occupied=_checks.check_static_int("max_occupied", max_occupied, minimum=1))
+    if method is not None:
+      _checks.check_choice("method", method, search.METHODS)
+      planner = planner._replace(method=method)
+    return planner
 
 
 _REGISTRY: dict[str, Planner] = {
@@ -657,12 +686,40 @@ def register_planner(name: str, planner: Planner) -> None:
     raise ValueError(f"name must be a non-empty string, got {name!r}")
   if name in _REGISTRY:
     raise ValueError(f"planner {name!r} is already registered")
+  _REGISTRY[name] = _check_planner(planner)
+
+
+def _check_planner(planner: Planner) -> Planner:
   _checks.check_type("planner", planner, Planner)
   _checks.check_choice("planner.search", planner.search, SEARCHES)
   if (planner.gains is None) != (planner.search in RANDOM_SEARCHES):
     raise ValueError("planner.gains must be None exactly when planner.search is 'random' or "
                      "'random-walk'")
-  _REGISTRY[name] = planner
+  _checks.check_choice("planner.method", planner.method, search.METHODS)
+  if planner.max_occupied is not None:
+    _checks.check_static_int("planner.max_occupied", planner.max_occupied, minimum=1)
+  return planner
+
+
+def as_planner(planner: str | Planner, *, max_occupied: int | None = None,
+               method: str | None = None) -> Planner:
+  """The :class:`Planner` a name of :data:`PLANNERS` or a value stands for, options set.
+
+  Args:
+    planner: a registered name or a :class:`Planner`.
+    max_occupied, method: static options that override the planner's own
+      (None keeps them); see :meth:`Planner.with_options`.
+
+  Raises:
+    ValueError: on an unknown name, a value that is not a well-formed
+      :class:`Planner`, or a bad option.
+  """
+  if isinstance(planner, str):
+    _checks.check_choice("planner", planner, PLANNERS)
+    planner = _REGISTRY[planner]
+  else:
+    _check_planner(planner)
+  return planner.with_options(max_occupied=max_occupied, method=method)
 
 
 def _buffer_bound(scene, max_occupied: int | None) -> int:
@@ -676,41 +733,55 @@ def _static_items(options) -> tuple | None:
 
 
 def candidate_gains(state: PlannerState, scene: PlanningScene, config: PlannerConfig, *,
-                    planner: str, max_occupied: int | None = None,
+                    planner: str | Planner, max_occupied: int | None = None,
                     visibility: Mapping[str, int] | None = None) -> tuple[jax.Array, jax.Array]:
   """[N] the planner's gain of every candidate, and [] the depth buffer's occluders.
 
-  ``max_occupied``: static bound on the buffer's occluders; default ``O * Q``.
+  ``planner``: a name in :data:`PLANNERS` or a :class:`Planner` value.
+  ``max_occupied``: static bound on the buffer's occluders (overrides the
+  planner's own); default ``O * Q``.
   ``visibility``: optional static depth-buffer options (``buffer_size``,
   ``splats``; a dict or its items) for a gain that takes them (Matisse's).
   """
-  return _candidate_gains(state, scene, config, planner=planner, max_occupied=max_occupied,
+  return _candidate_gains(state, scene, config,
+                          planner=as_planner(planner, max_occupied=max_occupied),
                           visibility=_static_items(visibility))
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "visibility"))
-def _candidate_gains(state, scene, config, *, planner, max_occupied, visibility):
-  return PLANNERS[planner].gains(state, scene, config,
-                                 max_occupied=_buffer_bound(scene, max_occupied),
-                                 **dict(visibility or ()))
+@functools.partial(jax.jit, static_argnames=("planner", "visibility"))
+def _candidate_gains(state, scene, config, *, planner: Planner, visibility):
+  return planner.gains(state, scene, config,
+                       max_occupied=_buffer_bound(scene, planner.max_occupied),
+                       **dict(visibility or ()))
 
 
 @jax.jit
 def exploration(state: PlannerState, scene: PlanningScene, config: PlannerConfig) -> jax.Array:
   """[N] exploration factor ``w(c; S)`` of every candidate, given the poses taken."""
-  return scoring.exploration_factor_unchecked(scene.positions, state.poses, state.taken,
-                                              lam=config.lam, ell=config.ell, metric=scene.metric,
-                                              center=scene.target)
+  return scoring.exploration_factor_unchecked(scene.positions,
+                                              exploration_terms(state, scene, config))
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "max_occupied"))
+def exploration_terms(state: PlannerState, scene: PlanningScene,
+                      config: PlannerConfig) -> scoring.ExplorationTerms:
+  """The exploration factor's terms of a state: the poses taken, lam, ell, the metric."""
+  return scoring.ExplorationTerms(acquired=state.poses, acquired_mask=state.taken,
+                                  lam=config.lam, ell=config.ell, center=scene.target,
+                                  metric=scene.metric)
+
+
 def candidate_scores(state: PlannerState, scene: PlanningScene, config: PlannerConfig, *,
-                     planner: str,
+                     planner: str | Planner,
                      max_occupied: int | None = None) -> tuple[jax.Array, jax.Array]:
   """[N] one-step scores (gain, times ``w`` when the planner explores) and [] occluders."""
-  gains, occluders = candidate_gains(state, scene, config, planner=planner,
-                                     max_occupied=max_occupied)
-  if PLANNERS[planner].explore:
+  return _candidate_scores(state, scene, config,
+                           planner=as_planner(planner, max_occupied=max_occupied))
+
+
+@functools.partial(jax.jit, static_argnames=("planner",))
+def _candidate_scores(state, scene, config, *, planner: Planner):
+  gains, occluders = _candidate_gains(state, scene, config, planner=planner, visibility=None)
+  if planner.explore:
     gains = gains * exploration(state, scene, config)
   return gains, occluders
 
@@ -764,37 +835,40 @@ class ViewChoice(NamedTuple):
 
 
 def select_view(state: PlannerState, scene: PlanningScene, config: PlannerConfig,
-                key: jax.Array | None = None, *, planner: str, max_occupied: int | None = None,
-                method: str = "auto", visibility: Mapping[str, int] | None = None) -> ViewChoice:
-  """The next view of ``planner``: greedy, receding horizon or random, as registered.
+                key: jax.Array | None = None, *, planner: str | Planner,
+                max_occupied: int | None = None, method: str | None = None,
+                visibility: Mapping[str, int] | None = None) -> ViewChoice:
+  """The next view of ``planner``: greedy, receding horizon or random, as it says.
 
   Args:
     state: the current :class:`PlannerState`.
     scene: the :class:`PlanningScene` (the oracle needs a SceneArrays).
     config: a scalar :class:`~matisse_jax.PlannerConfig`.
     key: a PRNG key (the random searches only; folded with the step).
-    planner: static name in :data:`PLANNERS`.
-    max_occupied: static bound on the depth buffer's occluders (default
-      ``O * Q``, which drops none; smaller is faster, see
-      :func:`~matisse_jax.scene_gains`).
-    method: static method of the receding-horizon search.
+    planner: static, a name in :data:`PLANNERS` or a :class:`Planner` value
+      (with its options).
+    max_occupied: static bound on the depth buffer's occluders; overrides
+      the planner's own (default ``O * Q``, which drops none; smaller is
+      faster, see :func:`~matisse_jax.scene_gains`).
+    method: static method of the receding-horizon search; overrides the
+      planner's own (``"auto"`` for the registry's).
     visibility: optional static depth-buffer options of the gain
       (:func:`candidate_gains`).
 
   Returns:
     A :class:`ViewChoice`.
   """
-  return _select_view(state, scene, config, key, planner=planner, max_occupied=max_occupied,
-                      method=method, visibility=_static_items(visibility))
+  return _select_view(state, scene, config, key,
+                      planner=as_planner(planner, max_occupied=max_occupied, method=method),
+                      visibility=_static_items(visibility))
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "max_occupied", "method", "visibility"))
-def _select_view(state, scene, config, key, *, planner, max_occupied, method, visibility):
-  entry = PLANNERS[planner]
+@functools.partial(jax.jit, static_argnames=("planner", "visibility"))
+def _select_view(state, scene, config, key, *, planner: Planner, visibility):
   allowed = allowed_candidates(state, scene)
   factor = exploration(state, scene, config)
-  if entry.search in RANDOM_SEARCHES:
-    if entry.search == "random-walk":
+  if planner.search in RANDOM_SEARCHES:
+    if planner.search == "random-walk":
       allowed = random_walk_candidates(state, scene, allowed)
     logits = jnp.where(allowed, 0.0, -jnp.inf)
     choice = jax.random.categorical(jax.random.fold_in(key, state.step), logits)
@@ -802,21 +876,21 @@ def _select_view(state, scene, config, key, *, planner, max_occupied, method, vi
     unscored = jnp.full(scene.num_candidates, jnp.nan, jnp.float32)
     return ViewChoice(view, jnp.float32(jnp.nan), jnp.int32(0), unscored, factor, unscored)
   gains, occluders = _candidate_gains(state, scene, config, planner=planner,
-                                      max_occupied=max_occupied, visibility=visibility)
-  if entry.search == "path-cost-horizon":
+                                      visibility=visibility)
+  if planner.search == "path-cost-horizon":
     start, has_start = last_pose(state)
     view, _ = occupancy_map.path_cost_horizon(gains, scene.positions, start, has_start, allowed,
                                               horizon=config.horizon)
     scores = gains * occupancy_map.path_discount(scene.positions, start, has_start)
     return ViewChoice(view, scores[jnp.maximum(view, 0)], occluders, gains, factor, scores)
-  if entry.search == "receding-horizon":
+  if planner.search == "receding-horizon":
     result = search.receding_horizon(
         gains, scene.positions, state.poses, state.taken, allowed, horizon=config.horizon,
         gamma=config.gamma, lam=config.lam, ell=config.ell, metric=scene.metric,
-        center=scene.target, method=method)
+        center=scene.target, method=planner.method)
     view = result.first.astype(jnp.int32)
     scores = gains * factor
     return ViewChoice(view, scores[jnp.maximum(view, 0)], occluders, gains, factor, scores)
-  scores = gains * factor if entry.explore else gains
+  scores = gains * factor if planner.explore else gains
   view = scoring.greedy_select_unchecked(scores, allowed)
   return ViewChoice(view, scores[jnp.maximum(view, 0)], occluders, gains, factor, scores)

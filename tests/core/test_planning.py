@@ -130,6 +130,37 @@ def test_a_registered_planner_runs_everywhere_by_name():
     visited.add(best)
     expected.append(best)
   np.testing.assert_array_equal(result.views, expected)
+  # The same planner as a value, never registered: the same program and views.
+  value = mj.Planner(farthest_gains, explore=False, search="greedy")
+  by_value = mj.run_episode(arrays, config, initial_view=_first(arrays), planner=value)
+  np.testing.assert_array_equal(by_value.views, expected)
+
+
+def test_a_planner_value_carries_its_options_and_plays_as_its_name():
+  arrays, config = _arrays(), _config()
+  bound = arrays.num_objects * arrays.num_tokens  # run_episode's default for this scene
+  value = mj.PLANNERS["matisse-g"].with_options(max_occupied=bound)
+  assert value.max_occupied == bound and value.method == "auto"
+  assert mj.as_planner("matisse-g", max_occupied=bound) == value
+  assert mj.as_planner(value, method="beam") == value._replace(method="beam")
+  assert hash(mj.as_planner("matisse-g")) == hash(mj.PLANNERS["matisse-g"])
+  by_name = mj.run_episode(arrays, config, initial_view=_first(arrays), planner="matisse-g")
+  by_value = mj.run_episode(arrays, config, initial_view=_first(arrays), planner=value)
+  np.testing.assert_array_equal(by_value.views, by_name.views)
+  np.testing.assert_array_equal(by_value.occupancy, by_name.occupancy)
+  state = _own_loop(arrays, config, "matisse-g")
+  choice = mj.select_view(state, arrays, config, planner=value)
+  keyword = mj.select_view(state, arrays, config, planner="matisse-g", max_occupied=bound)
+  np.testing.assert_array_equal(choice.scores, keyword.scores)
+  for bad, match in ((lambda: mj.as_planner("nope"), "planner must be one of"),
+                     (lambda: mj.as_planner(3), "planner must be a Planner"),
+                     (lambda: value.with_options(max_occupied=0), "max_occupied must be >= 1"),
+                     (lambda: value.with_options(method="annealing"), "method must be one of"),
+                     (lambda: mj.select_view(state, arrays, config,
+                                             planner=value._replace(search="annealing")),
+                      "planner.search must be one of")):
+    with pytest.raises(ValueError, match=match):
+      bad()
 
 
 def test_bad_planner_entries_are_refused():
