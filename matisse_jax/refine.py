@@ -78,7 +78,9 @@ from matisse_jax.action_spaces import (KINDS, ActionSpace, action_space,  # noqa
 from matisse_jax.candidates import cameras_looking_at
 from matisse_jax.config import PlannerConfig
 from matisse_jax import scoring
-from matisse_jax.scoring import exploration_factor
+from matisse_jax.scoring import ExplorationTerms
+from matisse_jax.scoring import check_acquired
+from matisse_jax.scoring import exploration_factor_unchecked
 from matisse_jax.planning import PlannerState, PlanningScene
 from matisse_jax.scene_arrays import SceneArrays
 
@@ -195,49 +197,47 @@ def soft_visibility(camera: Camera, points, in_buffer, half_size, occluder_boxes
   return jnp.where(in_buffer, depth_test * frustum, 0.0)
 
 
-def _soft_exploration(position, acquired, acquired_mask, lam, ell, metric, center):
-  """``w(c; S)`` of one position, with a safe norm in the angle (defined gradient)."""
-  if metric == "euclidean":
-    diff = position[None, :] - acquired
-    squared = jnp.sum(diff * diff, axis=-1)
-  else:
-    u = position - center
-    v = acquired - center
-    cross = jnp.cross(jnp.broadcast_to(u, v.shape), v)
-    sine = jnp.sqrt(jnp.sum(cross * cross, axis=-1) + 1e-20)
-    angle = jnp.arctan2(sine, v @ u)
-    squared = angle * angle
-  squared = jnp.where(acquired_mask, squared, jnp.inf)
-  nearest = jnp.min(squared, initial=jnp.inf)
-  exponent = jnp.where(jnp.isfinite(nearest), nearest / (2.0 * ell * ell), jnp.inf)
-  return 1.0 - lam * jnp.exp(-exponent)
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class _Softness:
+  """The surrogate's temperatures and offset (a pytree of scalars; see the module docstring)."""
+
+  depth_temperature: jax.Array
+  depth_offset: jax.Array
+  pixel_temperature: jax.Array
 
 
-def _surrogate(position, intrinsics, target, token_centers, token_size, occupied, occluders,
-               uncertainty, active, occluder_boxes, *, width, height, depth_temperature,
-               depth_offset, pixel_temperature, max_occupied, buffer_size, splats):
+def _surrogate(position, scene, occupied, occluders, uncertainty, active, softness: _Softness, *,
+               max_occupied, buffer_size, splats):
+  """[] the surrogate scene gain at ``position`` (the camera looking at ``scene.target``)."""
   dtype = position.dtype
   # The floored norm keeps the surrogate's gradient finite everywhere.
-  pose = camera_lib.look_at_unchecked(position, jnp.asarray(target, dtype),
-                             jnp.asarray((0.0, 0.0, 1.0), dtype), normalize=_normalize)
-  camera = Camera(intrinsics=intrinsics.astype(dtype), world_from_camera=pose, width=width,
-                  height=height)
+  pose = camera_lib.look_at_unchecked(position, jnp.asarray(scene.target, dtype),
+                                      jnp.asarray((0.0, 0.0, 1.0), dtype), normalize=_normalize)
+  camera = Camera(intrinsics=scene.cameras.intrinsics[0].astype(dtype), world_from_camera=pose,
+                  width=scene.cameras.width, height=scene.cameras.height)
   num_objects, num_tokens = occupied.shape
-  points = token_centers.reshape(-1, 3).astype(dtype)
+  points = scene.token_centers.reshape(-1, 3).astype(dtype)
   in_buffer = (occluders & occupied).reshape(-1)
-  half = 0.5 * jnp.broadcast_to(jnp.reshape(token_size, (-1, 1)).astype(dtype),
+  half = 0.5 * jnp.broadcast_to(jnp.reshape(scene.token_size, (-1, 1)).astype(dtype),
                                 (num_objects, num_tokens)).reshape(-1)
   index, mask = visibility.compact_indices(in_buffer, max_occupied)
   gather = jnp.minimum(index, points.shape[0] - 1)
-  boxes = None if occluder_boxes is None else occluder_boxes.astype(dtype)
+  boxes = None if scene.occluder_boxes is None else scene.occluder_boxes.astype(dtype)
   group = visibility.object_blocks(num_objects, num_tokens)[gather]
   visible = soft_visibility(camera, points[gather], mask, half[gather], boxes, group,
-                            depth_temperature=depth_temperature, depth_offset=depth_offset,
-                            pixel_temperature=pixel_temperature, buffer_size=buffer_size,
-                            splats=splats, num_groups=num_objects)
+                            depth_temperature=softness.depth_temperature,
+                            depth_offset=softness.depth_offset,
+                            pixel_temperature=softness.pixel_temperature,
+                            buffer_size=buffer_size, splats=splats, num_groups=num_objects)
   weight = scoring.token_weights(occupied, uncertainty.astype(dtype), active)
   weight = jnp.concatenate([weight, jnp.zeros(1, weight.dtype)])[index]
   return visible @ weight
+
+
+def _soft_exploration(position, terms: ExplorationTerms):
+  """[] ``w(c; S)`` of one position, with the floored angular norm (a finite gradient)."""
+  return exploration_factor_unchecked(position[None], terms, safe_norm=True)[0]
 
 
 _STATIC = ("width", "height", "max_occupied", "buffer_size", "splats",
@@ -293,34 +293,29 @@ def surrogate_gain(position: ArrayLike, arrays: SceneArrays, occupied: ArrayLike
   if acquired is None:
     acquired = jnp.zeros((1, 3), position.dtype)
     acquired_mask = jnp.zeros(1, bool)
-  acquired, acquired_mask = _check_acquired(acquired, acquired_mask)
+  acquired, acquired_mask = check_acquired(acquired, acquired_mask)
   for name, value in (("depth_temperature", depth_temperature),
                       ("pixel_temperature", pixel_temperature)):
     _checks.check_positive(name, _checks.check_real_scalar(name, value))
   _checks.check_nonnegative("depth_offset", _checks.check_real_scalar("depth_offset", depth_offset))
   max_occupied = _max_occupied(arrays, max_occupied)
   splats = visibility.resolve_splats(splats, max_occupied)
-  return _surrogate_score(position, arrays, occupied, uncertainty, active, acquired,
-                          acquired_mask, jnp.asarray(lam, position.dtype),
-                          jnp.asarray(ell, position.dtype), depth_temperature, depth_offset,
-                          pixel_temperature, max_occupied=max_occupied,
-                          buffer_size=buffer_size, splats=splats)
+  terms = ExplorationTerms(acquired=acquired.astype(position.dtype), acquired_mask=acquired_mask,
+                           lam=jnp.asarray(lam, position.dtype),
+                           ell=jnp.asarray(ell, position.dtype),
+                           center=arrays.target.astype(position.dtype), metric=arrays.metric)
+  softness = _Softness(depth_temperature, depth_offset, pixel_temperature)
+  return _surrogate_score(position, arrays, occupied, uncertainty, active, terms, softness,
+                          max_occupied=max_occupied, buffer_size=buffer_size, splats=splats)
 
 
 @functools.partial(jax.jit, static_argnames=("max_occupied", "buffer_size", "splats"))
-def _surrogate_score(position, arrays, occupied, uncertainty, active, acquired, acquired_mask,
-                     lam, ell, depth_temperature, depth_offset, pixel_temperature, *,
+def _surrogate_score(position, arrays, occupied, uncertainty, active, terms, softness, *,
                      max_occupied, buffer_size, splats):
   occluders = _occluders(occupied, arrays.token_grid)
-  gain = _surrogate(position, arrays.cameras.intrinsics[0], arrays.target, arrays.token_centers,
-                    arrays.token_size, occupied, occluders, uncertainty, active,
-                    arrays.occluder_boxes, width=arrays.cameras.width,
-                    height=arrays.cameras.height, depth_temperature=depth_temperature,
-                    depth_offset=depth_offset, pixel_temperature=pixel_temperature,
+  gain = _surrogate(position, arrays, occupied, occluders, uncertainty, active, softness,
                     max_occupied=max_occupied, buffer_size=buffer_size, splats=splats)
-  factor = _soft_exploration(position, acquired.astype(position.dtype), acquired_mask, lam, ell,
-                             arrays.metric, arrays.target.astype(position.dtype))
-  return gain * factor
+  return gain * _soft_exploration(position, terms)
 
 
 def _check_state(arrays, occupied, uncertainty, active):
@@ -337,16 +332,6 @@ def _check_state(arrays, occupied, uncertainty, active):
   _checks.check_bool("active", active)
   _checks.check_shape("active", active, (arrays.num_objects,))
   return occupied, uncertainty, active
-
-
-def _check_acquired(acquired, acquired_mask):
-  acquired = jnp.asarray(acquired)
-  acquired_mask = jnp.asarray(acquired_mask)
-  _checks.check_floating("acquired", acquired)
-  _checks.check_shape("acquired", acquired, (None, 3))
-  _checks.check_bool("acquired_mask", acquired_mask)
-  _checks.check_shape("acquired_mask", acquired_mask, (acquired.shape[0],))
-  return acquired, acquired_mask
 
 
 def _max_occupied(arrays, max_occupied):
@@ -427,7 +412,7 @@ def refine_view(scene: planning.PlanningScene | SceneArrays, *positional,
     raise ValueError("refine_view needs start= and either state= or all of occupied, "
                      "uncertainty, active, acquired and acquired_mask")
   occupied, uncertainty, active = _check_state(arrays, occupied, uncertainty, active)
-  acquired, acquired_mask = _check_acquired(acquired, acquired_mask)
+  acquired, acquired_mask = check_acquired(acquired, acquired_mask)
   _checks.check_type("space", space, ActionSpace)
   _checks.check_choice("space.kind", space.kind, KINDS)
   start = jnp.asarray(start)
@@ -445,32 +430,27 @@ def refine_view(scene: planning.PlanningScene | SceneArrays, *positional,
     _checks.check_positive(name, _checks.check_real_scalar(name, value))
   _checks.check_nonnegative("depth_offset", _checks.check_real_scalar("depth_offset", depth_offset))
   max_occupied = _max_occupied(arrays, max_occupied)
+  softness = _Softness(depth_temperature, depth_offset, pixel_temperature)
   return _refine_view(arrays, occupied, uncertainty, active, acquired, acquired_mask,
                       start.astype(jnp.float32), config, space, obstacles, learning_rate,
-                      depth_temperature, depth_offset, pixel_temperature, steps=steps,
-                      max_occupied=max_occupied)
+                      softness, steps=steps, max_occupied=max_occupied)
 
 
 @functools.partial(jax.jit, static_argnames=("steps", "max_occupied"))
 def _refine_view(arrays, occupied, uncertainty, active, acquired, acquired_mask, start, config,
-                 space, obstacles, learning_rate, depth_temperature, depth_offset,
-                 pixel_temperature, *, steps, max_occupied):
+                 space, obstacles, learning_rate, softness, *, steps, max_occupied):
   acquired = acquired.astype(jnp.float32)
   occluders = _occluders(occupied, arrays.token_grid)
   intrinsics = arrays.cameras.intrinsics[0]
   width, height = arrays.cameras.width, arrays.cameras.height
+  terms = ExplorationTerms(acquired=acquired, acquired_mask=acquired_mask, lam=config.lam,
+                           ell=config.ell, center=arrays.target, metric=arrays.metric)
 
   def objective(position):
-    gain = _surrogate(position, intrinsics, arrays.target, arrays.token_centers,
-                      arrays.token_size, occupied, occluders, uncertainty, active,
-                      arrays.occluder_boxes, width=width, height=height,
-                      depth_temperature=depth_temperature, depth_offset=depth_offset,
-                      pixel_temperature=pixel_temperature, max_occupied=max_occupied,
-                      buffer_size=visibility.DEFAULT_BUFFER_SIZE,
+    gain = _surrogate(position, arrays, occupied, occluders, uncertainty, active, softness,
+                      max_occupied=max_occupied, buffer_size=visibility.DEFAULT_BUFFER_SIZE,
                       splats=visibility.resolve_splats(None, max_occupied))
-    factor = _soft_exploration(position, acquired, acquired_mask, config.lam, config.ell,
-                               arrays.metric, arrays.target)
-    return gain * factor
+    return gain * _soft_exploration(position, terms)
 
   lower, upper, mask = action_spaces.obstacle_boxes(space, arrays.token_centers, arrays.token_size, obstacles)
 
@@ -500,8 +480,7 @@ def _refine_view(arrays, occupied, uncertainty, active, acquired, acquired_mask,
                                  valid=jnp.ones(steps + 1, bool))
   gains, _ = planning.visible_uncertainty_gains(iterates, occupied, uncertainty, active,
                                                 max_occupied=max_occupied)
-  factors = exploration_factor(trajectory, acquired, acquired_mask, lam=config.lam,
-                               ell=config.ell, metric=arrays.metric, center=arrays.target)
+  factors = exploration_factor_unchecked(trajectory, terms)
   scores = gains * factors  # [steps + 1]
   ok = feasible(space, trajectory, arrays.token_centers, arrays.token_size, obstacles)
   refined = jnp.where(ok[1:], scores[1:], -jnp.inf)

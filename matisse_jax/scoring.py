@@ -9,6 +9,7 @@ candidate.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -90,17 +91,20 @@ def scene_information_gain(uncertainty: ArrayLike, visible: ArrayLike, occupied:
   return total / jnp.maximum(jnp.sum(counted, axis=-1), 1).astype(total.dtype)
 
 
-def _pose_distance_squared_and_angle(a, b, metric, center):
+def _pose_distance_squared_and_angle(a, b, metric, center, *, safe_norm=False):
   if metric == "euclidean":
     diff = a - b
     return jnp.sum(diff * diff, axis=-1)
   u = a - center
   v = b - center
-  cross = jnp.linalg.norm(jnp.cross(u, v), axis=-1)
+  cross = jnp.cross(u, v)
+  # The floored norm keeps the gradient finite where u x v = 0 (the refinement's).
+  sine = (jnp.sqrt(jnp.sum(cross * cross, axis=-1) + 1e-20) if safe_norm
+          else jnp.linalg.norm(cross, axis=-1))
   dot = jnp.sum(u * v, axis=-1)
   # arctan2 of |u x v| and u . v is accurate at all angles, unlike arccos of
   # the normalized dot product near 0 and pi; it is 0 when u or v is zero.
-  angle = jnp.arctan2(cross, dot)
+  angle = jnp.arctan2(sine, dot)
   return angle * angle
 
 
@@ -149,17 +153,49 @@ def pose_distance(a: ArrayLike, b: ArrayLike, *, metric: str,
   return jnp.sqrt(_pose_distance_squared_and_angle(a, b, metric, center))
 
 
-def check_poses(candidates, acquired, acquired_mask, *, num_candidates: int | None = None):
-  """Checks candidate positions [N, 3], acquired positions [S, 3] and their mask [S]."""
-  candidates = jnp.asarray(candidates)
+@functools.partial(jax.tree_util.register_dataclass)
+@dataclasses.dataclass(frozen=True)
+class ExplorationTerms:
+  """What the exploration factor ``w(c; S)`` measures a candidate against (a pytree).
+
+  The arguments of :func:`exploration_factor` besides the candidates, as one
+  value: the planning step, the receding-horizon search and the refinement
+  pass it to :func:`exploration_factor_unchecked`.
+
+  Attributes:
+    acquired: [S, 3] acquired camera positions.
+    acquired_mask: [S] bool, which rows of ``acquired`` are real poses.
+    lam: [] exploration strength in [0, 1].
+    ell: [] length scale (> 0; metres, or radians for ``"angular"``).
+    center: [3] scene centre of the angular metric, or None (euclidean).
+    metric: static ``"euclidean"`` or ``"angular"``.
+  """
+
+  acquired: jax.Array  # [S, 3]
+  acquired_mask: jax.Array  # [S]
+  lam: jax.Array  # []
+  ell: jax.Array  # []
+  center: jax.Array | None = None  # [3]
+  metric: str = dataclasses.field(default="euclidean", metadata=dict(static=True))
+
+
+def check_acquired(acquired, acquired_mask) -> tuple[jax.Array, jax.Array]:
+  """Checks acquired positions [S, 3] and their mask [S]."""
   acquired = jnp.asarray(acquired)
   acquired_mask = jnp.asarray(acquired_mask)
-  _checks.check_floating("candidates", candidates)
-  _checks.check_shape("candidates", candidates, (num_candidates, 3))
   _checks.check_floating("acquired", acquired)
   _checks.check_shape("acquired", acquired, (None, 3))
   _checks.check_bool("acquired_mask", acquired_mask)
   _checks.check_shape("acquired_mask", acquired_mask, (acquired.shape[0],))
+  return acquired, acquired_mask
+
+
+def check_poses(candidates, acquired, acquired_mask, *, num_candidates: int | None = None):
+  """Checks candidate positions [N, 3], acquired positions [S, 3] and their mask [S]."""
+  candidates = jnp.asarray(candidates)
+  _checks.check_floating("candidates", candidates)
+  _checks.check_shape("candidates", candidates, (num_candidates, 3))
+  acquired, acquired_mask = check_acquired(acquired, acquired_mask)
   _checks.check_finite("candidates", candidates)
   _checks.check_finite("acquired", acquired)
   return candidates, acquired, acquired_mask
@@ -195,19 +231,27 @@ def exploration_factor(candidates: ArrayLike, acquired: ArrayLike, acquired_mask
   ell = _checks.check_real_scalar("ell", ell)
   _checks.check_lam(lam)
   _checks.check_positive("ell", ell)
-  return exploration_factor_unchecked(candidates, acquired, acquired_mask, lam=lam, ell=ell,
-                                      metric=metric, center=center)
+  terms = ExplorationTerms(acquired=acquired, acquired_mask=acquired_mask, lam=lam, ell=ell,
+                           center=center, metric=metric)
+  return exploration_factor_unchecked(candidates, terms)
 
 
-@functools.partial(jax.jit, static_argnames=("metric",))
-def exploration_factor_unchecked(candidates, acquired, acquired_mask, *, lam, ell, metric, center):
-  """:func:`exploration_factor` without checks (for callers that checked once)."""
-  lam, ell = jnp.asarray(lam), jnp.asarray(ell)
-  dtype = jnp.promote_types(candidates.dtype, acquired.dtype)
+@functools.partial(jax.jit, static_argnames=("safe_norm",))
+def exploration_factor_unchecked(candidates: jax.Array, terms: ExplorationTerms, *,
+                                 safe_norm: bool = False) -> jax.Array:
+  """[N] :func:`exploration_factor` of [N, 3] ``candidates`` without checks.
+
+  For callers that checked once. ``safe_norm``: the angular metric's
+  ``|u x v|`` floored (``sqrt(|u x v|^2 + 1e-20)``), so that the gradient in
+  ``candidates`` is finite where ``u x v = 0`` (the refinement's surrogate).
+  """
+  lam, ell = jnp.asarray(terms.lam), jnp.asarray(terms.ell)
+  dtype = jnp.promote_types(candidates.dtype, terms.acquired.dtype)
+  center = None if terms.center is None else jnp.asarray(terms.center, dtype)
   squared = _pose_distance_squared_and_angle(
-      candidates.astype(dtype)[:, None, :], acquired.astype(dtype)[None, :, :], metric,
-      None if center is None else jnp.asarray(center, dtype))  # [N, S]
-  squared = jnp.where(acquired_mask[None, :], squared, jnp.inf)
+      candidates.astype(dtype)[:, None, :], terms.acquired.astype(dtype)[None, :, :],
+      terms.metric, center, safe_norm=safe_norm)  # [N, S]
+  squared = jnp.where(terms.acquired_mask[None, :], squared, jnp.inf)
   nearest = jnp.min(squared, axis=-1, initial=jnp.inf)  # [N]
   ell = ell.astype(dtype)
   # rho = 0 gives exponent 0 for every ell (also the ell -> 0 limit, not 0/0).

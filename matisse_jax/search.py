@@ -57,7 +57,10 @@ import numpy as np
 from jax import lax
 
 from matisse_jax import _checks
-from matisse_jax.scoring import check_metric, check_poses, exploration_factor
+from matisse_jax.scoring import ExplorationTerms
+from matisse_jax.scoring import check_metric
+from matisse_jax.scoring import check_poses
+from matisse_jax.scoring import exploration_factor_unchecked
 
 METHODS = ("auto", "exhaustive", "exact", "beam")
 # N^L up to which "auto" enumerates every branch (N = 38 at L = 4); beyond it
@@ -131,14 +134,13 @@ class _Frontier(NamedTuple):
   allowed: jax.Array  # [P, N] bool, candidates the prefix may visit next
 
 
-def _tables(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center, *,
-            horizon, metric, allow_repeats) -> _Tables:
+def _tables(gains, candidates, terms: ExplorationTerms, valid, gamma, *, horizon,
+            allow_repeats) -> _Tables:
   """The gains, factor tables, discounts and branch length of one problem."""
-  base = exploration_factor(candidates, acquired, acquired_mask, lam=lam, ell=ell,
-                            metric=metric, center=center)  # [N]
+  base = exploration_factor_unchecked(candidates, terms)  # [N]
   one = jnp.ones((1,), bool)
-  pairwise = jax.vmap(lambda pose: exploration_factor(
-      candidates, pose[None], one, lam=lam, ell=ell, metric=metric, center=center))(
+  pairwise = jax.vmap(lambda pose: exploration_factor_unchecked(
+      candidates, dataclasses.replace(terms, acquired=pose[None], acquired_mask=one)))(
           candidates)  # [N, N]
   dtype = jnp.result_type(gains.dtype, base.dtype)
   gains = jnp.where(valid, gains.astype(dtype), 0.0)
@@ -476,12 +478,12 @@ def _branch_and_bound(tables: _Tables, valid, seed, seed_score, *, width: int, c
   return lax.while_loop(running, step, expand(empty, root, jnp.ones((1,), bool)))
 
 
-@functools.partial(jax.jit, static_argnames=("horizon", "metric", "allow_repeats", "method",
-                                             "width", "capacity", "max_steps"))
-def _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center, *,
-            horizon, metric, allow_repeats, method, width, capacity, max_steps):
-  tables = _tables(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center,
-                   horizon=horizon, metric=metric, allow_repeats=allow_repeats)
+@functools.partial(jax.jit, static_argnames=("horizon", "allow_repeats", "method", "width",
+                                             "capacity", "max_steps"))
+def _search(gains, candidates, terms: ExplorationTerms, valid, gamma, *, horizon, allow_repeats,
+            method, width, capacity, max_steps):
+  tables = _tables(gains, candidates, terms, valid, gamma, horizon=horizon,
+                   allow_repeats=allow_repeats)
   num = gains.shape[0]
   if method == "exhaustive" or (method == "exact" and num ** (horizon - 1) <= width):
     digits, score, _ = _level_search(tables, valid, width=None, by_bound=False,
@@ -506,7 +508,7 @@ def _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, 
     upper_bound = jnp.maximum(jnp.maximum(score, pool.lost), jnp.max(pool.bound))
   # The factor tables and the bounds rest on these ranges (checked on concrete
   # inputs); under a trace, values outside them cannot be certified.
-  in_range = ((gamma > 0) & (gamma <= 1) & (lam >= 0) & (lam <= 1)
+  in_range = ((gamma > 0) & (gamma <= 1) & (terms.lam >= 0) & (terms.lam <= 1)
               & jnp.all(jnp.where(valid, gains >= 0, True)))
   branch = jnp.where(jnp.arange(horizon) < tables.length, digits,
                      jnp.int32(SearchResult.NO_CANDIDATE))
@@ -630,6 +632,8 @@ def receding_horizon(gains: ArrayLike, candidates: ArrayLike, acquired: ArrayLik
     width = DEFAULT_EXACT_WIDTH if method == "exact" else DEFAULT_BEAM_WIDTH
   if method == "exact" and capacity < width:
     raise ValueError(f"capacity ({capacity}) must be at least width ({width})")
-  return _search(gains, candidates, acquired, acquired_mask, valid, gamma, lam, ell, center,
-                 horizon=horizon, metric=metric, allow_repeats=bool(allow_repeats),
-                 method=method, width=width, capacity=capacity, max_steps=max_steps)
+  terms = ExplorationTerms(acquired=acquired, acquired_mask=acquired_mask, lam=lam, ell=ell,
+                           center=center, metric=metric)
+  return _search(gains, candidates, terms, valid, gamma, horizon=horizon,
+                 allow_repeats=bool(allow_repeats), method=method, width=width,
+                 capacity=capacity, max_steps=max_steps)

@@ -232,6 +232,12 @@ def test_exploration_matches_loop_reference_and_bounds(seed, acquired, lam, ell,
   expected = reference_exploration(cands, acq, mask, lam, ell, metric, center)
   assert got.shape == (9,)
   np.testing.assert_allclose(got, expected, atol=2e-5)
+  # The one kernel with the refinement's floored angular norm: the same factor.
+  terms = scoring.ExplorationTerms(acquired=jnp.asarray(acq), acquired_mask=jnp.asarray(mask),
+                                   lam=jnp.float32(lam), ell=jnp.float32(ell),
+                                   center=jnp.asarray(center), metric=metric)
+  safe = scoring.exploration_factor_unchecked(jnp.asarray(cands), terms, safe_norm=True)
+  np.testing.assert_allclose(np.asarray(safe), expected, atol=2e-5)
   assert np.all(got >= 1 - lam - 1e-6) and np.all(got <= 1 + 1e-6)
   if not mask.any() or lam == 0.0:
     np.testing.assert_array_equal(got, np.ones(9, np.float32))
@@ -280,6 +286,23 @@ def test_exploration_vmaps_over_configurations_and_jits():
   np.testing.assert_allclose(
       np.asarray(angular(0.5, 0.5, np.zeros(3, np.float32))),
       reference_exploration(cands, acq, mask, 0.5, 0.5, "angular", np.zeros(3)), atol=2e-5)
+
+
+def test_the_floored_angular_norm_keeps_the_gradient_finite_at_zero_angle():
+  """A candidate on the ray of an acquired pose: u x v = 0, where |u x v| has no gradient."""
+  center = jnp.zeros(3, jnp.float32)
+  terms = scoring.ExplorationTerms(acquired=jnp.array([[1.0, 0.0, 0.0]]),
+                                   acquired_mask=jnp.array([True]), lam=jnp.float32(0.5),
+                                   ell=jnp.float32(0.5), center=center, metric="angular")
+  position = jnp.array([2.0, 0.0, 0.0])
+
+  def factor(p, safe_norm):
+    return scoring.exploration_factor_unchecked(p[None], terms, safe_norm=safe_norm)[0]
+
+  safe = np.asarray(jax.grad(factor)(position, True))
+  assert np.all(np.isfinite(safe))
+  assert not np.all(np.isfinite(np.asarray(jax.grad(factor)(position, False))))
+  np.testing.assert_allclose(float(factor(position, True)), 0.5, atol=1e-6)
 
 
 def test_exploration_with_traced_zero_ell_is_not_nan():
