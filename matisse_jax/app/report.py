@@ -37,6 +37,9 @@ from matisse_jax.config import DEFAULT_LAM
 from matisse_jax.sim.io import atomic_write
 
 REFERENCE_PLANNER = "matisse-g"
+HEADLINE_BASELINES = ("random", "random-walk", "occupancy-f", "occupancy-rh", "coverage-f")
+"""The baselines of the paired table: the paper's, and the coverage planner. The ablations
+(``no-ig``, ``no-exploration``, ...) and the oracle are in each result's own table."""
 RESAMPLES = 10_000
 BLOCK = re.compile(r"(<!-- report: (?P<name>[^ ]+(\.json|/)) -->\n)(?P<body>.*?)(<!-- /report -->)",
                    re.DOTALL)
@@ -259,8 +262,11 @@ def _protocol(payload: dict) -> str:
   return "fixed budget" if payload.get("tau_occ") == 0 else "termination"
 
 
-def paired_table(payloads: Sequence[dict], *, reference: str = REFERENCE_PLANNER) -> str:
-  """Matisse-G minus every baseline, one row per generator, setting, protocol and baseline.
+def paired_table(payloads: Sequence[dict], *, reference: str = REFERENCE_PLANNER,
+                 baselines: Sequence[str] = HEADLINE_BASELINES) -> str:
+  """Matisse-G minus each baseline, one row per generator, setting, protocol and baseline.
+
+  ``baselines``: the planners compared, in the results' order (others are left out).
 
   The differences are ``reference`` minus the baseline (CD below 0 or IoU
   above 0: the reference is better), paired by (scene, seed), with 95%
@@ -281,7 +287,7 @@ def paired_table(payloads: Sequence[dict], *, reference: str = REFERENCE_PLANNER
     scenes = len({run["scene"] for run in runs})
     seeds = len({run["seed"] for run in runs})
     for planner in payload["summary"]:
-      if planner not in paired:
+      if planner not in paired or planner not in baselines:
         continue
       flipped = {metric: dict(d, mean=-d["mean"], low=-d["high"], high=-d["low"])
                  for metric, d in paired[planner].items()}

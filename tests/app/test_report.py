@@ -221,12 +221,12 @@ def test_keyframe_sweep_and_sensitivity_tables_read_their_json(tmp_path):
 def test_a_directory_of_settings_gives_one_paired_table_with_the_sign_turned(tmp_path):
   for setting, shift in (("object", 1.0), ("room", -0.5)):
     one = _payload(_runs({"matisse-g": lambda i, s: 2.0, "occupancy-f": lambda i, s, d=shift:
-                          2.0 + d}), tau_occ=0.0)
+                          2.0 + d, "no-ig": lambda i, s: 9.0}), tau_occ=0.0)
     one["setting"] = setting
     (tmp_path / f"{setting}.json").write_text(json.dumps(one))
   table = report.render(tmp_path)
   rows = [line for line in table.splitlines() if line.startswith("| test generator")]
-  assert len(rows) == 2
+  assert len(rows) == 2  # the ablation no-ig is not a headline baseline
   # Matisse-G minus the baseline: -1.00 where the baseline is 1 mm worse, exact (a shift).
   assert ("| object | dev | fixed budget | occupancy-f | 3.50 (3.50) | **-1.00 [-1.00, -1.00]** |"
           in rows[0])
