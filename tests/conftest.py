@@ -28,3 +28,37 @@ def one_torch_thread():
   torch.set_num_threads(1)
   yield
   torch.set_num_threads(threads)
+
+
+# MATISSE_TEST_COMPILES=DIR: each pytest process writes, per test, the XLA backend
+# compilations it caused and their seconds to DIR/compiles-<pid>.json (a measurement aid;
+# nothing reads it in the suite).
+_COMPILES_DIR = os.environ.get("MATISSE_TEST_COMPILES")
+if _COMPILES_DIR:
+  import json
+  import time
+
+  import jax
+
+  _compiles = {"count": 0, "seconds": 0.0}
+  _per_test = {}
+
+  def _count_compile(event, duration, **_):
+    if event == "/jax/core/compile/backend_compile_duration":
+      _compiles["count"] += 1
+      _compiles["seconds"] += duration
+
+  jax.monitoring.register_event_duration_secs_listener(_count_compile)
+
+  @pytest.hookimpl(hookwrapper=True)
+  def pytest_runtest_protocol(item, nextitem):
+    count, seconds, start = _compiles["count"], _compiles["seconds"], time.perf_counter()
+    yield
+    _per_test[item.nodeid] = {"compiles": _compiles["count"] - count,
+                              "compile_s": round(_compiles["seconds"] - seconds, 3),
+                              "wall_s": round(time.perf_counter() - start, 3)}
+
+  def pytest_sessionfinish(session):
+    os.makedirs(_COMPILES_DIR, exist_ok=True)
+    with open(os.path.join(_COMPILES_DIR, f"compiles-{os.getpid()}.json"), "w") as f:
+      json.dump(_per_test, f, indent=0)

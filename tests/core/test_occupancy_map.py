@@ -1,5 +1,6 @@
 """The occupancy baselines: their persistent map, gain and path-cost search (NBVP's)."""
 
+import functools
 import itertools
 
 import hypothesis
@@ -88,6 +89,10 @@ def test_visible_cells_apply_the_depth_rule_and_agree_with_the_exact_depth():
                               width=MAP_WIDTH)).any()
 
 
+_path_cost_horizon = jax.jit(functools.partial(occupancy_map.path_cost_horizon, coefficient=0.25),
+                             static_argnames=("horizon",))
+
+
 @hypothesis.settings(max_examples=25, deadline=None)
 @hypothesis.given(seed=st.integers(0, 10_000), num=st.integers(1, 6), horizon=st.integers(1, 3),
                   has_start=st.booleans())
@@ -97,9 +102,12 @@ def test_path_cost_horizon_finds_the_best_branch(seed, num, horizon, has_start):
   positions = rng.normal(size=(num, 3)).astype(np.float32) * 2
   start = rng.normal(size=3).astype(np.float32)
   allowed = rng.random(num) < 0.8
-  view, value = occupancy_map.path_cost_horizon(
-      jnp.asarray(gains), jnp.asarray(positions), jnp.asarray(start), jnp.asarray(has_start),
-      jnp.asarray(allowed), horizon=horizon, coefficient=0.25)
+  # Padded to 6 candidates that are never allowed: one compiled program per horizon.
+  pad = 6 - num
+  view, value = _path_cost_horizon(
+      jnp.asarray(np.pad(gains, (0, pad))), jnp.asarray(np.pad(positions, ((0, pad), (0, 0)))),
+      jnp.asarray(start), jnp.asarray(has_start), jnp.asarray(np.pad(allowed, (0, pad))),
+      horizon=horizon)
   best = reference.best_branch_value(gains, positions, start, has_start, allowed, horizon, 0.25)
   if not allowed.any():
     assert int(view) == -1
@@ -164,25 +172,23 @@ def test_observe_maps_what_the_view_sees_and_the_occupancy_planners_read_the_map
 def test_the_map_only_grows_and_a_mapped_scene_has_no_gain():
   occupied, centers, sizes = _two_objects(5)
   cameras = [_camera(eye)[0] for eye in ((1.2, 0.4, 0.8), (-1.0, -1.1, 0.5))]
+  # One compiled program each for the map update and the gain (not one per operation).
+  integrate = jax.jit(lambda mapped, camera: occupancy_map.integrate_view(
+      mapped, camera, occupied, centers, sizes, BOX, token_grid=TOKENS, width=MAP_WIDTH))
+  gains_of = jax.jit(lambda cameras, mapped, counted: occupancy_map.unmapped_gains(
+      cameras, mapped, occupied, counted, centers, sizes, BOX, token_grid=TOKENS,
+      width=MAP_WIDTH))
   mapped = np.zeros_like(occupied)
   for camera in cameras:
-    after = np.asarray(occupancy_map.integrate_view(jnp.asarray(mapped), camera, occupied,
-                                                    centers, sizes, BOX, token_grid=TOKENS,
-                                                    width=MAP_WIDTH))
+    after = np.asarray(integrate(jnp.asarray(mapped), camera))
     assert np.all(after >= mapped) and after.sum() > mapped.sum()
     mapped = after
   batched = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *cameras)
   counted = jnp.ones(2, bool)
-  gains = np.asarray(occupancy_map.unmapped_gains(batched, jnp.asarray(mapped), occupied, counted,
-                                                  centers, sizes, BOX, token_grid=TOKENS,
-                                                  width=MAP_WIDTH))
+  gains = np.asarray(gains_of(batched, jnp.asarray(mapped), counted))
   np.testing.assert_array_equal(gains, 0.0)  # every cell these cameras see is mapped
-  fresh = np.asarray(occupancy_map.unmapped_gains(batched, jnp.zeros_like(mapped), occupied,
-                                                  counted, centers, sizes, BOX, token_grid=TOKENS,
-                                                  width=MAP_WIDTH))
+  fresh = np.asarray(gains_of(batched, jnp.zeros_like(mapped), counted))
   assert np.all(fresh > 0) and np.all(fresh <= occupied.size)
   # Frozen objects do not count.
-  none = np.asarray(occupancy_map.unmapped_gains(batched, jnp.zeros_like(mapped), occupied,
-                                                 jnp.zeros(2, bool), centers, sizes, BOX,
-                                                 token_grid=TOKENS, width=MAP_WIDTH))
+  none = np.asarray(gains_of(batched, jnp.zeros_like(mapped), jnp.zeros(2, bool)))
   np.testing.assert_array_equal(none, 0.0)
