@@ -755,9 +755,12 @@ def _candidate_gains(state, scene, config, *, planner: Planner, visibility):
                        **dict(visibility or ()))
 
 
-@jax.jit
 def exploration(state: PlannerState, scene: PlanningScene, config: PlannerConfig) -> jax.Array:
-  """[N] exploration factor ``w(c; S)`` of every candidate, given the poses taken."""
+  """[N] exploration factor ``w(c; S)`` of every candidate, given the poses taken.
+
+  One compiled kernel keyed by the shapes and the metric only (not by the
+  config's or the scene's other static fields).
+  """
   return scoring.exploration_factor_unchecked(scene.positions,
                                               exploration_terms(state, scene, config))
 
