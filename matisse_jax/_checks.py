@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,13 +44,13 @@ def check_shape(name: str, x, shape: Sequence[int | str | None]) -> None:
   """Checks ``x.shape`` against ``shape``; ``None`` and named (str) entries match any size.
 
   Named entries only label the axis in the message: ``("O", "Q", 3)`` reads
-  ``[O, Q, 3]``.
+  ``[O, Q, 3]``. A ``chex.assert_shape`` that raises ValueError.
   """
-  actual = jnp.shape(x)
-  if len(actual) != len(shape) or any(
-      isinstance(want, int) and want != got for want, got in zip(shape, actual)):
-    spec = ", ".join("*" if s is None else str(s) for s in shape)
-    raise ValueError(f"{name} must have shape [{spec}], got {tuple(actual)}")
+  x = x if hasattr(x, "shape") else np.asarray(x)  # chex reads a list as several inputs
+  expected = tuple(want if isinstance(want, int) else None for want in shape)
+  spec = ", ".join("*" if s is None else str(s) for s in shape)
+  chex.assert_shape(x, expected, exception_type=ValueError,
+                    custom_message=f"{name} must have shape [{spec}], got {tuple(x.shape)}")
 
 
 def check_floating(name: str, x) -> None:
