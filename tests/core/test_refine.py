@@ -34,14 +34,20 @@ def _config(arrays, lam=0.5):
   return mj.planner_config(ell=float(arrays.ell), lam=lam, horizon=2, budget=4)
 
 
-def _state(arrays, first, uncertainty_seed=None):
-  """Occupied tokens [O, Q] and U [O, Q] after acquiring candidate ``first``."""
+@jax.jit
+def _first_view_state(arrays, first):
+  """One compiled program per scene shape (the eager operations compiled one by one)."""
   memory = mj.memory_init(arrays.num_tokens, 5)
-  memory = jax.vmap(lambda e: mj.memory_update(memory, e[None], jnp.array([first])))(
+  memory = jax.vmap(lambda e: mj.memory_update(memory, e[None], first[None]))(
       arrays.evidence[first])
   occupied = reconstruction_tokens(carve_view(initial_reconstruction(arrays), arrays, first),
                                    arrays)
-  uncertainty = mj.evidential_uncertainty(mj.accumulated_evidence(memory), 1.0)
+  return occupied, mj.evidential_uncertainty(mj.accumulated_evidence(memory), 1.0)
+
+
+def _state(arrays, first, uncertainty_seed=None):
+  """Occupied tokens [O, Q] and U [O, Q] after acquiring candidate ``first``."""
+  occupied, uncertainty = _first_view_state(arrays, jnp.int32(first))
   if uncertainty_seed is not None:
     rng = np.random.default_rng(uncertainty_seed)
     uncertainty = jnp.asarray(rng.uniform(0.05, 1.0, uncertainty.shape), jnp.float32)
@@ -161,7 +167,8 @@ def test_soft_visibility_matches_a_numpy_loop():
   half = 0.5 * float(arrays.token_size[0])
   # The samples (cells, exact ray entries, hits) are the hard kernel's;
   # the buffer, the soft depth test and the frustum are redone here.
-  samples = visibility.ray_samples(
+  ray_samples = jax.jit(visibility.ray_samples, static_argnames=("buffer_size", "splats"))
+  samples = ray_samples(  # one compiled program, not one per operation
       camera, jnp.asarray(points), jnp.ones(len(slots), bool),
       jnp.full((len(slots), 3), half, jnp.float32), buffer_size=64,
       splats=visibility.resolve_splats(None, int(np.asarray(occupied).size)))
