@@ -44,8 +44,16 @@ def _episode(planner, seed=0):
 
 def test_greedy_first_choice_matches_the_public_api():
   arrays, config, first = _arrays(), _config(), _initial()
+  expected = int(_greedy_choice_after(arrays, config, jnp.int32(first)))
+  result = _episode("matisse-g")
+  assert int(result.views[1]) == expected
+
+
+@jax.jit
+def _greedy_choice_after(arrays, config, first):
+  """The public functions' greedy choice after ``first``, as one compiled program."""
   memory = mj.memory_init(arrays.num_tokens, config.memory_depth)
-  memory = jax.vmap(lambda e: mj.memory_update(memory, e[None], jnp.array([first])))(
+  memory = jax.vmap(lambda e: mj.memory_update(memory, e[None], first[None]))(
       arrays.evidence[first])
   carved = carve_view(initial_reconstruction(arrays), arrays, first)
   occupied = reconstruction_tokens(carved, arrays)
@@ -58,9 +66,7 @@ def test_greedy_first_choice_matches_the_public_api():
   acquired = jnp.zeros(arrays.num_candidates, bool).at[first].set(True)
   factor = mj.exploration_factor(arrays.positions, arrays.positions, acquired, lam=config.lam,
                                  ell=config.ell, metric=arrays.metric, center=arrays.target)
-  expected = int(mj.greedy_select(gains * factor, arrays.valid & ~acquired))
-  result = _episode("matisse-g")
-  assert int(result.views[1]) == expected
+  return mj.greedy_select(gains * factor, arrays.valid & ~acquired)
 
 
 @pytest.mark.parametrize("planner", PLANNERS)
