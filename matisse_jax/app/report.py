@@ -311,10 +311,10 @@ def sensitivity_table(payloads: Sequence[dict], *, planner: str = REFERENCE_PLAN
   rows.sort(key=lambda r: sorted(r[0].items()))
   best = min(row["chamfer_mm"] for _, row in rows)
   generators = sorted({p["generator"] for p in payloads})
-  lines = [f"*{planner}, {payloads[0].get('setting', '?')} setting, seeds "
+  lines = [f"*{planner}, {payloads[0].get('setting', '?')} setting, "
+           f"{payloads[0].get('split', 'dev')} split, {_protocol(payloads[0])}, seeds "
            f"{','.join(map(str, payloads[0].get('seeds', [])))}; generator: "
-           f"{'; '.join(generators)}. One `matisse evaluate` per row (the sweep compiles "
-           "one program and cannot call torch).*", "",
+           f"{'; '.join(generators)}. One `matisse evaluate` per row.*", "",
            "| configuration | CD (mm) | CD / best | IoU | coverage | runs |",
            "| --- | --- | --- | --- | --- | --- |"]
   for config, row in rows:
