@@ -66,7 +66,7 @@ def _sweep(chunk_size=5, keep_memory=False, planners=PLANNERS):
 def _loop():
   """The reference: (planner, c, s, k) -> (EpisodeResult, metrics) by run_episode."""
   _, points = sweep_lib.config_grid(_base(), **GRID)
-  episodes = {}
+  episodes, metrics = {}, {}
   for p, planner in enumerate(PLANNERS):
     for c, point in enumerate(points):
       config = _base(**point)
@@ -75,7 +75,12 @@ def _loop():
           view = sweep_lib.initial_view(arrays, seed)
           episode = run_episode(arrays, config, initial_view=view, planner=planner,
                                 key=jax.random.PRNGKey(seed))
-          episodes[p, c, s, k] = episode, episode_metrics(arrays, episode)
+          # The reconstruction is a function of the scene and the views (the grid moves
+          # alpha and lam only), so episodes with the same views share their metrics.
+          views = (s, tuple(np.asarray(episode.views).tolist()))
+          if views not in metrics:
+            metrics[views] = episode_metrics(arrays, episode)
+          episodes[p, c, s, k] = episode, metrics[views]
   return episodes
 
 
