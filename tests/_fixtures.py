@@ -44,3 +44,14 @@ def _object_case(name):
 def _tabletop_case(names, seed):
   scene = tabletop_scene(names, seed=seed, count=10, width=64, height=48, **GRID)
   return scene, precompute(scene, num_samples=TABLETOP_SAMPLES, progress=False)
+
+
+def without_test_cache(environ) -> dict:
+  """A copy of ``environ`` without the test run's compilation cache (for tests of the cache).
+
+  ``tests/conftest.py`` gives the run one persistent compilation cache through the
+  environment; a test of the cache itself starts its processes without it.
+  """
+  names = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
+           "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "MATISSE_TEST_CACHE_OWNER")
+  return {name: value for name, value in environ.items() if name not in names}

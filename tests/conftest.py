@@ -1,6 +1,8 @@
 """Test configuration: XLA flags and a hypothesis profile sized for the 2-core CI machine."""
 
 import os
+import shutil
+import tempfile
 
 from hypothesis import HealthCheck, settings
 
@@ -10,6 +12,23 @@ from hypothesis import HealthCheck, settings
 os.environ["XLA_FLAGS"] = " ".join(
     filter(None, [os.environ.get("XLA_FLAGS"), "--xla_backend_optimization_level=0"]))
 
+# One persistent compilation cache per test run, for the processes the tests start (the
+# CLI, the examples, the docs' commands, killed and resumed sweeps): they inherit it through
+# the environment, so a program one of them compiled is loaded, not compiled again, by the
+# next. The run deletes it at its end. The pytest processes themselves do not use it: their
+# tests rarely build the same program twice, and JAX's in-memory cache already serves those
+# (a shared cache measured about 1% hits there, at the cost of writing every program).
+# Tests of the cache itself start their processes without it.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="matisse-test-jax-cache-")
+  os.environ["MATISSE_TEST_CACHE_OWNER"] = str(os.getpid())
+  os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+  os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_compilation_cache", False)
+
 settings.register_profile(
     "ci", max_examples=int(os.environ.get("HYPOTHESIS_MAX_EXAMPLES", "30")), deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -18,6 +37,14 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 import pytest  # noqa: E402
+
+
+def pytest_unconfigure(config):
+  """The process that made the run's compilation cache deletes it (not the workers)."""
+  del config
+  if os.environ.get("MATISSE_TEST_CACHE_OWNER") == str(os.getpid()):
+    shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+
 
 
 @pytest.fixture(scope="module")

@@ -258,7 +258,7 @@ class _Recorder:
     """Records view ``step``: its pose, its observed samples, the metrics after it."""
     self.views[step], self.positions[step], self.observed[step] = view, position, observed
     # Chamfer and IoU of the carving; coverage from the live observations.
-    quality = metrics_lib.reconstruction_metrics(self.arrays, carved, self._nothing)
+    quality = metrics_lib.reconstruction_metrics(self.arrays, carved, self._nothing, masks=False)
     self.per_view["chamfer_mm"][step] = np.asarray(quality.chamfer_mm)
     self.per_view["iou"][step] = np.asarray(quality.iou)
     # Masks from the candidates whose index no view has taken yet.

@@ -299,7 +299,7 @@ class ReconstructionMetrics:
 
 
 def reconstruction_metrics(arrays, carved, acquired, *, max_points: int = DEFAULT_MAX_POINTS,
-                           chunk: int = DEFAULT_CHUNK) -> ReconstructionMetrics:
+                           chunk: int = DEFAULT_CHUNK, masks: bool = True) -> ReconstructionMetrics:
   """Chamfer (mm), IoU and coverage of every object's reconstruction (jit-able).
 
   The reconstruction surface is the centres of the surface cells
@@ -313,6 +313,8 @@ def reconstruction_metrics(arrays, carved, acquired, *, max_points: int = DEFAUL
     acquired: [N] bool, the views acquired so far.
     max_points: static bound on the reconstruction points per object.
     chunk: static block size of the pairwise distances.
+    masks: static; False leaves out the mask IoU (``mask_iou`` is None), which renders
+      every held-out candidate and takes nearly all of the metrics' time.
 
   Returns:
     A :class:`ReconstructionMetrics` of [O] arrays, NaN for padded objects
@@ -327,11 +329,12 @@ def reconstruction_metrics(arrays, carved, acquired, *, max_points: int = DEFAUL
   _checks.check_shape("acquired", acquired, (arrays.num_candidates,))
   max_points = _checks.check_static_int("max_points", max_points, minimum=1)
   chunk = _checks.check_static_int("chunk", chunk, minimum=1)
-  return reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, chunk)
+  _checks.check_type("masks", masks, bool)
+  return reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, chunk, masks)
 
 
-@functools.partial(jax.jit, static_argnums=(3, 4))
-def reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, chunk):
+@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+def reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, chunk, masks=True):
   grid = arrays.grid_size
   surface = surface_cells(carved.reshape(-1, grid, grid, grid)).reshape(carved.shape)
 
@@ -345,13 +348,14 @@ def reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, chunk
   iou = occupancy_iou(carved, arrays.true_occupancy, batch_dims=1)
   seen = jnp.any(arrays.observed & acquired[:, None, None], axis=0)  # [O, S]
   coverage = jnp.mean(seen.astype(jnp.float32), axis=-1)
-  masks = mask_iou_unchecked(arrays, carved, acquired, MASK_WIDTH)
   real = arrays.real_objects
   nan = jnp.float32(jnp.nan)
+  silhouettes = (jnp.where(real, mask_iou_unchecked(arrays, carved, acquired, MASK_WIDTH), nan)
+                 if masks else None)
   return ReconstructionMetrics(chamfer_mm=jnp.where(real, 1000.0 * chamfer, nan),
                                iou=jnp.where(real, iou, nan),
                                coverage=jnp.where(real, coverage, nan),
-                               mask_iou=jnp.where(real, masks, nan))
+                               mask_iou=silhouettes)
 
 
 def mask_iou(arrays: SceneArrays, carved, acquired, *, width: int = MASK_WIDTH) -> jax.Array:
@@ -407,7 +411,7 @@ def episode_metrics(arrays, result: EpisodeResult, **options) -> ReconstructionM
   Args:
     arrays: the scene's :class:`~matisse_jax.sim.SceneArrays`.
     result: an unbatched :class:`EpisodeResult` of that scene.
-    **options: ``max_points`` and ``chunk`` of
+    **options: ``max_points``, ``chunk`` and ``masks`` of
       :func:`~matisse_jax.sim.reconstruction_metrics`.
 
   Returns:

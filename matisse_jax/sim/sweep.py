@@ -267,7 +267,7 @@ def _compiled_metrics(mesh: Mesh, max_points: int):
   def one(stacked, inputs):
     scene_index, carved, acquired = inputs
     values = reconstruction_metrics(scene_at(stacked, scene_index), carved, acquired,
-                                    max_points=max_points)
+                                    max_points=max_points, masks=False)
     return dict(chamfer_mm=values.chamfer_mm, iou=values.iou, coverage=values.coverage)
 
   def local(stacked, scene_index, carved, acquired):

@@ -90,6 +90,14 @@ def test_metrics_per_view_equal_a_carving_replay():
     for name in evaluation.METRIC_NAMES:
       np.testing.assert_allclose(got[name][step], np.mean(getattr(expected, name)), rtol=1e-5)
   assert all(np.isnan(got[name][3]) for name in evaluation.METRIC_NAMES)
+  # masks=False leaves out the mask IoU and changes nothing else.
+  fast = reconstruction_metrics(arrays, carved, jnp.asarray(acquired), max_points=4096,
+                                masks=False)
+  assert fast.mask_iou is None
+  for name in ("chamfer_mm", "iou", "coverage"):
+    np.testing.assert_array_equal(getattr(fast, name), getattr(expected, name))
+  with pytest.raises(ValueError, match="masks"):
+    reconstruction_metrics(arrays, carved, jnp.asarray(acquired), masks=1)
 
 
 def test_run_planner_equals_single_episodes():

@@ -86,7 +86,7 @@ def test_views_are_distinct_valid_and_respect_the_budget(planner):
   assert count == BUDGET and bool(jnp.all(result.active))
   assert result.deltas.shape == (BUDGET, arrays.num_objects)
   assert result.memory.evidence.shape == (arrays.num_objects, arrays.num_tokens, 5)
-  metrics = episode_metrics(arrays, result)
+  metrics = episode_metrics(arrays, result, masks=False)
   assert metrics.coverage.shape == (arrays.num_objects,)
 
 

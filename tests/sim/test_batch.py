@@ -59,7 +59,8 @@ def test_a_padded_scene_plays_the_same_episode(planner):
   assert np.all(np.asarray(pad.memory.frames[real:]) == mj.EvidenceMemory.EMPTY)
   assert not np.any(np.asarray(pad.occupancy[real:]))
   assert np.all(np.asarray(pad.deltas[:, real:]) == 0.0)
-  plain_metrics, pad_metrics = episode_metrics(arrays, plain), episode_metrics(padded, pad)
+  plain_metrics, pad_metrics = episode_metrics(arrays, plain, masks=False), episode_metrics(
+      padded, pad, masks=False)
   for name in ("chamfer_mm", "iou", "coverage"):
     values = np.asarray(getattr(pad_metrics, name))
     np.testing.assert_array_equal(values[:real], getattr(plain_metrics, name))

@@ -41,7 +41,8 @@ def _metrics_of(arrays, frames):
   for frame in frames:
     carved = carve_view(carved, arrays, int(frame))
     acquired[int(frame)] = True
-  metrics = reconstruction_metrics(arrays, carved, jnp.asarray(acquired), max_points=4096)
+  metrics = reconstruction_metrics(arrays, carved, jnp.asarray(acquired), max_points=4096,
+                                   masks=False)
   return [float(np.mean(np.asarray(m))) for m in (metrics.chamfer_mm, metrics.iou,
                                                   metrics.coverage)]
 

@@ -101,7 +101,7 @@ def test_without_refinement_the_live_episode_replays_run_episode():
   # tau_occ = 0.05 lets objects freeze, so the termination path is compared too.
   for config in (_config(), _config(tau_occ=0.05)):
     reference = run_episode(arrays, config, initial_view=first, planner="matisse-g")
-    expected = episode_metrics(arrays, reference)
+    expected = episode_metrics(arrays, reference, masks=False)
     result = live.run_refined_episode(scene, arrays, config, initial_view=first, refine=False)
     np.testing.assert_array_equal(result.views, np.asarray(reference.views))
     assert result.num_views == int(reference.num_views)
@@ -122,7 +122,7 @@ def test_without_refinement_the_live_episode_replays_run_episode():
   for step, view in enumerate(result.views):
     carved = carve_view(carved, arrays, int(view))
     acquired[view] = True
-    expected = reconstruction_metrics(arrays, carved, jnp.asarray(acquired))
+    expected = reconstruction_metrics(arrays, carved, jnp.asarray(acquired), masks=False)
     for name in ("chamfer_mm", "iou", "coverage"):
       np.testing.assert_allclose(getattr(result.metrics_per_view, name)[step],
                                  getattr(expected, name), rtol=1e-6)

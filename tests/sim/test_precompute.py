@@ -150,14 +150,15 @@ def test_an_episode_runs_under_one_jit_and_improves_the_reconstruction(case):
       carved, acquired = carry
       carved = carve_view(carved, arrays, view)
       acquired = acquired.at[view].set(True)
-      quality = reconstruction_metrics(arrays, carved, acquired, max_points=1024)
+      quality = reconstruction_metrics(arrays, carved, acquired, max_points=1024, masks=False)
       return (carved, acquired), (quality, reconstruction_tokens(carved, arrays).sum(-1))
     start = (initial_reconstruction(arrays), jnp.zeros(arrays.num_candidates, bool))
     return jax.lax.scan(step, start, views)
 
   (carved, _), (quality, tokens) = episode(arrays, views)
   before = reconstruction_metrics(arrays, initial_reconstruction(arrays),
-                                  jnp.zeros(arrays.num_candidates, bool), max_points=1024)
+                                  jnp.zeros(arrays.num_candidates, bool), max_points=1024,
+                                  masks=False)
   assert np.all(np.asarray(quality.iou[-1]) > np.asarray(before.iou))
   assert np.all(np.asarray(quality.chamfer_mm[-1]) < np.asarray(before.chamfer_mm))
   assert np.all(np.diff(np.asarray(quality.coverage), axis=0) >= 0)
@@ -170,7 +171,7 @@ def test_an_episode_runs_under_one_jit_and_improves_the_reconstruction(case):
 def test_metrics_of_the_true_occupancy():
   _, arrays = _object()
   everything = jnp.ones(arrays.num_candidates, bool)
-  truth = reconstruction_metrics(arrays, arrays.true_occupancy, everything)
+  truth = reconstruction_metrics(arrays, arrays.true_occupancy, everything, masks=False)
   np.testing.assert_allclose(truth.iou, 1.0)
   # Surface cell centres lie within about half a cell of the true surface.
   assert float(truth.chamfer_mm[0]) < 1000 * float(arrays.cell_size[0])

@@ -23,7 +23,7 @@ from matisse_jax.app import sweep_command
 from matisse_jax.episode import run_episode
 from matisse_jax.sim.metrics import episode_metrics
 from matisse_jax.sim import object_scene, precompute
-from tests._fixtures import object_case
+from tests._fixtures import object_case, without_test_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 OBJECTS = ("030_fork", "013_apple")
@@ -79,7 +79,7 @@ def _loop():
           # alpha and lam only), so episodes with the same views share their metrics.
           views = (s, tuple(np.asarray(episode.views).tolist()))
           if views not in metrics:
-            metrics[views] = episode_metrics(arrays, episode)
+            metrics[views] = episode_metrics(arrays, episode, masks=False)
           episodes[p, c, s, k] = episode, metrics[views]
   return episodes
 
@@ -123,7 +123,7 @@ def test_padded_tabletop_scenes_report_their_real_objects():
   np.testing.assert_array_equal(result.object_mask, [[True, True, False]])
   episode = run_episode(arrays, base, initial_view=sweep_lib.initial_view(arrays, 0),
                         planner="matisse-g")
-  metrics = episode_metrics(arrays, episode)
+  metrics = episode_metrics(arrays, episode, masks=False)
   np.testing.assert_array_equal(result.views[0, 0, 0, 0], episode.views)
   for name in METRICS:
     values = getattr(result.object_metrics, name)[0, 0, 0, 0]
@@ -156,7 +156,7 @@ _SHARDED = textwrap.dedent("""
 
 
 def test_sharded_over_four_devices_equals_one_device_and_the_cache_is_reused(tmp_path):
-  env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=" ".join(filter(None, [
+  env = dict(without_test_cache(os.environ), PYTHONPATH=ROOT, XLA_FLAGS=" ".join(filter(None, [
       os.environ.get("XLA_FLAGS"), "--xla_force_host_platform_device_count=4"])))
   cache = tmp_path / "cache"
   scenes = write_scenes(tmp_path / "scenes.pkl")
