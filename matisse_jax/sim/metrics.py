@@ -334,7 +334,10 @@ def reconstruction_metrics(arrays, carved, acquired, *, max_points: int = DEFAUL
 
 
 @functools.partial(jax.jit, static_argnums=(3, 4, 5))
-def reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, chunk, masks=True):
+def reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, chunk, masks=True,
+                                     truth=None):
+  """:func:`reconstruction_metrics` unchecked; ``truth``: optional [N, O, R] true silhouettes
+  at :data:`MASK_WIDTH` (``_true_silhouettes``), to compute them once for many calls."""
   grid = arrays.grid_size
   surface = surface_cells(carved.reshape(-1, grid, grid, grid)).reshape(carved.shape)
 
@@ -350,12 +353,15 @@ def reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, chunk
   coverage = jnp.mean(seen.astype(jnp.float32), axis=-1)
   real = arrays.real_objects
   nan = jnp.float32(jnp.nan)
-  silhouettes = (jnp.where(real, mask_iou_unchecked(arrays, carved, acquired, MASK_WIDTH), nan)
-                 if masks else None)
+  mask_values = None
+  if masks:
+    truth = _true_silhouettes(arrays) if truth is None else truth
+    mask_values = jnp.where(real, _mask_iou_against(arrays, carved, acquired, truth, MASK_WIDTH),
+                            nan)
   return ReconstructionMetrics(chamfer_mm=jnp.where(real, 1000.0 * chamfer, nan),
                                iou=jnp.where(real, iou, nan),
                                coverage=jnp.where(real, coverage, nan),
-                               mask_iou=silhouettes)
+                               mask_iou=mask_values)
 
 
 def mask_iou(arrays: SceneArrays, carved, acquired, *, width: int = MASK_WIDTH) -> jax.Array:
@@ -385,6 +391,11 @@ def mask_iou(arrays: SceneArrays, carved, acquired, *, width: int = MASK_WIDTH) 
 
 @functools.partial(jax.jit, static_argnums=(3,))
 def mask_iou_unchecked(arrays, carved, acquired, width):
+  return _mask_iou_against(arrays, carved, acquired, _true_silhouettes(arrays, width), width)
+
+
+def _silhouettes(arrays: SceneArrays, occupancy, width: int) -> jax.Array:
+  """[N, O, R] bool: each object's ``occupancy`` [O, G^3] seen from every candidate, alone."""
   grid = arrays.grid_size
 
   def per_camera(camera):
@@ -392,12 +403,20 @@ def mask_iou_unchecked(arrays, carved, acquired, width):
       return jnp.isfinite(occupancy_map.lattice_depth(camera, cells[None], low[None], size[None],
                                                       grid=grid, width=width))
 
-    silhouettes = jax.vmap(silhouette, in_axes=(0, 0, 0))
-    mine = silhouettes(carved, arrays.cube_origin, arrays.cell_size)  # [O, R]
-    truth = silhouettes(arrays.true_occupancy, arrays.cube_origin, arrays.cell_size)
-    return jnp.sum(mine & truth, axis=-1), jnp.sum(mine | truth, axis=-1)
+    return jax.vmap(silhouette)(occupancy, arrays.cube_origin, arrays.cell_size)
 
-  inter, union = jax.lax.map(per_camera, arrays.cameras)  # [N, O]
+  return jax.lax.map(per_camera, arrays.cameras)
+
+
+def _true_silhouettes(arrays: SceneArrays, width: int = MASK_WIDTH) -> jax.Array:
+  """[N, O, R] bool silhouettes of the true occupancy, the truth of :func:`mask_iou`."""
+  return _silhouettes(arrays, arrays.true_occupancy, width)
+
+
+def _mask_iou_against(arrays, carved, acquired, truth, width):
+  """:func:`mask_iou` with the true silhouettes given (computed once for many reconstructions)."""
+  mine = _silhouettes(arrays, carved, width)
+  inter, union = jnp.sum(mine & truth, axis=-1), jnp.sum(mine | truth, axis=-1)  # [N, O]
   counted = (arrays.valid & ~acquired)[:, None] & (union > 0)
   iou = jnp.where(counted, inter / jnp.maximum(union, 1), 0.0)
   views = jnp.sum(counted, axis=0)
@@ -436,13 +455,15 @@ def frames_metrics(arrays: SceneArrays, frames, *, carves=None,
     ``(chamfer_mm, iou, coverage)``, [] float32 each, means over the real
     (not padded) objects.
   """
-  return _object_means(arrays, frames, carves, max_points)[:3]
+  return _object_means(arrays, frames, carves, max_points, masks=False)
 
 
-def _object_means(arrays: SceneArrays, frames, carves, max_points: int):
-  """(chamfer_mm, iou, coverage, mask_iou) object means of the reconstruction of ``frames``.
+def _object_means(arrays: SceneArrays, frames, carves, max_points: int, *, masks: bool,
+                  truth=None):
+  """(chamfer_mm, iou, coverage[, mask_iou]) object means of the reconstruction of ``frames``.
 
-  The mask IoU is the mean over the real objects with a held-out view.
+  The mask IoU (``masks``; ``truth`` the true silhouettes, or None to render them) is the
+  mean over the real objects with a held-out view.
   """
   if carves is None:
     carves = jnp.ones((frames.shape[0], arrays.num_objects), bool)
@@ -454,11 +475,14 @@ def _object_means(arrays: SceneArrays, frames, carves, max_points: int):
 
   carved, _ = jax.lax.scan(body, initial_reconstruction(arrays), (frames, carves))
   acquired = jnp.zeros(arrays.num_candidates, bool).at[jnp.maximum(frames, 0)].max(frames >= 0)
-  metrics = reconstruction_metrics(arrays, carved, acquired, max_points=max_points)
+  metrics = reconstruction_metrics_unchecked(arrays, carved, acquired, max_points, DEFAULT_CHUNK,
+                                             masks, truth)
   real = arrays.real_objects  # padded objects (NaN metrics) do not count
   count = jnp.maximum(jnp.sum(real), 1)
   means = tuple(jnp.sum(jnp.where(real, m, 0.0)) / count
                 for m in (metrics.chamfer_mm, metrics.iou, metrics.coverage))
+  if not masks:
+    return means
   return means + (jnp.nanmean(jnp.where(real, metrics.mask_iou, jnp.nan)),)
 
 
@@ -468,8 +492,10 @@ def _metrics_per_view(arrays: SceneArrays, views, updated, max_points: int, mask
   steps = jnp.arange(budget)
   # Row t holds the first t + 1 views (the rest -1).
   prefixes = jnp.where(steps[None, :] <= steps[:, None], views[None, :], -1)
-  count = len(METRIC_NAMES) if masks else 3
-  values = jax.lax.map(lambda f: _object_means(arrays, f, updated, max_points)[:count], prefixes)
+  # The true silhouettes are the same after every view: rendered once, not per prefix.
+  truth = _true_silhouettes(arrays) if masks else None
+  values = jax.lax.map(lambda f: _object_means(arrays, f, updated, max_points, masks=masks,
+                                               truth=truth), prefixes)
   taken = views >= 0
   return prefixes, tuple(jnp.where(taken, v, jnp.nan) for v in values)
 
