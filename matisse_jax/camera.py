@@ -8,6 +8,7 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
+import numpy as np
 
 from matisse_jax import _checks
 
@@ -120,8 +121,9 @@ def make_camera(intrinsics: ArrayLike, world_from_camera: ArrayLike, *, width: i
   _checks.check_finite("intrinsics", intrinsics)
   _checks.check_finite("world_from_camera", world_from_camera)
   if _checks.is_concrete(intrinsics):
-    focal = jnp.stack([intrinsics[..., 0, 0], intrinsics[..., 1, 1]])
-    _checks.check_positive("intrinsics focal lengths", focal)
+    values = np.asarray(intrinsics)
+    _checks.check_positive("intrinsics focal lengths",
+                           np.stack([values[..., 0, 0], values[..., 1, 1]]))
   batch = world_from_camera.shape[:-2]
   intrinsics = jnp.broadcast_to(intrinsics, batch + (3, 3))
   return Camera(intrinsics=intrinsics, world_from_camera=world_from_camera,
@@ -154,8 +156,13 @@ def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) 
       raise ValueError(f"{name} must have shape [..., 3], got {jnp.shape(value)}")
     _checks.check_finite(name, value)
   if _checks.is_concrete(eye, target):
-    if bool(jnp.any(jnp.linalg.norm(target - eye, axis=-1) <= 0)):
+    if np.any(np.all(np.asarray(target) == np.asarray(eye), axis=-1)):
       raise ValueError("eye and target must differ")
+  return _look_at(eye, target, up)
+
+
+@jax.jit
+def _look_at(eye, target, up):
   return look_at_unchecked(*jnp.broadcast_arrays(eye, target, up))
 
 

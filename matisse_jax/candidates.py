@@ -15,7 +15,7 @@ from jax.typing import ArrayLike
 import numpy as np
 
 from matisse_jax import _checks
-from matisse_jax.camera import Camera, look_at, make_camera
+from matisse_jax.camera import Camera, look_at_unchecked, make_camera
 
 # The golden angle pi * (3 - sqrt(5)) spreads successive azimuths evenly.
 _GOLDEN_ANGLE = float(np.pi * (3.0 - np.sqrt(5.0)))
@@ -62,6 +62,8 @@ def cube_grid_positions(*, center: ArrayLike, size: ArrayLike, per_axis: int) ->
   center = _vector3("center", center)
   size = _scalar("size", size)
   _checks.check_positive("size", size)
+  # Eager on purpose: jit-compiled, XLA fuses the products and sums, which round
+  # differently and move the positions by an ulp (and the results on record with them).
   if per_axis == 1:
     unit = jnp.zeros((1,), jnp.float32)
   else:
@@ -100,9 +102,10 @@ def spherical_cap_positions(*, center: ArrayLike, radius: ArrayLike, half_angle_
   _checks.check_positive("radius", radius)
   if _checks.is_concrete(half_angle_deg) and not 0.0 < float(half_angle_deg) <= 180.0:
     raise ValueError(f"half_angle_deg must lie in (0, 180], got {float(half_angle_deg)}")
-  if _checks.is_concrete(axis) and not float(jnp.linalg.norm(axis)) > 0.0:
+  if _checks.is_concrete(axis) and not float(np.linalg.norm(np.asarray(axis))) > 0.0:
     raise ValueError("axis must be non-zero")
 
+  # Eager on purpose, as in cube_grid_positions.
   pole = axis / jnp.maximum(jnp.linalg.norm(axis), 1e-30)
   # A helper axis far from the pole gives a well-conditioned tangent frame.
   helper = jnp.where(jnp.abs(pole[0]) < 0.9, jnp.array([1.0, 0.0, 0.0]),
@@ -150,12 +153,23 @@ def cameras_looking_at(positions: ArrayLike, target: ArrayLike, *, intrinsics: A
   if jnp.shape(target) not in ((3,), jnp.shape(positions)):
     raise ValueError(f"target must have shape (3,) or {jnp.shape(positions)}, "
                      f"got {jnp.shape(target)}")
+  up = jnp.asarray(up, jnp.float32)
+  if jnp.ndim(up) < 1 or jnp.shape(up)[-1] != 3:
+    raise ValueError(f"up must have shape [..., 3], got {jnp.shape(up)}")
+  for name, value in (("positions", positions), ("target", target), ("up", up)):
+    _checks.check_finite(name, value)
+  poses = _poses_looking_at(positions, target, up)
+  return make_camera(intrinsics, poses, width=width, height=height)
+
+
+@jax.jit
+def _poses_looking_at(positions, target, up):
+  """[N, 4, 4] poses at ``positions`` looking at ``target`` (+x where the two coincide)."""
   positions = positions.astype(jnp.float32)
   target = jnp.broadcast_to(target.astype(jnp.float32), positions.shape)
   coincident = jnp.all(positions == target, axis=-1, keepdims=True)
   target = jnp.where(coincident, positions + jnp.array([1.0, 0.0, 0.0]), target)
-  poses = look_at(positions, target, up)
-  return make_camera(intrinsics, poses, width=width, height=height)
+  return look_at_unchecked(*jnp.broadcast_arrays(positions, target, up))
 
 
 def valid_positions(positions: ArrayLike, points: ArrayLike, occupied: ArrayLike, *,
@@ -206,7 +220,12 @@ def valid_positions(positions: ArrayLike, points: ArrayLike, occupied: ArrayLike
     _checks.check_finite(name, value)
   _checks.check_nonnegative("token_size", token_size)
   _checks.check_nonnegative("min_distance", min_distance)
+  return _valid_positions(positions, points, occupied, token_size, min_distance)
 
+
+@jax.jit
+def _valid_positions(positions, points, occupied, token_size, min_distance):
+  num_points = points.shape[0]
   dtype = jnp.promote_types(positions.dtype, points.dtype)
   half = 0.5 * jnp.broadcast_to(token_size.astype(dtype), (num_points,))
   positions = positions.astype(dtype)
