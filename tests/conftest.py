@@ -46,7 +46,6 @@ def pytest_unconfigure(config):
     shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 
-
 @pytest.fixture(scope="module")
 def one_torch_thread():
   """Pins torch to one intra-op thread for a module (small tensors; a loaded 2-core box)."""
