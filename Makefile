@@ -20,12 +20,11 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/matisse demo
 
-# Two pytest workers, one test file each at a time (a file's tests share compiled programs),
-# the files in tests/conftest.py's order (the longest first).
+# Two pytest workers, one test file each at a time (a file's tests share compiled programs).
 TEST_WORKERS ?= 2
 
 test: $(STAMP)
-	$(PY) -m pytest -m "not slow" -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
+	$(PY) -m pytest -m "not slow" -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.scoring

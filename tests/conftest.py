@@ -52,11 +52,13 @@ def pytest_unconfigure(config):
 # default limit of 65,530 mappings per process, and its next compilation crashed in XLA (a
 # segmentation fault). So a test process drops its compiled programs when it moves on to
 # another test file while it holds more than _MAX_MAPPINGS mappings (read from /proc, where
-# there is one). Measured on ten of the heaviest files in one process (about 46,000
-# mappings when kept): 6% more CPU time than keeping every program (programs that several
-# files share, such as a scene's, are compiled again), peak memory 3.0 GB instead of
-# 4.1 GB. Dropping them at every file: 13% more CPU time, 2.1 GB.
-_MAX_MAPPINGS = int(os.environ.get("MATISSE_TEST_MAX_MAPPINGS", "20000"))
+# there is one); one file adds at most about 9,000. The bound trades CPU time for memory,
+# since programs that several files share (a scene's, say) are compiled again after a drop.
+# Measured on the whole suite, two workers, in one sitting: a bound of 20,000 (the files in
+# another order too) took 10% more CPU time than keeping every program, for a peak of
+# 3.5 GB per process instead of 5.2 GB. 40,000 leaves room for the largest file and should
+# drop the programs about once per worker in a two-worker run (not measured that way).
+_MAX_MAPPINGS = int(os.environ.get("MATISSE_TEST_MAX_MAPPINGS", "40000"))
 
 
 def _mappings() -> int:
@@ -70,30 +72,6 @@ def _mappings() -> int:
 def pytest_runtest_teardown(item, nextitem):
   if (nextitem is None or nextitem.path != item.path) and _mappings() > _MAX_MAPPINGS:
     jax.clear_caches()
-
-
-# The test files that take longest, longest first (measured one file after another on one
-# core, December 2026). `make test` runs files whole on two workers (`--dist loadfile
-# --no-loadscope-reorder`) in the order below: the long files start first and the short
-# ones fill in at the end, so the two workers finish close together. xdist's own order
-# (most tests first) left single-test files of 25 to 45 s, which start subprocesses, to
-# the end. The other files follow in collection order.
-_LONGEST_FIRST = (
-    "app/test_sweep_multiprocess.py", "app/test_cli.py", "core/test_visibility.py",
-    "bridges/test_learned_generator.py", "sim/test_sweep.py", "core/test_episode.py",
-    "bridges/test_episodes.py", "bridges/test_planner.py", "app/test_evaluation.py",
-    "core/test_refine.py", "core/test_planning.py", "core/test_grouping.py",
-    "repo/test_docs.py", "core/test_own_scene.py", "core/test_search.py", "sim/test_batch.py",
-    "app/test_checkpoint.py", "sim/test_live.py", "core/test_memory.py",
-    "sim/test_robot_loop.py")
-
-
-def pytest_collection_modifyitems(config, items):
-  del config
-  rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
-  tests = os.path.dirname(__file__)
-  items.sort(key=lambda item: rank.get(  # a stable sort: the rest keep their order
-      os.path.relpath(item.path, tests).replace(os.sep, "/"), len(rank)))
 
 
 @pytest.fixture(scope="module")
