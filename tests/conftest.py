@@ -52,12 +52,12 @@ def pytest_unconfigure(config):
 # default limit of 65,530 mappings per process, and its next compilation crashed in XLA (a
 # segmentation fault). So a test process drops its compiled programs when it moves on to
 # another test file while it holds more than _MAX_MAPPINGS mappings (read from /proc, where
-# there is one); one file adds at most about 9,000. The bound trades CPU time for memory,
-# since programs that several files share (a scene's, say) are compiled again after a drop.
-# Measured on the whole suite, two workers, in one sitting: a bound of 20,000 (the files in
-# another order too) took 10% more CPU time than keeping every program, for a peak of
-# 3.5 GB per process instead of 5.2 GB. 40,000 leaves room for the largest file and should
-# drop the programs about once per worker in a two-worker run (not measured that way).
+# there is one); the largest file measured adds about 9,000. The bound trades CPU time for
+# memory: programs that several files share (a scene's, say) are compiled again after a
+# drop. Measured on the whole suite, two workers, in one sitting: a bound of 20,000 (the
+# files in another order too) took 10% more CPU time than keeping every program, for a peak
+# of 3.5 GB per process instead of at least 5.2 GB. 40,000 leaves room for the largest file
+# and should drop the programs about once per worker in a two-worker run (not measured so).
 _MAX_MAPPINGS = int(os.environ.get("MATISSE_TEST_MAX_MAPPINGS", "40000"))
 
 
