@@ -70,7 +70,8 @@ def _mappings() -> int:
 
 
 def pytest_runtest_teardown(item, nextitem):
-  if (nextitem is None or nextitem.path != item.path) and _mappings() > _MAX_MAPPINGS:
+  """Between two test files: drops the compiled programs past _MAX_MAPPINGS mappings."""
+  if nextitem is not None and nextitem.path != item.path and _mappings() > _MAX_MAPPINGS:
     jax.clear_caches()
 
 
